@@ -1,0 +1,1 @@
+"""Cell classifiers (torch MLP with context retraining), labels and evaluation metrics."""

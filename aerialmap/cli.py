@@ -1,0 +1,79 @@
+"""The ``aerialmap`` command line: a typer app whose commands live one per module in
+:mod:`aerialmap.commands` (each module defines ``register(app)``). Every command is a thin wrapper over a
+library "tool" function; errors of aerialmap are printed as one line, with a non-zero exit and no traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import pkgutil
+import sys
+import warnings
+
+import typer
+
+from . import commands
+from .errors import AerialmapError
+
+app = typer.Typer(
+    name="aerialmap",
+    help="A-priori cost maps for ground vehicles from aerial lidar surveys, and routes over them.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root(verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug).")):
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _register_all() -> None:
+    for mod in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if mod.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{commands.__name__}.{mod.name}")
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(app)
+
+
+_register_all()
+
+
+def _showwarning(message, category, filename, lineno, file=None, line=None):
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit status."""
+    warnings.showwarning = _showwarning
+    try:
+        app(args=argv, standalone_mode=False)
+    except AerialmapError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (typer.Exit, SystemExit) as ex:
+        code = getattr(ex, "exit_code", getattr(ex, "code", 0))
+        return int(code or 0)
+    except typer.Abort:
+        print("aborted", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print("interrupted; outputs already complete are kept, partial ones were not written", file=sys.stderr)
+        return 130
+    except Exception as err:  # click usage errors
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            return err.exit_code
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

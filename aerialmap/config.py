@@ -1,0 +1,80 @@
+"""Validated configuration: pydantic models loaded only at the edges (CLI, batch, service).
+
+Every model forbids unknown keys, so a typo in a YAML file is an error naming the key, not a silent default.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from .errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+class StrictModel(BaseModel):
+    """Base of every config model: unknown keys are errors, instances are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """One line naming the first offending key and what is wrong with it."""
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first.get("loc", ())) or "(top level)"
+    kind = first.get("type", "")
+    if kind == "extra_forbidden":
+        return f"{source}: unknown key '{loc}' (check its spelling; see docs/configuration.md for valid keys)"
+    if kind == "missing":
+        return f"{source}: missing required key '{loc}'"
+    more = f" (+{err.error_count() - 1} more problems)" if err.error_count() > 1 else ""
+    return f"{source}: invalid value for '{loc}': {first.get('msg', 'invalid')}{more}"
+
+
+def validate(model: type[M], data: Any, source: str = "config") -> M:
+    """Validate ``data`` against ``model``, raising :class:`ConfigError` with a one-line message."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of keys to values, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source)) from None
+
+
+def read_yaml(path: str | Path) -> Any:
+    """Read a YAML file, with one-line errors for a missing or malformed file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p} (check the path)")
+    try:
+        return yaml.safe_load(p.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}: not valid YAML{where}; fix the syntax") from None
+
+
+def load_yaml(path: str | Path, model: type[M]) -> M:
+    """Read and validate a YAML config file."""
+    return validate(model, read_yaml(path), source=str(path))
+
+
+def find_named_config(kind: str, name: str) -> Path:
+    """Path of a named config shipped with the package (e.g. ``kind='vehicles', name='ugv'``) or a file path."""
+    p = Path(name)
+    if p.suffix in (".yaml", ".yml") and p.is_file():
+        return p
+    cand = PACKAGE_CONFIGS / kind / f"{name}.yaml"
+    if cand.is_file():
+        return cand
+    known = sorted(q.stem for q in (PACKAGE_CONFIGS / kind).glob("*.yaml"))
+    raise ConfigError(f"unknown {kind[:-1] if kind.endswith('s') else kind} '{name}'; known: {', '.join(known)} "
+                      f"(or give a path to a .yaml file)")

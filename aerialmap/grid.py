@@ -1,0 +1,199 @@
+"""The geo-referenced grid every stage works on.
+
+Cells are addressed by ``(row, col)`` with row 0 at the top (north-up, as in GeoTIFF). A grid is snapped to a
+*global* lattice: cell ``(row, col)`` covers ``x`` in ``[(c0 + col) * s, (c0 + col + 1) * s)`` and ``y`` in
+``[(r0 - row) * s, (r0 - row + 1) * s)`` where ``c0``, ``r0`` are integer lattice indices and ``s`` the cell
+size. Two grids with the same cell size therefore line up exactly, whichever tile they came from.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from affine import Affine
+
+from .errors import InputError
+
+
+def _check_cell(cell_size: float) -> float:
+    if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
+        raise InputError(f"cell size must be a positive number of metres, got {cell_size!r}")
+    return float(cell_size)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A north-up raster grid snapped to the global lattice of its cell size.
+
+    Parameters
+    ----------
+    col0 : int
+        Global lattice index of the first (western) column: its west edge is ``col0 * cell_size``.
+    row0 : int
+        Global lattice index of the first (northern) row: its south edge is ``row0 * cell_size``.
+    rows, cols : int
+        Shape of the grid.
+    cell_size : float
+        Cell edge in CRS units (metres for projected CRSs).
+    crs : str or None
+        CRS as WKT (or any string pyproj understands); None when unknown.
+    """
+
+    col0: int
+    row0: int
+    rows: int
+    cols: int
+    cell_size: float
+    crs: str | None = field(default=None, compare=True)
+
+    def __post_init__(self) -> None:
+        _check_cell(self.cell_size)
+        if self.rows < 0 or self.cols < 0:
+            raise InputError(f"grid shape must be non-negative, got {self.rows}x{self.cols}")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_bounds(
+        cls, xmin: float, ymin: float, xmax: float, ymax: float, cell_size: float = 0.3, crs: str | None = None
+    ) -> Grid:
+        """Smallest snapped grid holding every point with ``xmin <= x <= xmax`` and ``ymin <= y <= ymax``."""
+        s = _check_cell(cell_size)
+        if not all(math.isfinite(v) for v in (xmin, ymin, xmax, ymax)) or xmax < xmin or ymax < ymin:
+            raise InputError(f"invalid bounds ({xmin}, {ymin}, {xmax}, {ymax}): need finite xmin<=xmax, ymin<=ymax")
+        c_first, c_last = math.floor(xmin / s), math.floor(xmax / s)
+        r_bottom, r_top = math.floor(ymin / s), math.floor(ymax / s)
+        return cls(int(c_first), int(r_top), int(r_top - r_bottom + 1), int(c_last - c_first + 1), s, crs)
+
+    @classmethod
+    def from_points(cls, x: np.ndarray, y: np.ndarray, cell_size: float = 0.3, crs: str | None = None) -> Grid:
+        """Smallest snapped grid holding all points."""
+        if len(x) == 0:
+            raise InputError("cannot build a grid from zero points")
+        return cls.from_bounds(float(np.min(x)), float(np.min(y)), float(np.max(x)), float(np.max(y)), cell_size, crs)
+
+    @classmethod
+    def from_transform(cls, transform: Affine, shape: tuple[int, int], crs: str | None = None) -> Grid:
+        """Grid of a north-up raster; its origin must lie on the lattice of its cell size."""
+        s = float(transform.a)
+        if abs(transform.b) > 1e-12 or abs(transform.d) > 1e-12 or abs(transform.e + s) > 1e-9 * max(1.0, s):
+            raise InputError("raster is not north-up with square cells; reproject it to a north-up square grid")
+        c0 = round(transform.c / s)
+        r_top_edge = round(transform.f / s)
+        return cls(int(c0), int(r_top_edge - 1), int(shape[0]), int(shape[1]), s, crs)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.rows, self.cols)
+
+    @property
+    def size(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def xmin(self) -> float:
+        return self.col0 * self.cell_size
+
+    @property
+    def xmax(self) -> float:
+        return (self.col0 + self.cols) * self.cell_size
+
+    @property
+    def ymax(self) -> float:
+        return (self.row0 + 1) * self.cell_size
+
+    @property
+    def ymin(self) -> float:
+        return (self.row0 + 1 - self.rows) * self.cell_size
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` of the outer cell edges."""
+        return (self.xmin, self.ymin, self.xmax, self.ymax)
+
+    @property
+    def transform(self) -> Affine:
+        """Affine transform from (col, row) pixel coordinates to CRS coordinates (GDAL convention)."""
+        return Affine(self.cell_size, 0.0, self.xmin, 0.0, -self.cell_size, self.ymax)
+
+    # ------------------------------------------------------------------ coordinates
+    def lattice_indices(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Global lattice ``(row_index, col_index)`` of points (row index grows northwards)."""
+        s = self.cell_size
+        return (np.floor(np.asarray(y, dtype=np.float64) / s).astype(np.int64),
+                np.floor(np.asarray(x, dtype=np.float64) / s).astype(np.int64))
+
+    def world_to_cell(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """``(row, col)`` integer indices of the cells holding the points (may be outside the grid)."""
+        gr, gc = self.lattice_indices(x, y)
+        return self.row0 - gr, gc - self.col0
+
+    def cell_to_world(self, row, col) -> tuple[np.ndarray, np.ndarray]:
+        """CRS coordinates ``(x, y)`` of cell centres (accepts fractional indices)."""
+        s = self.cell_size
+        x = (self.col0 + np.asarray(col, dtype=np.float64) + 0.5) * s
+        y = (self.row0 - np.asarray(row, dtype=np.float64) + 0.5) * s
+        return x, y
+
+    def contains_cell(self, row, col) -> np.ndarray:
+        row, col = np.asarray(row), np.asarray(col)
+        return (row >= 0) & (row < self.rows) & (col >= 0) & (col < self.cols)
+
+    def contains_point(self, x, y) -> np.ndarray:
+        r, c = self.world_to_cell(x, y)
+        return self.contains_cell(r, c)
+
+    def flat_index(self, x, y) -> np.ndarray:
+        """Flat (row-major) cell index of each point, ``-1`` for points outside the grid."""
+        r, c = self.world_to_cell(x, y)
+        inside = self.contains_cell(r, c)
+        return np.where(inside, r * self.cols + c, -1)
+
+    def bin_points(self, x, y) -> np.ndarray:
+        """Flat cell index of every point; raises if a point falls outside the grid.
+
+        Every point is kept: ``np.bincount(idx, minlength=grid.size).sum() == len(x)``.
+        """
+        idx = self.flat_index(x, y)
+        if idx.size and idx.min() < 0:
+            n_out = int((idx < 0).sum())
+            raise InputError(f"{n_out} points fall outside the grid {self.bounds}; build the grid from the points")
+        return idx
+
+    # ------------------------------------------------------------------ derived grids
+    def with_crs(self, crs: str | None) -> Grid:
+        return Grid(self.col0, self.row0, self.rows, self.cols, self.cell_size, crs)
+
+    def pad(self, n: int) -> Grid:
+        """The grid grown by ``n`` cells on every side."""
+        return Grid(self.col0 - n, self.row0 + n, self.rows + 2 * n, self.cols + 2 * n, self.cell_size, self.crs)
+
+    def window_in(self, outer: Grid) -> tuple[slice, slice]:
+        """Slices of ``outer`` covering this grid (both on the same lattice; this grid inside ``outer``)."""
+        if abs(outer.cell_size - self.cell_size) > 1e-12:
+            raise InputError(f"grids have different cell sizes ({self.cell_size} vs {outer.cell_size})")
+        r = outer.row0 - self.row0
+        c = self.col0 - outer.col0
+        if r < 0 or c < 0 or r + self.rows > outer.rows or c + self.cols > outer.cols:
+            raise InputError("grid is not inside the outer grid")
+        return slice(r, r + self.rows), slice(c, c + self.cols)
+
+    def union(self, other: Grid) -> Grid:
+        """Smallest grid on the same lattice covering both grids."""
+        if abs(other.cell_size - self.cell_size) > 1e-12:
+            raise InputError(f"grids have different cell sizes ({self.cell_size} vs {other.cell_size})")
+        col0 = min(self.col0, other.col0)
+        col1 = max(self.col0 + self.cols, other.col0 + other.cols)
+        row0 = max(self.row0, other.row0)
+        row1 = min(self.row0 - self.rows, other.row0 - other.rows)
+        return Grid(col0, row0, row0 - row1, col1 - col0, self.cell_size, self.crs)
+
+    def to_dict(self) -> dict:
+        return {"col0": self.col0, "row0": self.row0, "rows": self.rows, "cols": self.cols,
+                "cell_size": self.cell_size, "crs": self.crs}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Grid:
+        return cls(int(d["col0"]), int(d["row0"]), int(d["rows"]), int(d["cols"]), float(d["cell_size"]), d.get("crs"))

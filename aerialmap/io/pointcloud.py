@@ -1,0 +1,270 @@
+"""Reading LAS/LAZ point clouds through laspy (lazrs backend), chunk by chunk.
+
+The result is a :class:`PointCloud`: plain numpy arrays plus the CRS. Reading is chunked, so a bounding-box
+query (a tile's halo) never holds more than one chunk of points it does not keep.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from ..errors import CRSError, MissingPathError, PointCloudError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHUNK = 2_000_000
+
+
+@dataclass
+class PointCloud:
+    """Points as plain arrays. Optional attributes are None when the file does not carry them."""
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    intensity: np.ndarray | None = None
+    rgb: np.ndarray | None = None  # (N, 3) uint16 as stored in the file
+    return_number: np.ndarray | None = None
+    number_of_returns: np.ndarray | None = None
+    classification: np.ndarray | None = None
+    crs: str | None = None
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def _array_fields(self) -> list[str]:
+        return [f.name for f in fields(self) if f.name != "crs"]
+
+    def subset(self, mask_or_index: np.ndarray) -> PointCloud:
+        """The points selected by a boolean mask or an index array."""
+        kw = {}
+        for name in self._array_fields():
+            a = getattr(self, name)
+            kw[name] = None if a is None else a[mask_or_index]
+        return PointCloud(crs=self.crs, **kw)
+
+    def with_crs(self, crs: str | None) -> PointCloud:
+        return replace(self, crs=crs)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        if len(self) == 0:
+            raise PointCloudError("point cloud is empty: no bounds")
+        return (float(self.x.min()), float(self.y.min()), float(self.x.max()), float(self.y.max()))
+
+    @staticmethod
+    def concat(parts: list[PointCloud]) -> PointCloud:
+        """Concatenate clouds; an attribute missing in any part is dropped."""
+        if not parts:
+            raise PointCloudError("no point clouds to concatenate")
+        kw = {}
+        for name in parts[0]._array_fields():
+            arrs = [getattr(p, name) for p in parts]
+            kw[name] = None if any(a is None for a in arrs) else np.concatenate(arrs)
+        crs = next((p.crs for p in parts if p.crs), None)
+        return PointCloud(crs=crs, **kw)
+
+
+@dataclass(frozen=True)
+class LasInfo:
+    """What a LAS/LAZ header says, read without touching the points."""
+
+    path: Path
+    count: int
+    bounds: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
+    zrange: tuple[float, float]
+    crs: str | None
+    version: str
+    point_format: int
+    has_rgb: bool
+
+
+def normalise_crs(crs) -> str | None:
+    """WKT of a CRS given as EPSG code, 'EPSG:xxxx', WKT or pyproj CRS; raises CRSError if invalid."""
+    if crs is None or crs == "":
+        return None
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError as PyprojCRSError
+
+    try:
+        return CRS.from_user_input(crs).to_wkt()
+    except (PyprojCRSError, TypeError, ValueError):
+        raise CRSError(f"invalid CRS {crs!r}: give e.g. EPSG:2154 or a WKT string") from None
+
+
+def crs_equal(a: str | None, b: str | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    from pyproj import CRS
+
+    return CRS.from_user_input(a) == CRS.from_user_input(b)
+
+
+def _header_crs(header, path: Path) -> str | None:
+    try:
+        crs = header.parse_crs()
+    except Exception as err:  # laspy raises several types for broken CRS VLRs
+        log.warning("%s: unreadable CRS record (%s); pass --crs to set it", path, err)
+        return None
+    return None if crs is None else crs.to_wkt()
+
+
+def _open_error(path: Path, err: Exception) -> PointCloudError:
+    return PointCloudError(
+        f"cannot read {path}: {str(err).strip() or type(err).__name__}; the file is truncated, corrupt or not "
+        f"LAS/LAZ (re-export or re-copy it)")
+
+
+def _check_path(path) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise MissingPathError(f"point cloud not found: {p} (check the path)")
+    if p.is_dir():
+        raise MissingPathError(f"{p} is a folder; give LAS/LAZ files (or use 'aerialmap run' for folders)")
+    if p.stat().st_size == 0:
+        raise PointCloudError(f"{p} is an empty file (0 bytes); re-export or re-copy it")
+    return p
+
+
+def read_info(path) -> LasInfo:
+    """Header facts of a LAS/LAZ file: point count, bounds, CRS, format."""
+    p = _check_path(path)
+    try:
+        with laspy.open(p) as reader:
+            h = reader.header
+            has_rgb = "red" in set(h.point_format.dimension_names)
+            return LasInfo(
+                path=p, count=int(h.point_count),
+                bounds=(float(h.mins[0]), float(h.mins[1]), float(h.maxs[0]), float(h.maxs[1])),
+                zrange=(float(h.mins[2]), float(h.maxs[2])), crs=_header_crs(h, p),
+                version=f"{h.version.major}.{h.version.minor}", point_format=int(h.point_format.id),
+                has_rgb=has_rgb)
+    except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+        raise _open_error(p, err) from None
+
+
+def _chunk_to_cloud(pts, dims: set[str], crs: str | None) -> PointCloud:
+    x = np.asarray(pts.x, dtype=np.float64)
+    y = np.asarray(pts.y, dtype=np.float64)
+    z = np.asarray(pts.z, dtype=np.float64)
+    rgb = None
+    if {"red", "green", "blue"} <= dims:
+        rgb = np.stack([np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)], axis=1).astype(np.uint16)
+    return PointCloud(
+        x=x, y=y, z=z,
+        intensity=np.asarray(pts.intensity, dtype=np.uint16) if "intensity" in dims else None,
+        rgb=rgb,
+        return_number=np.asarray(pts.return_number, dtype=np.uint8) if "return_number" in dims else None,
+        number_of_returns=(np.asarray(pts.number_of_returns, dtype=np.uint8)
+                           if "number_of_returns" in dims else None),
+        classification=np.asarray(pts.classification, dtype=np.uint8) if "classification" in dims else None,
+        crs=crs,
+    )
+
+
+def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, crs=None,
+                chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
+    """Yield the points of a LAS/LAZ file chunk by chunk, optionally only those inside ``bbox``.
+
+    Parameters
+    ----------
+    path : path-like
+        LAS or LAZ file (1.2 - 1.4, point formats 0 - 10).
+    bbox : (xmin, ymin, xmax, ymax), optional
+        Keep only points with ``xmin <= x < xmax`` and ``ymin <= y < ymax``.
+    crs : optional
+        CRS to use instead of (or when missing from) the header.
+    chunk_size : int
+        Points decoded at a time.
+    """
+    p = _check_path(path)
+    override = normalise_crs(crs)
+    try:
+        reader = laspy.open(p)
+    except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+        raise _open_error(p, err) from None
+    with reader:
+        h = reader.header
+        file_crs = override or _header_crs(h, p)
+        dims = set(h.point_format.dimension_names)
+        if bbox is not None:
+            if h.maxs[0] < bbox[0] or h.mins[0] >= bbox[2] or h.maxs[1] < bbox[1] or h.mins[1] >= bbox[3]:
+                return
+        try:
+            for pts in reader.chunk_iterator(chunk_size):
+                cloud = _chunk_to_cloud(pts, dims, file_crs)
+                if bbox is not None:
+                    keep = (cloud.x >= bbox[0]) & (cloud.x < bbox[2]) & (cloud.y >= bbox[1]) & (cloud.y < bbox[3])
+                    if not keep.all():
+                        cloud = cloud.subset(keep)
+                yield cloud
+        except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+            raise _open_error(p, err) from None
+
+
+def read_points(path, *, bbox=None, crs=None, chunk_size: int = DEFAULT_CHUNK, allow_empty: bool = False,
+                warn_missing_crs: bool = True) -> PointCloud:
+    """Read a LAS/LAZ file (or the part of it inside ``bbox``) into a :class:`PointCloud`.
+
+    Raises :class:`PointCloudError` for a corrupt, truncated or empty file, or one with zero points (unless
+    ``allow_empty``). Warns when the file has no CRS and none was given.
+    """
+    p = _check_path(path)
+    parts = list(iter_points(p, bbox=bbox, crs=crs, chunk_size=chunk_size))
+    if not parts:
+        if not allow_empty:
+            where = " inside the requested bounds" if bbox is not None else ""
+            raise PointCloudError(f"{p} holds no points{where}; remove it from the inputs")
+        info = read_info(p)
+        empty = np.zeros(0)
+        return PointCloud(x=empty, y=empty.copy(), z=empty.copy(), crs=normalise_crs(crs) or info.crs)
+    cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+    if len(cloud) == 0 and not allow_empty:
+        raise PointCloudError(f"{p} holds no points; remove it from the inputs")
+    if cloud.rgb is not None and len(cloud) and not cloud.rgb.any():
+        log.info("%s: colour channels are all zero; colour features are dropped", p)
+        cloud.rgb = None
+    if cloud.crs is None and warn_missing_crs:
+        warnings.warn(f"{p} has no CRS in its header; outputs will have none (pass --crs EPSG:XXXX to set it)",
+                      stacklevel=2)
+    return cloud
+
+
+def write_las(path, cloud: PointCloud, *, point_format: int = 3, scale: float = 0.001) -> Path:
+    """Write a :class:`PointCloud` as LAS/LAZ (by suffix), atomically. Used by tests and the synthetic survey."""
+    from ..util import atomic_path
+
+    p = Path(path)
+    fmt = point_format
+    if cloud.rgb is not None and fmt not in (2, 3, 5, 7, 8, 10):
+        fmt = 3 if fmt < 6 else 7
+    header = laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2")
+    header.scales = np.array([scale, scale, scale])
+    if len(cloud):
+        header.offsets = np.array([np.floor(cloud.x.min()), np.floor(cloud.y.min()), np.floor(cloud.z.min())])
+    if cloud.crs:
+        from pyproj import CRS
+
+        header.add_crs(CRS.from_user_input(cloud.crs))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = cloud.x, cloud.y, cloud.z
+    if cloud.intensity is not None:
+        las.intensity = cloud.intensity
+    if cloud.classification is not None:
+        las.classification = cloud.classification
+    if cloud.return_number is not None:
+        las.return_number = cloud.return_number
+    if cloud.number_of_returns is not None:
+        las.number_of_returns = cloud.number_of_returns
+    if cloud.rgb is not None:
+        las.red, las.green, las.blue = cloud.rgb[:, 0], cloud.rgb[:, 1], cloud.rgb[:, 2]
+    with atomic_path(p) as tmp:
+        las.write(str(tmp), do_compress=p.suffix.lower() == ".laz")
+    return p

@@ -1,0 +1,153 @@
+"""GeoTIFF output and input through rasterio: cloud-optimised, atomic, georeferenced and styled.
+
+On-disk conventions (documented in docs/formats.md):
+
+* class rasters: uint8, one band, ``CLASS_NODATA`` (255) for unknown cells, a colour table, the class names
+  in the dataset tags (``classes`` = comma-separated names in code order, and ``class_<code>`` = name);
+* cost rasters: float32, one band, ``COST_NODATA`` (-9999) for cells with no data, ``COST_IMPASSABLE_ON_DISK``
+  (-1) for impassable cells (``+inf`` in memory); tags ``impassable_value`` and ``vehicle``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from rasterio.enums import Resampling
+from rasterio.errors import RasterioIOError
+
+from ..errors import InputError, MissingPathError
+from ..grid import Grid
+from ..util import atomic_path
+
+CLASS_NODATA = 255
+COST_NODATA = -9999.0
+COST_IMPASSABLE_ON_DISK = -1.0
+
+
+def _rgba(color) -> tuple[int, int, int, int]:
+    if isinstance(color, str):
+        h = color.lstrip("#")
+        if len(h) not in (6, 8):
+            raise InputError(f"colour {color!r} is not #RRGGBB or #RRGGBBAA")
+        vals = [int(h[i:i + 2], 16) for i in range(0, len(h), 2)]
+        return (vals[0], vals[1], vals[2], vals[3] if len(vals) == 4 else 255)
+    c = tuple(int(v) for v in color)
+    return (c[0], c[1], c[2], c[3] if len(c) == 4 else 255)
+
+
+def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
+                 tags: dict | None = None, resampling: str = "nearest", description: str | None = None) -> Path:
+    """Write a single-band array as a cloud-optimised GeoTIFF, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        Output file; written under a temporary name and renamed when complete.
+    data : (rows, cols) array
+        Values; dtype is kept.
+    grid : Grid
+        Georeferencing (CRS and transform) of ``data``.
+    nodata : number, optional
+        The nodata value stored in the file.
+    colormap : dict, optional
+        ``{value: "#RRGGBB" or (r, g, b[, a])}``, written as the band's colour table (uint8 only).
+    tags : dict, optional
+        Dataset metadata.
+    resampling : str
+        Overview resampling ("nearest" for classes, "average" for continuous values).
+    """
+    if data.shape != grid.shape:
+        raise InputError(f"array shape {data.shape} does not match grid shape {grid.shape}")
+    p = Path(path)
+    profile = dict(driver="COG", height=grid.rows, width=grid.cols, count=1, dtype=data.dtype.name,
+                   crs=grid.crs, transform=grid.transform, nodata=nodata, compress="deflate", blocksize=256,
+                   overview_resampling=resampling, BIGTIFF="IF_SAFER")
+    with atomic_path(p) as tmp:
+        with rasterio.open(tmp, "w", **profile) as dst:
+            dst.write(data, 1)
+            if colormap:
+                dst.write_colormap(1, {int(k): _rgba(v) for k, v in colormap.items()})
+            if tags:
+                dst.update_tags(**{str(k): (v if isinstance(v, str) else json.dumps(v)) for k, v in tags.items()})
+            if description:
+                dst.set_band_description(1, description)
+    return p
+
+
+def read_raster(path) -> tuple[np.ndarray, Grid, dict]:
+    """Read band 1 of a raster: ``(array, grid, meta)`` with meta keys nodata, tags, colormap, dtype."""
+    p = Path(path)
+    if not p.exists():
+        raise MissingPathError(f"raster not found: {p} (check the path)")
+    try:
+        with rasterio.open(p) as src:
+            data = src.read(1)
+            crs = src.crs.to_wkt() if src.crs else None
+            grid = Grid.from_transform(src.transform, (src.height, src.width), crs)
+            try:
+                cmap = src.colormap(1)
+            except ValueError:
+                cmap = None
+            meta = {"nodata": src.nodata, "tags": src.tags(), "colormap": cmap, "dtype": src.dtypes[0]}
+    except RasterioIOError as err:
+        raise InputError(f"cannot read raster {p}: {err}; is it a GeoTIFF?") from None
+    return data, grid, meta
+
+
+def write_class_raster(path, classes: np.ndarray, grid: Grid, class_names: list[str],
+                       colors: list[str] | None = None, tags: dict | None = None) -> Path:
+    """Write class indices (``-1`` or ``CLASS_NODATA`` for unknown) as a styled uint8 GeoTIFF."""
+    if len(class_names) >= CLASS_NODATA:
+        raise InputError(f"at most {CLASS_NODATA - 1} classes fit a uint8 class raster")
+    out = np.asarray(classes).astype(np.int64)
+    out = np.where((out < 0) | (out >= len(class_names)), CLASS_NODATA, out).astype(np.uint8)
+    cmap = {CLASS_NODATA: (0, 0, 0, 0)}
+    if colors:
+        cmap.update({i: c for i, c in enumerate(colors)})
+    t = {"classes": ",".join(class_names), **{f"class_{i}": n for i, n in enumerate(class_names)}}
+    if tags:
+        t.update(tags)
+    return write_raster(path, out, grid, nodata=CLASS_NODATA, colormap=cmap, tags=t, resampling="nearest",
+                        description="class")
+
+
+def read_class_raster(path) -> tuple[np.ndarray, Grid, list[str], dict]:
+    """Read a class raster: ``(classes int16 with -1 for unknown, grid, class_names, meta)``."""
+    data, grid, meta = read_raster(path)
+    names = meta["tags"].get("classes")
+    if not names:
+        raise InputError(f"{path} has no 'classes' metadata; is it a class raster written by aerialmap?")
+    nd = meta["nodata"]
+    cls = data.astype(np.int16)
+    if nd is not None:
+        cls[data == nd] = -1
+    return cls, grid, names.split(","), meta
+
+
+def write_cost_raster(path, cost: np.ndarray, grid: Grid, tags: dict | None = None) -> Path:
+    """Write a cost map (``+inf`` impassable, NaN no data) as a float32 GeoTIFF with the on-disk conventions."""
+    c = np.asarray(cost, dtype=np.float32)
+    out = c.copy()
+    out[np.isposinf(c)] = COST_IMPASSABLE_ON_DISK
+    out[np.isnan(c)] = COST_NODATA
+    if np.any((out < 0) & (out != COST_IMPASSABLE_ON_DISK) & (out != COST_NODATA)):
+        raise InputError("cost map has negative costs; costs must be >= 0, +inf (impassable) or NaN (no data)")
+    t = {"impassable_value": str(COST_IMPASSABLE_ON_DISK), "units": "cost per metre"}
+    if tags:
+        t.update(tags)
+    return write_raster(path, out, grid, nodata=COST_NODATA, tags=t, resampling="nearest", description="cost")
+
+
+def read_cost_raster(path) -> tuple[np.ndarray, Grid, dict]:
+    """Read a cost map: ``(cost float64 with +inf impassable and NaN no data, grid, meta)``."""
+    data, grid, meta = read_raster(path)
+    c = data.astype(np.float64)
+    imp = float(meta["tags"].get("impassable_value", COST_IMPASSABLE_ON_DISK))
+    nd = meta["nodata"]
+    if nd is not None:
+        c[data == nd] = np.nan
+    c[data == imp] = np.inf
+    return c, grid, meta

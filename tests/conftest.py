@@ -1,0 +1,23 @@
+"""Shared fixtures. Real sample data lives in ../shared/data; tests using it skip when it is absent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def shared(*parts: str) -> Path:
+    """Path of a sample file in ../shared/data, skipping the test when it is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"sample data not present: {p} (tests on real data need ../shared/data)")
+    return p
+
+
+@pytest.fixture
+def shared_data():
+    return shared
