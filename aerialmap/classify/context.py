@@ -1,0 +1,258 @@
+"""The cell model: feature scaling + MLP + iterative context retraining (mean-field-like).
+
+Iteration 0 classifies cells from their window features. Iteration ``i`` appends, for every cell, the mean
+of the previous iteration's class probabilities over its window neighbours, retrains the network on the
+training cells and reclassifies the map. The model keeps the network of every iteration, so applying it to a
+new tile repeats exactly the same chain.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from ..config import StrictModel
+from ..errors import LabelError, ModelError
+from ..features.stack import FeatureConfig, FeatureCube
+from ..features.window import neighbour_mean
+from ..util import atomic_path
+from .mlp import MLPConfig, network_from_state, network_state, predict_proba, preset, train_network
+
+log = logging.getLogger(__name__)
+
+MODEL_FORMAT = "aerialmap-cell-model"
+MODEL_VERSION = 1
+
+
+class ModelConfig(StrictModel):
+    """Classifier settings: network preset (or explicit MLP settings) and context retraining."""
+
+    preset: str = "default"
+    mlp: MLPConfig | None = None
+    context_iterations: int = Field(default=2, ge=0, le=10)
+    context_window: int = Field(default=5, ge=3)
+    scale_percentiles: tuple[float, float] = (0.5, 99.5)
+
+    def mlp_config(self) -> MLPConfig:
+        return self.mlp if self.mlp is not None else preset(self.preset)
+
+
+@dataclass
+class Scaling:
+    """Affine map of each feature to [-1, 1], fitted on training cells (robust percentiles), then clipped."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def fit(cls, X: np.ndarray, percentiles: tuple[float, float] = (0.5, 99.5)) -> Scaling:
+        lo = np.percentile(X, percentiles[0], axis=0)
+        hi = np.percentile(X, percentiles[1], axis=0)
+        flat = hi - lo < 1e-9
+        hi = np.where(flat, lo + 1.0, hi)
+        return cls(lo.astype(np.float64), hi.astype(np.float64))
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        out = (2.0 * (X - self.lo) / (self.hi - self.lo) - 1.0).astype(np.float32)
+        return np.clip(out, -1.0, 1.0, out=out)
+
+
+@dataclass
+class CellModel:
+    """Everything needed to classify a tile like the training data."""
+
+    class_names: list[str]
+    class_colors: list[str]
+    feature_config: FeatureConfig
+    feature_names: list[str]
+    scaling: Scaling
+    mlp: MLPConfig
+    context_iterations: int
+    context_window: int
+    networks: list[dict] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.class_names)
+
+    @property
+    def groups(self) -> tuple[str, ...]:
+        from ..features.stack import GROUP_CHANNELS
+
+        return tuple(g for g, ch in GROUP_CHANNELS.items()
+                     if any(f"{c}_mean" in self.feature_names for c in ch))
+
+    # ------------------------------------------------------------------ inference
+    def predict_cube(self, cube: FeatureCube, *, all_iterations: bool = False):
+        """Class probabilities ``(rows, cols, k)`` (NaN where invalid) and classes (-1 where invalid).
+
+        With ``all_iterations`` a list of ``(classes, probs)`` per iteration is returned instead.
+        """
+        cube = cube.select(self.feature_names)
+        return _run_chain(self, cube, all_iterations=all_iterations)
+
+    # ------------------------------------------------------------------ persistence
+    def to_state(self) -> dict:
+        import torch
+
+        import aerialmap
+
+        return {
+            "format": MODEL_FORMAT, "format_version": MODEL_VERSION,
+            "class_names": list(self.class_names), "class_colors": list(self.class_colors),
+            "feature_config": self.feature_config.model_dump(mode="json"),
+            "feature_names": list(self.feature_names),
+            "scaling_lo": self.scaling.lo.tolist(), "scaling_hi": self.scaling.hi.tolist(),
+            "mlp": self.mlp.model_dump(mode="json"),
+            "context_iterations": self.context_iterations, "context_window": self.context_window,
+            "networks": self.networks,
+            "info": dict(self.info),
+            "versions": {"aerialmap": aerialmap.__version__, "torch": torch.__version__,
+                         "numpy": np.__version__},
+        }
+
+    def save(self, path) -> Path:
+        import torch
+
+        p = Path(path)
+        with atomic_path(p) as tmp:
+            torch.save(self.to_state(), tmp)
+        return p
+
+    @classmethod
+    def load(cls, path) -> CellModel:
+        import pickle
+
+        import torch
+
+        p = Path(path)
+        if not p.is_file():
+            raise ModelError(f"model file not found: {p} (train one with 'aerialmap train')")
+        try:
+            st = torch.load(p, map_location="cpu", weights_only=True)
+        except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError) as err:
+            raise ModelError(f"cannot read model {p}: {str(err).splitlines()[0][:120]}; retrain it") from None
+        if not isinstance(st, dict) or st.get("format") != MODEL_FORMAT:
+            raise ModelError(f"{p} is not an aerialmap cell model; train one with 'aerialmap train'")
+        if st.get("format_version", 0) > MODEL_VERSION:
+            raise ModelError(f"{p} was written by a newer aerialmap (format {st['format_version']}); upgrade")
+        return cls(
+            class_names=list(st["class_names"]), class_colors=list(st["class_colors"]),
+            feature_config=FeatureConfig.model_validate(st["feature_config"]),
+            feature_names=list(st["feature_names"]),
+            scaling=Scaling(np.asarray(st["scaling_lo"]), np.asarray(st["scaling_hi"])),
+            mlp=MLPConfig.model_validate(st["mlp"]), context_iterations=int(st["context_iterations"]),
+            context_window=int(st["context_window"]), networks=list(st["networks"]),
+            info={**st.get("info", {}), "versions": st.get("versions", {})},
+        )
+
+
+def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
+    """Window-neighbour mean of probabilities, scaled to [-1, 1] like every other input."""
+    ctx = neighbour_mean(np.nan_to_num(probs), valid, size=window)
+    return (2.0 * ctx - 1.0).astype(np.float32)
+
+
+def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = False):
+    valid = cube.valid
+    sel = np.nonzero(valid.ravel())[0]
+    base = model.scaling.apply(cube.values.reshape(-1, cube.n_features)[sel])
+    k = model.n_classes
+    rows, cols = cube.grid.shape
+    results = []
+    probs = None
+    for it, state in enumerate(model.networks):
+        if it == 0:
+            X = base
+        else:
+            ctx = _context_features(probs, valid, model.context_window).reshape(-1, k)[sel]
+            X = np.concatenate([base, ctx], axis=1)
+        net = network_from_state(state, X.shape[1], k, model.mlp)
+        p = predict_proba(net, X)
+        probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
+        probs[sel] = p
+        probs = probs.reshape(rows, cols, k)
+        if all_iterations or it == len(model.networks) - 1:
+            cls = np.full(rows * cols, -1, dtype=np.int16)
+            cls[sel] = np.argmax(p, axis=1)
+            results.append((cls.reshape(rows, cols), probs))
+    return results if all_iterations else results[-1]
+
+
+def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_names: list[str], *,
+                     class_colors: list[str] | None = None, config: ModelConfig | None = None,
+                     feature_config: FeatureConfig | None = None, progress=None) -> CellModel:
+    """Train the cell model on the labelled valid cells of one or more feature cubes.
+
+    Parameters
+    ----------
+    cubes : list of FeatureCube
+        Features of the training surveys (all with the same feature names).
+    labels : list of (rows, cols) int arrays
+        Class index per cell, -1 for unlabelled cells; only these cells are trained on.
+    class_names : list of str
+        The class list; every class needs training cells (else :class:`LabelError` naming it).
+    config : ModelConfig
+        Network preset and context iterations.
+    progress : callable, optional
+        Called with a short message before each training round.
+    """
+    config = config or ModelConfig()
+    mlp = config.mlp_config()
+    if not cubes:
+        raise LabelError("no training data given")
+    names = cubes[0].names
+    for c in cubes[1:]:
+        if c.names != names:
+            raise LabelError("training surveys have different features (e.g. one has colour, another not); "
+                             "restrict the feature groups so they match")
+    k = len(class_names)
+    sels, ys = [], []
+    for cube, lab in zip(cubes, labels):
+        if lab.shape != cube.grid.shape:
+            raise LabelError(f"label raster shape {lab.shape} differs from the grid {cube.grid.shape}")
+        m = (lab >= 0) & (lab < k) & cube.valid
+        sel = np.nonzero(m.ravel())[0]
+        sels.append(sel)
+        ys.append(lab.ravel()[sel].astype(np.int64))
+    y = np.concatenate(ys)
+    counts = np.bincount(y, minlength=k)
+    missing = [class_names[i] for i in range(k) if counts[i] == 0]
+    if missing:
+        raise LabelError(f"no labelled cells for class(es) {', '.join(missing)}: add training labels for them or "
+                         f"remove them from the class list")
+    X_raw = np.concatenate([c.values.reshape(-1, c.n_features)[s] for c, s in zip(cubes, sels)])
+    scaling = Scaling.fit(X_raw, config.scale_percentiles)
+    X0 = scaling.apply(X_raw)
+    del X_raw
+    model = CellModel(class_names=list(class_names), class_colors=list(class_colors or ["#808080"] * k),
+                      feature_config=feature_config or FeatureConfig(), feature_names=list(names),
+                      scaling=scaling, mlp=mlp, context_iterations=config.context_iterations,
+                      context_window=config.context_window,
+                      info={"train_cells": int(y.size), "train_cells_per_class":
+                            {class_names[i]: int(counts[i]) for i in range(k)}})
+    probs_per_cube: list[np.ndarray] = []
+    for it in range(config.context_iterations + 1):
+        if progress:
+            progress(f"training network {it + 1}/{config.context_iterations + 1}")
+        if it == 0:
+            X = X0
+        else:
+            ctx = np.concatenate([
+                _context_features(p, c.valid, config.context_window).reshape(-1, k)[s]
+                for p, c, s in zip(probs_per_cube, cubes, sels)])
+            X = np.concatenate([X0, ctx], axis=1)
+        net = train_network(X, y, k, mlp.model_copy(update={"seed": mlp.seed + it}), class_names=class_names)
+        model.networks.append(network_state(net))
+        if it < config.context_iterations:
+            probs_per_cube = []
+            partial = CellModel(**{**model.__dict__, "networks": list(model.networks)})
+            for cube in cubes:
+                _, p = _run_chain(partial, cube)
+                probs_per_cube.append(p)
+    return model

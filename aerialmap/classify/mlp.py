@@ -1,0 +1,139 @@
+"""A small torch MLP for cell classification, trained class-balanced.
+
+Two presets:
+
+* ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
+  examples alternating between classes (each step sees one example of each class in turn);
+* ``default``: two hidden layers of 32 tanh units, Adam, class-balanced minibatches, weight decay.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from torch import nn
+
+from ..config import StrictModel
+from ..errors import LabelError
+
+log = logging.getLogger(__name__)
+
+
+class MLPConfig(StrictModel):
+    """Network and training settings (see :data:`PRESETS`)."""
+
+    hidden: tuple[int, ...] = (32, 32)
+    activation: Literal["tanh", "sigmoid", "relu"] = "tanh"
+    optimizer: Literal["sgd", "adam"] = "adam"
+    lr: float = Field(default=0.01, gt=0)
+    weight_decay: float = Field(default=1e-4, ge=0)
+    steps: int = Field(default=1500, ge=1)
+    batch_per_class: int = Field(default=64, ge=1)
+    seed: int = 0
+
+
+PRESETS: dict[str, MLPConfig] = {
+    "paper": MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0,
+                       steps=6000, batch_per_class=1),
+    "default": MLPConfig(),
+}
+
+
+def preset(name: str) -> MLPConfig:
+    from ..errors import ConfigError
+
+    if name not in PRESETS:
+        raise ConfigError(f"unknown model preset '{name}'; known: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+_ACT = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU}
+
+
+def build_network(n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    prev = n_in
+    for h in config.hidden:
+        layers += [nn.Linear(prev, h), _ACT[config.activation]()]
+        prev = h
+    layers.append(nn.Linear(prev, n_out))
+    return nn.Sequential(*layers)
+
+
+def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfig, *,
+                  class_names: list[str] | None = None) -> nn.Sequential:
+    """Train an MLP on features ``X`` (n, d, scaled to [-1, 1]) and labels ``y`` (0..n_classes-1).
+
+    Every optimisation step draws ``batch_per_class`` examples of each class (with replacement), so rare
+    classes weigh as much as common ones, as in the paper's alternating presentation. Deterministic for a
+    given seed.
+    """
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    y = np.asarray(y, dtype=np.int64)
+    present = np.unique(y)
+    names = class_names or [str(i) for i in range(n_classes)]
+    missing = [names[k] for k in range(n_classes) if k not in set(present.tolist())]
+    if missing:
+        raise LabelError(f"no training cells for class(es) {', '.join(missing)}: label some cells of each class "
+                         f"or remove the class from the class list")
+    gen = torch.Generator().manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    net = build_network(X.shape[1], n_classes, config)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, nn.Linear):
+                bound = 1.0 / np.sqrt(m.in_features)
+                m.weight.copy_(torch.empty_like(m.weight).uniform_(-bound, bound, generator=gen))
+                m.bias.copy_(torch.empty_like(m.bias).uniform_(-bound, bound, generator=gen))
+    if config.optimizer == "sgd":
+        opt = torch.optim.SGD(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.steps, eta_min=config.lr * 0.05)
+    by_class = [np.nonzero(y == k)[0] for k in range(n_classes)]
+    Xt = torch.from_numpy(X)
+    yt = torch.from_numpy(y)
+    loss_fn = nn.CrossEntropyLoss()
+    net.train()
+    b = config.batch_per_class
+    for _step in range(config.steps):
+        picks = np.concatenate([idx[rng.integers(0, idx.size, b)] for idx in by_class])
+        if b == 1:
+            picks = picks  # one example per class per step: alternating presentation
+        else:
+            rng.shuffle(picks)
+        sel = torch.from_numpy(picks)
+        opt.zero_grad()
+        loss = loss_fn(net(Xt[sel]), yt[sel])
+        loss.backward()
+        opt.step()
+        sched.step()
+    net.eval()
+    return net
+
+
+def predict_proba(net: nn.Sequential, X: np.ndarray, *, batch: int = 262144) -> np.ndarray:
+    """Softmax class probabilities (n, k) as float32."""
+    out = []
+    with torch.inference_mode():
+        for s in range(0, X.shape[0], batch):
+            xb = torch.from_numpy(np.ascontiguousarray(X[s:s + batch], dtype=np.float32))
+            out.append(torch.softmax(net(xb), dim=1).numpy())
+    if not out:
+        return np.zeros((0, net[-1].out_features), dtype=np.float32)
+    return np.concatenate(out).astype(np.float32, copy=False)
+
+
+def network_state(net: nn.Sequential) -> dict:
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+def network_from_state(state: dict, n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
+    net = build_network(n_in, n_out, config)
+    net.load_state_dict(state)
+    net.eval()
+    return net

@@ -1,0 +1,1 @@
+"""Per-cell feature extraction: ground, colour, reflectance, geometry, windows."""

@@ -1,0 +1,119 @@
+"""Eigenvalue features of the local 3-D neighbourhood: scatter (l2), linear (l0 - l1), surface (l1 - l2).
+
+Eigenvalues ``l0 >= l1 >= l2`` of the covariance of the points around each place are normalised by their
+sum, so the features do not depend on the neighbourhood's size or the survey's density. Two ways:
+
+* ``moments`` (default, O(N)): per-cell sums of 1, x, y, z and their products (``bincount``), summed over a
+  square window of cells; each cell's covariance follows from the sums. One pass, no neighbour search.
+* ``open3d``: per-point covariance of the points within a radius (open3d's KD-tree), averaged per cell,
+  as in the paper.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError
+from ..grid import Grid
+
+PCA_NAMES = ("scatter", "linear", "surface")
+
+
+def _eig_features(cov: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) covariances -> (n, 3) [l2, l0 - l1, l1 - l2] / (l0 + l1 + l2)."""
+    ev = np.linalg.eigvalsh(cov)  # ascending: l2, l1, l0
+    ev = np.clip(ev, 0.0, None)
+    tot = ev.sum(axis=1)
+    tot = np.where(tot > 0, tot, 1.0)
+    l2, l1, l0 = ev[:, 0], ev[:, 1], ev[:, 2]
+    return np.stack([l2 / tot, (l0 - l1) / tot, (l1 - l2) / tot], axis=1).astype(np.float32)
+
+
+def _box_sum(a: np.ndarray, half: int) -> np.ndarray:
+    """Sum over a (2*half+1)^2 window with zero padding (exact for the integer-valued counts too)."""
+    size = 2 * half + 1
+    return ndimage.uniform_filter(a, size=size, mode="constant", cval=0.0) * float(size * size)
+
+
+def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
+                radius_m: float = 0.6, min_points: int = 4) -> np.ndarray:
+    """Per-cell eigenvalue features from moment sums over the cells within ``radius_m`` (square window).
+
+    Parameters
+    ----------
+    x, y, z : (n,) arrays
+        Point coordinates.
+    idx : (n,) int array
+        Flat cell index of each point in ``grid`` (from :meth:`Grid.bin_points`).
+    grid : Grid
+        The feature grid.
+    radius_m : float
+        Half-width of the window in metres (rounded to whole cells, at least one cell).
+    min_points : int
+        Cells whose window holds fewer points get NaN.
+
+    Returns
+    -------
+    (rows, cols, 3) float32 array with NaN for cells without points or too few neighbours.
+    """
+    half = max(1, int(round(radius_m / grid.cell_size)))
+    n_cells = grid.size
+    # coordinates relative to the grid origin (float64): window sums stay well conditioned
+    comps = {"x": x - grid.xmin, "y": y - grid.ymin, "z": z - (float(np.median(z)) if len(z) else 0.0)}
+    sums = {"1": np.bincount(idx, minlength=n_cells).astype(np.float64).reshape(grid.shape)}
+    for k, v in comps.items():
+        sums[k] = np.bincount(idx, weights=v, minlength=n_cells).reshape(grid.shape)
+    for a, b in (("x", "x"), ("x", "y"), ("x", "z"), ("y", "y"), ("y", "z"), ("z", "z")):
+        sums[a + b] = np.bincount(idx, weights=comps[a] * comps[b], minlength=n_cells).reshape(grid.shape)
+    has = sums["1"] > 0
+    W = {k: _box_sum(v, half) for k, v in sums.items()}
+    del sums
+    n = np.rint(W["1"])
+    ok = has & (n >= min_points)
+    sel = np.nonzero(ok.ravel())[0]
+    nn = n.ravel()[sel]
+    m = {k: W[k].ravel()[sel] / nn for k in ("x", "y", "z")}
+    cov = np.empty((sel.size, 3, 3), dtype=np.float64)
+    for (i, a), (j, b) in ((p, q) for p in enumerate("xyz") for q in enumerate("xyz") if p[0] <= q[0]):
+        v = W[a + b].ravel()[sel] / nn - m[a] * m[b]
+        cov[:, i, j] = v
+        cov[:, j, i] = v
+    out = np.full((grid.size, 3), np.nan, dtype=np.float32)
+    if sel.size:
+        out[sel] = _eig_features(cov)
+    return out.reshape(grid.rows, grid.cols, 3)
+
+
+def pca_open3d(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
+               radius_m: float = 0.6, max_nn: int = 30, min_points: int = 4) -> np.ndarray:
+    """Per-cell mean of per-point eigenvalue features of the points within ``radius_m`` (open3d).
+
+    Points with fewer than ``min_points`` neighbours are ignored; a cell with no usable point gets NaN.
+    """
+    import open3d as o3d
+
+    if radius_m <= 0:
+        raise InputError(f"PCA radius must be positive, got {radius_m}")
+    n = len(x)
+    out = np.full((grid.size, 3), np.nan, dtype=np.float32)
+    if n == 0:
+        return out.reshape(grid.rows, grid.cols, 3)
+    origin = np.array([x.min(), y.min(), z.min()])
+    pts = np.column_stack([x - origin[0], y - origin[1], z - origin[2]])
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    tree = o3d.geometry.KDTreeFlann(pcd)
+    del tree
+    covs = np.asarray(o3d.geometry.PointCloud.estimate_point_covariances(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn)))
+    feats = _eig_features(covs)
+    # open3d gives a zero covariance to isolated points; drop them (no neighbourhood shape to speak of)
+    usable = covs.reshape(n, 9).any(axis=1)
+    if min_points > 1:
+        usable &= np.trace(covs, axis1=1, axis2=2) > 0
+    cnt = np.bincount(idx[usable], minlength=grid.size).astype(np.float64)
+    for j in range(3):
+        s = np.bincount(idx[usable], weights=feats[usable, j], minlength=grid.size)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, j] = np.where(cnt > 0, s / np.where(cnt > 0, cnt, 1), np.nan)
+    return out.reshape(grid.rows, grid.cols, 3)

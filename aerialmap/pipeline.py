@@ -1,0 +1,146 @@
+"""Tool functions of the aerial path: the core of each CLI command minus argument parsing.
+
+The CLI, the batch runner and the service call these; each reads its inputs through :mod:`aerialmap.io`,
+runs the pure stages (features -> model -> classes) and writes its outputs atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from .classes import ClassList, load_class_list
+from .classify.context import CellModel, ModelConfig, train_cell_model
+from .classify.labels import labels_from_asprs, labels_from_polygons, labels_from_raster
+from .config import StrictModel
+from .errors import ConfigError, LabelError, ModelError
+from .features.stack import FeatureConfig, FeatureCube, compute_features
+from .grid import Grid
+from .io.pointcloud import PointCloud, read_points
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+
+
+class PipelineConfig(StrictModel):
+    """Settings of the aerial classification: class list, features and model."""
+
+    classes: str = "asprs"
+    features: FeatureConfig = Field(default_factory=FeatureConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+
+    def class_list(self) -> ClassList:
+        return load_class_list(self.classes)
+
+
+@dataclass
+class Timings:
+    stages: dict[str, float] = field(default_factory=dict)
+
+    def add(self, name: str, t0: float) -> float:
+        t = time.perf_counter()
+        self.stages[name] = self.stages.get(name, 0.0) + (t - t0)
+        return t
+
+
+def grid_for(cloud: PointCloud, cell_size: float) -> Grid:
+    return Grid.from_points(cloud.x, cloud.y, cell_size, cloud.crs)
+
+
+def features_for(cloud: PointCloud, config: FeatureConfig, *, grid: Grid | None = None,
+                 groups: tuple[str, ...] | None = None) -> FeatureCube:
+    """Feature cube of a cloud on its own snapped grid (or on ``grid``)."""
+    g = grid or grid_for(cloud, config.cell_size)
+    return compute_features(cloud, g, config, groups=groups)
+
+
+def truth_labels(cloud: PointCloud, grid: Grid, classes: ClassList, *, truth: str | None = None,
+                 labels_path: str | Path | None = None) -> np.ndarray:
+    """Label raster from the file's own ASPRS classes (``truth='asprs'``) or a polygon/raster label file."""
+    if labels_path is not None:
+        suffix = Path(labels_path).suffix.lower()
+        if suffix in (".geojson", ".json"):
+            return labels_from_polygons(labels_path, grid, classes.names)
+        if suffix in (".tif", ".tiff"):
+            return labels_from_raster(labels_path, grid, classes.names)
+        raise ConfigError(f"labels file {labels_path}: expected .geojson (polygons) or .tif (label raster)")
+    if truth == "asprs":
+        return labels_from_asprs(cloud.x, cloud.y, cloud.classification, grid, classes)
+    raise ConfigError(f"unknown truth '{truth}': use --truth asprs or --labels FILE")
+
+
+def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = None, truth: str | None = "asprs",
+               labels_path=None, crs=None, progress: Progress | None = None) -> CellModel:
+    """Train a cell model on LAS/LAZ files and write it to ``out_model``."""
+    config = config or PipelineConfig()
+    classes = config.class_list()
+    cubes, labels = [], []
+    for path in las_paths:
+        if progress:
+            progress(f"features of {Path(path).name}")
+        cloud = read_points(path, crs=crs)
+        cube = features_for(cloud, config.features)
+        cubes.append(cube)
+        labels.append(truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path))
+    common = _common_names(cubes)
+    cubes = [c.select(common) for c in cubes]
+    model = train_cell_model(cubes, labels, classes.names, class_colors=classes.colors, config=config.model,
+                             feature_config=config.features, progress=progress)
+    model.info["trained_on"] = [str(p) for p in las_paths]
+    model.save(out_model)
+    return model
+
+
+def _common_names(cubes: list[FeatureCube]) -> list[str]:
+    names = [n for n in cubes[0].names if all(n in c.names for c in cubes[1:])]
+    if not names:
+        raise LabelError("the training files share no feature; check them")
+    return names
+
+
+def classify_cloud(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
+                   timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
+    """Classes ``(rows, cols)`` (-1 unknown), probabilities and the feature cube of a cloud."""
+    t0 = time.perf_counter()
+    groups = model.groups
+    cube = features_for(cloud, model.feature_config, grid=grid, groups=groups)
+    missing = [n for n in model.feature_names if n not in cube.names]
+    if missing:
+        raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
+                         f"trained with colour needs coloured points: retrain without those feature groups")
+    if timings:
+        t0 = timings.add("features", t0)
+    classes, probs = model.predict_cube(cube)
+    if timings:
+        timings.add("classify", t0)
+    return classes, probs, cube
+
+
+def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True) -> dict:
+    """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``."""
+    from .io.preview import class_preview
+    from .io.raster import write_class_raster, write_raster
+
+    model = CellModel.load(model_path)
+    cloud = read_points(las_path, crs=crs)
+    classes, probs, cube = classify_cloud(cloud, model)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_class_raster(out / "classes.tif", classes, cube.grid, model.class_names, model.class_colors,
+                       tags={"source": str(las_path), "model": str(model_path)})
+    if cube.dtm is not None:
+        write_raster(out / "dtm.tif", cube.dtm.astype(np.float32), cube.grid, nodata=None, resampling="average",
+                     description="ground elevation")
+    if preview:
+        class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
+                      title=f"classes: {Path(las_path).name}")
+    counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
+    return {"classes": str(out / "classes.tif"), "points": len(cloud), "cells": cube.grid.size,
+            "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
