@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import rasterio
-from rasterio.enums import Resampling
 from rasterio.errors import RasterioIOError
 
 from ..errors import InputError, MissingPathError
@@ -39,14 +38,15 @@ def _rgba(color) -> tuple[int, int, int, int]:
 
 
 def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
-                 tags: dict | None = None, resampling: str = "nearest", description: str | None = None) -> Path:
+                 tags: dict | None = None, resampling: str = "nearest",
+                 description: str | list[str] | None = None) -> Path:
     """Write a single-band array as a cloud-optimised GeoTIFF, atomically.
 
     Parameters
     ----------
     path : path-like
         Output file; written under a temporary name and renamed when complete.
-    data : (rows, cols) array
+    data : (rows, cols) or (bands, rows, cols) array
         Values; dtype is kept.
     grid : Grid
         Georeferencing (CRS and transform) of ``data``.
@@ -58,22 +58,27 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
         Dataset metadata.
     resampling : str
         Overview resampling ("nearest" for classes, "average" for continuous values).
+    description : str or list of str, optional
+        Band description(s), one per band.
     """
-    if data.shape != grid.shape:
+    if data.shape[-2:] != grid.shape or data.ndim not in (2, 3):
         raise InputError(f"array shape {data.shape} does not match grid shape {grid.shape}")
+    bands = data[np.newaxis] if data.ndim == 2 else data
     p = Path(path)
-    profile = dict(driver="COG", height=grid.rows, width=grid.cols, count=1, dtype=data.dtype.name,
-                   crs=grid.crs, transform=grid.transform, nodata=nodata, compress="deflate", blocksize=256,
-                   overview_resampling=resampling, BIGTIFF="IF_SAFER")
+    profile = dict(driver="COG", height=grid.rows, width=grid.cols, count=bands.shape[0],
+                   dtype=data.dtype.name, crs=grid.crs, transform=grid.transform, nodata=nodata,
+                   compress="deflate", blocksize=256, overview_resampling=resampling, BIGTIFF="IF_SAFER")
     with atomic_path(p) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
-            dst.write(data, 1)
+            dst.write(bands)
             if colormap:
                 dst.write_colormap(1, {int(k): _rgba(v) for k, v in colormap.items()})
             if tags:
-                dst.update_tags(**{str(k): (v if isinstance(v, str) else json.dumps(v)) for k, v in tags.items()})
-            if description:
-                dst.set_band_description(1, description)
+                dst.update_tags(**{str(k): (v if isinstance(v, str) else json.dumps(v))
+                                   for k, v in tags.items()})
+            descriptions = [description] if isinstance(description, str) else (description or [])
+            for i, d in enumerate(descriptions):
+                dst.set_band_description(i + 1, d)
     return p
 
 
@@ -128,13 +133,14 @@ def read_class_raster(path) -> tuple[np.ndarray, Grid, list[str], dict]:
 
 
 def write_cost_raster(path, cost: np.ndarray, grid: Grid, tags: dict | None = None) -> Path:
-    """Write a cost map (``+inf`` impassable, NaN no data) as a float32 GeoTIFF with the on-disk conventions."""
+    """Write a cost map (``+inf`` impassable, NaN no data) as float32 GeoTIFF with the on-disk conventions."""
     c = np.asarray(cost, dtype=np.float32)
     out = c.copy()
     out[np.isposinf(c)] = COST_IMPASSABLE_ON_DISK
     out[np.isnan(c)] = COST_NODATA
     if np.any((out < 0) & (out != COST_IMPASSABLE_ON_DISK) & (out != COST_NODATA)):
-        raise InputError("cost map has negative costs; costs must be >= 0, +inf (impassable) or NaN (no data)")
+        raise InputError("cost map has negative costs; costs must be >= 0, +inf (impassable) or NaN (no "
+                         "data)")
     t = {"impassable_value": str(COST_IMPASSABLE_ON_DISK), "units": "cost per metre"}
     if tags:
         t.update(tags)
@@ -151,3 +157,40 @@ def read_cost_raster(path) -> tuple[np.ndarray, Grid, dict]:
         c[data == nd] = np.nan
     c[data == imp] = np.inf
     return c, grid, meta
+
+
+def write_probability_raster(path, probabilities: np.ndarray, grid: Grid, class_names: list[str],
+                             tags: dict | None = None) -> Path:
+    """Write class probabilities ``(rows, cols, K)`` (NaN where unknown) as a K-band float32 GeoTIFF.
+
+    Band ``k + 1`` holds class ``k``; band descriptions and the ``classes`` tag carry the class names;
+    NaN is the nodata value.
+    """
+    p = np.asarray(probabilities, dtype=np.float32)
+    if p.ndim != 3 or p.shape[-1] != len(class_names):
+        raise InputError(f"probabilities must be (rows, cols, {len(class_names)}), got shape {p.shape}")
+    t = {"classes": ",".join(class_names), "units": "probability"}
+    if tags:
+        t.update(tags)
+    return write_raster(path, np.ascontiguousarray(np.moveaxis(p, -1, 0)), grid, nodata=float("nan"), tags=t,
+                        resampling="average", description=list(class_names))
+
+
+def read_probability_raster(path) -> tuple[np.ndarray, Grid, list[str]]:
+    """Read a probability raster: ``(probabilities (rows, cols, K) float64, grid, class_names)``."""
+    p = Path(path)
+    if not p.exists():
+        raise MissingPathError(f"raster not found: {p} (check the path)")
+    try:
+        with rasterio.open(p) as src:
+            data = src.read().astype(np.float64)
+            crs = src.crs.to_wkt() if src.crs else None
+            grid = Grid.from_transform(src.transform, (src.height, src.width), crs)
+            nd = src.nodata
+            names = src.tags().get("classes")
+            names = names.split(",") if names else [d or f"class_{i}" for i, d in enumerate(src.descriptions)]
+    except RasterioIOError as err:
+        raise InputError(f"cannot read raster {p}: {err}; is it a GeoTIFF?") from None
+    if nd is not None and not np.isnan(nd):
+        data[data == nd] = np.nan
+    return np.moveaxis(data, 0, -1), grid, names

@@ -1,0 +1,17 @@
+# Small wheeled robot (about 0.5 m wide): keeps to paved or bare ground, cannot push through trees, cannot
+# climb much, and keeps its body clear of walls (inflation by its radius).
+name: small_robot
+description: small wheeled robot, 0.25 m radius, low clearance
+classes:
+  road: 20
+  ground: 30
+  grass: 120
+  low_vegetation: 120
+  tree: impassable
+  building: impassable
+  water: impassable
+unknown: impassable
+expected_cost: true
+impassable_probability: 0.3
+radius_m: 0.25
+max_slope_deg: 15

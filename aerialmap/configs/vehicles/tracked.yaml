@@ -1,0 +1,17 @@
+# Tracked vehicle: grass and low vegetation cost little more than roads, it can force its way between
+# trees at a price, climbs steep ground, and needs a wide berth (1 m radius) from buildings and water.
+name: tracked
+description: tracked vehicle, 1 m radius, high mobility off-road
+classes:
+  road: 40
+  ground: 45
+  grass: 55
+  low_vegetation: 55
+  tree: 150
+  building: impassable
+  water: impassable
+unknown: 80
+expected_cost: true
+impassable_probability: 0.5
+radius_m: 1.0
+max_slope_deg: 35

@@ -1,0 +1,382 @@
+"""Cost maps for ground vehicles: classes (or class probabilities) -> cost per metre, by vehicle profile.
+
+A :class:`VehicleProfile` (YAML in ``configs/vehicles/``) gives the cost of every class a vehicle may meet,
+the cost of unknown cells, and what the vehicle cannot do: cells steeper than ``max_slope_deg`` and cells
+closer than ``radius_m`` to an impassable cell are impassable. :func:`cost_from_classes` is a pure function
+over arrays; :func:`costmap_tool` is the job the CLI, the demo and the batch runner call (reads the class
+raster, writes the cost GeoTIFF and a PNG preview).
+
+Conventions (``docs/architecture.md``): cost in memory is float64 per metre, ``+inf`` impassable, ``NaN`` no
+data; on disk see :mod:`aerialmap.io.raster`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, PrivateAttr, field_validator
+from scipy import ndimage
+
+from .config import StrictModel, find_named_config, load_yaml
+from .errors import ConfigError, InputError, OutputExistsError, require_file
+
+log = logging.getLogger(__name__)
+
+Impassable = Literal["impassable"]
+
+
+def _check_cost(value, what: str):
+    if value == "impassable":
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{what} must be a positive number or 'impassable', got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{what} must be a positive finite number or 'impassable', got {value!r}")
+    return float(value)
+
+
+class VehicleProfile(StrictModel):
+    """What a ground vehicle pays to cross each class, and what it cannot cross.
+
+    Parameters
+    ----------
+    name : str
+        Profile name, written into the cost raster's metadata (tag ``vehicle``).
+    description : str
+        Free text.
+    classes : dict
+        Cost per metre of each class by class name: a positive number or ``"impassable"``.
+    default : number or "impassable", optional
+        Cost of classes of the class raster that ``classes`` does not list. Without it such a class is an
+        error (a class silently priced at some default is a planning hazard).
+    unknown : number, "impassable" or "nodata"
+        Cost of unknown (unclassified) cells; ``"nodata"`` leaves them as no data (NaN), which planners treat
+        as impassable.
+    expected_cost : bool
+        Price cells by the expected cost under the class probabilities instead of the most probable class.
+    impassable_probability : float
+        With ``expected_cost``: a cell whose total probability of impassable classes exceeds this is
+        impassable.
+    radius_m : float
+        Vehicle radius in metres; cells whose centre lies within this distance of an impassable cell's centre
+        become impassable (inflation by a disk of ``radius_m / cell_size`` cells).
+    max_slope_deg : float, optional
+        Cells of the ground surface (DTM) steeper than this are impassable.
+    """
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    description: str = ""
+    classes: dict[str, float | Impassable]
+    default: float | Impassable | None = None
+    unknown: float | Literal["impassable", "nodata"] = "nodata"
+    expected_cost: bool = False
+    impassable_probability: float = Field(default=0.5, ge=0.0, le=1.0)
+    radius_m: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    max_slope_deg: float | None = Field(default=None, gt=0.0, le=90.0)
+
+    _source: str = PrivateAttr(default="<in memory>")
+
+    @field_validator("classes", mode="before")
+    @classmethod
+    def _class_costs(cls, v):
+        if not isinstance(v, dict) or not v:
+            raise ValueError("give a mapping of class name to cost, with at least one class")
+        return {str(k): _check_cost(c, f"cost of class '{k}'") for k, c in v.items()}
+
+    @field_validator("default", mode="before")
+    @classmethod
+    def _default_cost(cls, v):
+        return None if v is None else _check_cost(v, "default")
+
+    @field_validator("unknown", mode="before")
+    @classmethod
+    def _unknown_cost(cls, v):
+        return v if v == "nodata" else _check_cost(v, "unknown")
+
+    @property
+    def source(self) -> str:
+        """The file the profile was loaded from (``<in memory>`` when built in Python)."""
+        return self._source
+
+    def class_costs(self, class_names: list[str]) -> np.ndarray:
+        """Cost of each class of ``class_names`` (in order), ``+inf`` for impassable ones.
+
+        Raises
+        ------
+        ConfigError
+            A class is neither listed in the profile nor covered by ``default``.
+        """
+        out = np.empty(len(class_names), dtype=np.float64)
+        for i, name in enumerate(class_names):
+            cost = self.classes.get(name, self.default)
+            if cost is None:
+                raise ConfigError(
+                    f"vehicle profile '{self.name}' ({self.source}) has no cost for class '{name}'; add "
+                    f"'{name}: <cost or impassable>' under 'classes' or set 'default'")
+            out[i] = np.inf if cost == "impassable" else float(cost)
+        return out
+
+    def unknown_cost(self) -> float:
+        """Cost of unknown cells: a number, ``+inf`` (impassable) or ``NaN`` (no data)."""
+        if self.unknown == "nodata":
+            return float("nan")
+        if self.unknown == "impassable":
+            return float("inf")
+        return float(self.unknown)
+
+
+def load_vehicle(name_or_path: str | Path) -> VehicleProfile:
+    """Load a vehicle profile shipped in ``configs/vehicles`` (``ugv``, ``small_robot``, ...) or a YAML file.
+
+    Raises
+    ------
+    ConfigError
+        Unknown name, unreadable file, unknown key or invalid value (the message names the key and file).
+    """
+    path = find_named_config("vehicles", str(name_or_path))
+    profile = load_yaml(path, VehicleProfile)
+    profile._source = str(path)
+    return profile
+
+
+# ---------------------------------------------------------------------------------------------- array stages
+def slope_degrees(dtm: np.ndarray, *, cell_size: float) -> np.ndarray:
+    """Slope of a ground surface in degrees (central differences, one-sided at the edges; NaN propagates)."""
+    z = np.asarray(dtm, dtype=np.float64)
+    if z.ndim != 2:
+        raise InputError(f"DTM must be a 2-D array, got shape {z.shape}")
+    if min(z.shape) < 2:
+        return np.zeros_like(z)
+    gy, gx = np.gradient(z, cell_size)
+    return np.degrees(np.arctan(np.hypot(gx, gy)))
+
+
+def inflate_impassable(cost: np.ndarray, *, radius_cells: float) -> np.ndarray:
+    """Mark impassable (``+inf``) every cell whose centre is within ``radius_cells`` of an impassable cell.
+
+    Equivalent to a binary dilation with the disk ``{(dr, dc): dr**2 + dc**2 <= radius_cells**2}``, computed
+    with a Euclidean distance transform so the time does not grow with the radius.
+    """
+    out = np.array(cost, dtype=np.float64, copy=True)
+    if radius_cells < 1.0:
+        return out
+    imp = np.isposinf(out)
+    if not imp.any() or imp.all():
+        return out
+    dist = ndimage.distance_transform_edt(~imp)
+    out[dist <= radius_cells + 1e-9] = np.inf
+    return out
+
+
+def _check_classes(classes: np.ndarray, n_classes: int) -> np.ndarray:
+    c = np.asarray(classes)
+    if c.ndim != 2:
+        raise InputError(f"class raster must be 2-D (rows, cols), got shape {c.shape}")
+    if not np.issubdtype(c.dtype, np.integer):
+        raise InputError(f"class raster must hold integer class indices, got dtype {c.dtype}")
+    bad = (c < -1) | (c >= n_classes)
+    if bad.any():
+        v = int(c[bad][0])
+        raise InputError(f"class raster holds index {v}, outside 0..{n_classes - 1} (and -1 for unknown); "
+                         f"is the class list the one it was classified with?")
+    return c
+
+
+def _expected_cost(probabilities: np.ndarray, costs: np.ndarray, unknown: np.ndarray,
+                   threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expected cost over the passable classes (renormalised), impassable mask, no-probability mask."""
+    p = np.asarray(probabilities, dtype=np.float64)
+    imp_k = np.isposinf(costs)
+    p_imp = p[..., imp_k].sum(axis=-1)
+    p_pass = p[..., ~imp_k].sum(axis=-1)
+    weighted = p[..., ~imp_k] @ costs[~imp_k]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        expected = weighted / p_pass
+    total = p_imp + p_pass
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac_imp = p_imp / total
+    impassable = (frac_imp > threshold) | (p_pass <= 0)
+    no_prob = ~np.isfinite(p).all(axis=-1) | (total <= 0)
+    return expected, impassable & ~no_prob & ~unknown, no_prob
+
+
+def cost_from_classes(classes: np.ndarray, class_names: list[str], profile: VehicleProfile, *,
+                      cell_size: float, probabilities: np.ndarray | None = None,
+                      dtm: np.ndarray | None = None) -> np.ndarray:
+    """Cost per metre of every cell for a vehicle.
+
+    Parameters
+    ----------
+    classes : (rows, cols) int array
+        Class index into ``class_names``; ``-1`` for unknown cells.
+    class_names : list of str
+        The class list of ``classes`` (every name must be priced by the profile).
+    profile : VehicleProfile
+        The vehicle.
+    cell_size : float
+        Cell edge in metres (for the slope and the inflation radius).
+    probabilities : (rows, cols, K) array, optional
+        Class probabilities (K = ``len(class_names)``); used when ``profile.expected_cost`` is set. The
+        expected cost is ``sum_k p_k c_k / sum_k p_k`` over the passable classes; a cell is impassable when
+        the share of probability on impassable classes exceeds ``profile.impassable_probability``. Cells with
+        class ``-1`` or non-finite probabilities get the unknown-cell cost.
+    dtm : (rows, cols) array, optional
+        Ground elevation in metres at cell centres; needed for ``profile.max_slope_deg``.
+
+    Returns
+    -------
+    (rows, cols) float64 array
+        ``+inf`` impassable, ``NaN`` no data (unknown cells of a profile with ``unknown: nodata``).
+
+    Warns
+    -----
+    UserWarning
+        When the profile asks for expected cost or a slope limit and the input needed is not given (the
+        argmax class is used, the slope limit is not applied).
+    """
+    if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
+        raise InputError(f"cell_size must be a positive number of metres, got {cell_size!r}")
+    c = _check_classes(classes, len(class_names))
+    costs = profile.class_costs(list(class_names))
+    unknown = c < 0
+    lut = np.append(costs, profile.unknown_cost())  # index -1 -> unknown cost
+    cost = lut[c]
+
+    if profile.expected_cost:
+        if probabilities is None:
+            warnings.warn(f"vehicle profile '{profile.name}' asks for expected cost but no class "
+                          f"probabilities were given; pricing the most probable class instead", stacklevel=2)
+        else:
+            p = np.asarray(probabilities)
+            if p.shape != c.shape + (len(class_names),):
+                raise InputError(f"probabilities have shape {p.shape}, expected "
+                                 f"{c.shape + (len(class_names),)} (rows, cols, one per class)")
+            expected, imp, no_prob = _expected_cost(p, costs, unknown, profile.impassable_probability)
+            use = ~unknown & ~no_prob
+            cost = np.where(use, expected, cost)
+            cost[imp] = np.inf
+            cost[no_prob & ~unknown] = profile.unknown_cost()
+
+    if profile.max_slope_deg is not None:
+        if dtm is None:
+            warnings.warn(f"vehicle profile '{profile.name}' limits slope to {profile.max_slope_deg} deg but "
+                          f"no ground surface (DTM) was given; the slope limit is not applied", stacklevel=2)
+        else:
+            z = np.asarray(dtm, dtype=np.float64)
+            if z.shape != c.shape:
+                raise InputError(f"DTM shape {z.shape} does not match the class raster shape {c.shape}")
+            steep = slope_degrees(z, cell_size=cell_size) > profile.max_slope_deg
+            cost[steep] = np.inf
+
+    if profile.radius_m > 0:
+        cost = inflate_impassable(cost, radius_cells=profile.radius_m / cell_size)
+    return cost
+
+
+# ---------------------------------------------------------------------------------------------------- tool
+@dataclass(frozen=True)
+class CostmapResult:
+    """What :func:`costmap_tool` wrote and a summary of the map."""
+
+    cost_tif: Path
+    preview_png: Path | None
+    vehicle: str
+    impassable_fraction: float
+    nodata_fraction: float
+    mean_cost: float
+
+
+def _same_grid(a, b, what: str, path) -> None:
+    same = (a.shape == b.shape and (a.col0, a.row0) == (b.col0, b.row0)
+            and abs(a.cell_size - b.cell_size) <= 1e-9 * a.cell_size)
+    if not same:
+        raise InputError(f"{what} {path} is not on the class raster's grid (shape {b.shape} vs {a.shape}); "
+                         f"resample it onto the class raster's grid")
+
+
+def preview_path(out_tif: str | Path) -> Path:
+    """Where the PNG preview of a cost GeoTIFF goes: beside it, same stem, ``.png``."""
+    return Path(out_tif).with_suffix(".png")
+
+
+def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
+                 vehicle: str | Path | VehicleProfile = "ugv",
+                 probabilities_tif: str | Path | None = None, dtm_tif: str | Path | None = None,
+                 overwrite: bool = False, preview: bool = True) -> CostmapResult:
+    """Read a class raster, price it for a vehicle, write the cost GeoTIFF (and a PNG preview beside it).
+
+    Parameters
+    ----------
+    classes_tif : path
+        Class raster written by aerialmap (uint8, class names in its metadata).
+    out_tif : path
+        Cost GeoTIFF to write (float32, see :func:`aerialmap.io.raster.write_cost_raster`).
+    vehicle : str, path or VehicleProfile
+        Profile name (``configs/vehicles``), a YAML file, or a profile.
+    probabilities_tif : path, optional
+        Multi-band probability raster (one band per class) on the same grid, for expected cost.
+    dtm_tif : path, optional
+        Ground elevation raster on the same grid, for the slope limit.
+    overwrite : bool
+        Replace existing outputs; without it an existing ``out_tif`` or preview is an error.
+    preview : bool
+        Also write ``<out>.png``.
+
+    Raises
+    ------
+    OutputExistsError
+        An output exists and ``overwrite`` is false.
+    """
+    from .io.raster import read_class_raster, read_probability_raster, read_raster, write_cost_raster
+
+    profile = vehicle if isinstance(vehicle, VehicleProfile) else load_vehicle(vehicle)
+    out = Path(out_tif)
+    png = preview_path(out) if preview else None
+    if not overwrite:
+        for p in (out, png):
+            if p is not None and p.exists():
+                raise OutputExistsError(f"{p} exists; pass --overwrite to replace it or choose another --out")
+    classes, grid, names, _meta = read_class_raster(require_file(classes_tif, "class raster"))
+
+    probabilities = None
+    if probabilities_tif is not None:
+        prob, pgrid, pnames = read_probability_raster(require_file(probabilities_tif, "probability raster"))
+        _same_grid(grid, pgrid, "probability raster", probabilities_tif)
+        if pnames and list(pnames) != list(names):
+            raise InputError(f"probability raster {probabilities_tif} has classes {pnames}, the class raster "
+                             f"has {names}; give the probabilities written with this class raster")
+        if prob.shape[-1] != len(names):
+            raise InputError(f"probability raster {probabilities_tif} has {prob.shape[-1]} bands, expected "
+                             f"one per class ({len(names)})")
+        probabilities = prob
+    dtm = None
+    if dtm_tif is not None:
+        z, zgrid, zmeta = read_raster(require_file(dtm_tif, "DTM raster"))
+        _same_grid(grid, zgrid, "DTM raster", dtm_tif)
+        dtm = z.astype(np.float64)
+        if zmeta["nodata"] is not None:
+            dtm[z == zmeta["nodata"]] = np.nan
+
+    cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, probabilities=probabilities,
+                             dtm=dtm)
+    tags = {"vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
+            "classes": ",".join(names)}
+    write_cost_raster(out, cost, grid, tags=tags)
+    if png is not None:
+        from .io.preview import cost_preview
+
+        cost_preview(png, cost, title=f"cost ({profile.name})")
+    finite = np.isfinite(cost)
+    res = CostmapResult(cost_tif=out, preview_png=png, vehicle=profile.name,
+                        impassable_fraction=float(np.isposinf(cost).mean()) if cost.size else 0.0,
+                        nodata_fraction=float(np.isnan(cost).mean()) if cost.size else 0.0,
+                        mean_cost=float(cost[finite].mean()) if finite.any() else float("nan"))
+    log.info("cost map %s for %s: %.1f%% impassable, %.1f%% no data", out, profile.name,
+             100 * res.impassable_fraction, 100 * res.nodata_fraction)
+    return res
