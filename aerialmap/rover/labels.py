@@ -1,0 +1,191 @@
+"""Rover image label sets and the readers of rover images and label masks.
+
+Two label sets are known:
+
+* ``ai4mars`` -- AI4Mars (MSL NavCam) masks: one grey value per pixel, 0 soil, 1 bedrock, 2 sand, 3 big rock,
+  255 unlabelled;
+* ``marsdata`` -- CVIR-Lab MarsData Mastcam rock masks: an RGB mask, yellow (255, 255, 0) = rock, black = not
+  rock (``ground``); every pixel is labelled.
+
+Class names, colours, navigability and the mask encoding come from ``aerialmap/configs/rover/<name>.yaml``; a
+path to such a YAML file can be given instead of a name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from ..config import PACKAGE_CONFIGS, StrictModel, load_yaml
+from ..errors import ConfigError, InputError, LabelError, MissingPathError
+
+ROVER_CONFIGS = PACKAGE_CONFIGS / "rover"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+class RoverClass(StrictModel):
+    name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+    color: str = Field(default="#808080", pattern=r"^#[0-9a-fA-F]{6}$")
+    navigable: bool = True
+    value: int | None = Field(default=None, ge=0, le=254, description="grey value in a grey mask")
+    rgb: tuple[int, int, int] | None = Field(default=None, description="colour in an RGB mask")
+
+
+class LabelSet(StrictModel):
+    """Class list of a rover data set and how its masks encode the classes."""
+
+    name: str
+    encoding: str = Field(pattern=r"^(grey|rgb)$")
+    ignore: int | None = Field(default=255, description="grey value of unlabelled pixels (grey masks)")
+    classes: list[RoverClass] = Field(min_length=2)
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    @property
+    def colors(self) -> list[str]:
+        return [c.color for c in self.classes]
+
+    @property
+    def navigable(self) -> np.ndarray:
+        """Boolean per class: can the rover drive on it."""
+        return np.array([c.navigable for c in self.classes], dtype=bool)
+
+    def index(self, name: str) -> int:
+        if name not in self.names:
+            raise ConfigError(f"unknown class '{name}' in label set '{self.name}'; classes are: "
+                              f"{', '.join(self.names)}")
+        return self.names.index(name)
+
+
+def load_label_set(name_or_path: str = "ai4mars") -> LabelSet:
+    """A label set shipped in ``configs/rover`` (``ai4mars``, ``marsdata``) or read from a YAML file."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml"):
+        path = p
+    else:
+        path = ROVER_CONFIGS / f"labels_{name_or_path}.yaml"
+        if not path.is_file():
+            known = sorted(q.stem.removeprefix("labels_") for q in ROVER_CONFIGS.glob("labels_*.yaml"))
+            raise ConfigError(f"unknown label set '{name_or_path}'; known: {', '.join(known)} "
+                              f"(or give a path to a .yaml file)")
+    return load_yaml(path, LabelSet)
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read a rover camera image (PNG, JPEG, TIFF) as an array, with a one-line error if it cannot be read."""
+    import imageio.v3 as iio
+
+    p = Path(path)
+    if not p.is_file():
+        raise MissingPathError(f"image not found: {p} (check the path)")
+    try:
+        img = np.asarray(iio.imread(p))
+    except Exception as err:  # imageio raises many types for corrupt or unknown files
+        raise InputError(f"cannot read image {p}: {type(err).__name__} "
+                         f"(give a PNG, JPEG or TIFF image)") from None
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.size == 0:
+        raise InputError(f"image {p} has shape {img.shape}; expected a greyscale or RGB image")
+    return img
+
+
+def decode_mask(raw: np.ndarray, labels: LabelSet, *, source: str = "mask") -> np.ndarray:
+    """Class index per pixel (``labels.ignore`` or 255 for unlabelled) from a raw mask array.
+
+    Raises
+    ------
+    InputError
+        If the mask holds a value (grey) or colour (RGB) that is not in the label set.
+    """
+    raw = np.asarray(raw)
+    ignore = 255 if labels.ignore is None else labels.ignore
+    if labels.encoding == "grey":
+        if raw.ndim == 3:
+            if not (np.all(raw[..., 0] == raw[..., 1]) and np.all(raw[..., 0] == raw[..., 2])):
+                raise InputError(f"{source}: expected a grey-value mask for label set '{labels.name}', "
+                                 f"got colour")
+            raw = raw[..., 0]
+        lut = np.full(256, -1, dtype=np.int16)
+        for i, c in enumerate(labels.classes):
+            lut[c.value if c.value is not None else i] = i
+        if labels.ignore is not None:
+            lut[labels.ignore] = ignore
+        if raw.dtype != np.uint8:
+            if raw.size and (raw.min() < 0 or raw.max() > 255):
+                raise InputError(f"{source}: mask values outside 0..255; give an 8-bit label mask")
+            raw = raw.astype(np.uint8)
+        out = lut[raw]
+        if (out < 0).any():
+            vals = sorted(int(v) for v in np.unique(raw[out < 0]))[:5]
+            raise InputError(f"{source}: unknown label values {vals} for label set '{labels.name}' (valid: "
+                             f"{sorted(int(v) for v in np.nonzero(lut >= 0)[0])})")
+        return out.astype(np.int64)
+    if raw.ndim != 3 or raw.shape[2] < 3:
+        raise InputError(f"{source}: label set '{labels.name}' needs an RGB mask, got shape {raw.shape}")
+    rgb = raw[..., :3].astype(np.int64)
+    out = np.full(rgb.shape[:2], -1, dtype=np.int64)
+    for i, c in enumerate(labels.classes):
+        if c.rgb is None:
+            raise ConfigError(f"class '{c.name}' of label set '{labels.name}' has no rgb colour")
+        out[np.all(rgb == np.array(c.rgb), axis=2)] = i
+    if (out < 0).any():
+        bad = np.unique(rgb[out < 0].reshape(-1, 3), axis=0)[:3].tolist()
+        raise InputError(f"{source}: unknown label colours {bad} for label set '{labels.name}'")
+    return out
+
+
+def read_mask(path: str | Path, labels: LabelSet, *, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """Read and decode a label mask; ``shape`` (the image's) is checked when given."""
+    import imageio.v3 as iio
+
+    p = Path(path)
+    if not p.is_file():
+        raise MissingPathError(f"label mask not found: {p} (check the path)")
+    try:
+        raw = np.asarray(iio.imread(p))
+    except Exception as err:
+        raise InputError(f"cannot read label mask {p}: {type(err).__name__} (give a PNG mask)") from None
+    if shape is not None and tuple(raw.shape[:2]) != tuple(shape[:2]):
+        raise InputError(f"label mask {p.name} is {raw.shape[0]}x{raw.shape[1]} but its image is "
+                         f"{shape[0]}x{shape[1]}; give the mask made for this image")
+    return decode_mask(raw, labels, source=str(p))
+
+
+def _stem_key(path: Path) -> str:
+    s = path.stem
+    for prefix in ("img_", "image_", "mask_"):
+        if s.startswith(prefix):
+            return s[len(prefix):]
+    return s
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files of a folder, sorted by name."""
+    d = Path(folder)
+    if not d.is_dir():
+        raise MissingPathError(f"image folder not found: {d} (check the path)")
+    return sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+
+
+def pair_images_masks(images: str | Path, masks: str | Path) -> list[tuple[Path, Path]]:
+    """Pairs ``(image, mask)`` matched by file stem (``img_12.png`` matches ``mask_12.png``).
+
+    ``images`` and ``masks`` may be the same folder (MarsData keeps both side by side).
+    """
+    ims = list_images(images)
+    mks = list_images(masks)
+    same = Path(images).resolve() == Path(masks).resolve()
+    if same:
+        mks = [p for p in ims if p.stem.startswith("mask_")]
+        ims = [p for p in ims if not p.stem.startswith("mask_")]
+    by_key = {_stem_key(m): m for m in mks}
+    pairs = [(im, by_key[_stem_key(im)]) for im in ims if _stem_key(im) in by_key]
+    if not pairs:
+        raise LabelError(f"no image in {images} has a mask of the same name in {masks}; masks must share the "
+                         f"image's file stem (e.g. a.jpg / a.png, or img_1.png / mask_1.png)")
+    return pairs

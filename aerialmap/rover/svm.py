@@ -1,0 +1,111 @@
+"""Support-vector classifier (scikit-learn's SVC, i.e. LIBSVM) with kernel, C and gamma by cross-validation.
+
+The model is a pipeline of standardisation (training statistics) and ``SVC(probability=True)``; a stratified
+k-fold grid search over the kernels (linear, polynomial, RBF), ``C`` and ``gamma`` picks the setting with the
+best balanced accuracy, then the SVC is refitted on all training rows with Platt-scaled probabilities.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ..errors import LabelError
+
+log = logging.getLogger(__name__)
+
+
+class SVMClassifier:
+    """Cross-validated SVC.
+
+    Parameters
+    ----------
+    classes : list of str
+    kernels : tuple of str
+        Kernels searched (``linear``, ``poly``, ``rbf``).
+    C : tuple of float
+        Values of C searched.
+    gamma : tuple
+        Values of gamma searched for poly and RBF (``"scale"`` or floats).
+    folds : int
+        Cross-validation folds.
+    max_search_rows : int
+        The grid search runs on at most this many rows (a stratified subsample); the final fit uses all rows.
+    class_weight : {"balanced", None}
+    seed : int
+    """
+
+    def __init__(self, classes: list[str], *, kernels: tuple[str, ...] = ("linear", "poly", "rbf"),
+                 C: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0), gamma: tuple = ("scale", 0.01),
+                 folds: int = 3, max_search_rows: int = 1500, class_weight: str | None = "balanced",
+                 seed: int = 0) -> None:
+        self.classes_ = list(classes)
+        self.kernels = tuple(kernels)
+        self.C = tuple(C)
+        self.gamma = tuple(gamma)
+        self.folds = int(folds)
+        self.max_search_rows = int(max_search_rows)
+        self.class_weight = class_weight
+        self.seed = int(seed)
+
+    def _grid(self) -> list[dict]:
+        grid = []
+        for k in self.kernels:
+            if k == "linear":
+                grid.append({"svc__kernel": ["linear"], "svc__C": list(self.C)})
+            elif k == "poly":
+                grid.append({"svc__kernel": ["poly"], "svc__degree": [2, 3], "svc__C": list(self.C),
+                             "svc__gamma": list(self.gamma)})
+            else:
+                grid.append({"svc__kernel": [k], "svc__C": list(self.C), "svc__gamma": list(self.gamma)})
+        return grid
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> SVMClassifier:
+        """Grid search, then refit on every labelled row (rows with ``y < 0`` are ignored)."""
+        from sklearn.model_selection import GridSearchCV, StratifiedKFold, train_test_split
+        from sklearn.pipeline import Pipeline
+        from sklearn.preprocessing import StandardScaler
+        from sklearn.svm import SVC
+
+        X = np.asarray(X, dtype=np.float64)
+        y = np.asarray(y, dtype=np.int64)
+        keep = y >= 0
+        X, y = X[keep], y[keep]
+        counts = np.bincount(y, minlength=len(self.classes_))
+        if (counts[np.unique(y)] < self.folds).any() or len(np.unique(y)) < 2:
+            raise LabelError(f"SVM needs at least two classes with {self.folds} or more training rows each; "
+                             f"counts per class: {dict(zip(self.classes_, counts.tolist(), strict=True))}")
+        self.present_ = np.unique(y)
+        Xs, ys = X, y
+        if len(X) > self.max_search_rows:
+            Xs, _, ys, _ = train_test_split(X, y, train_size=self.max_search_rows, stratify=y,
+                                            random_state=self.seed)
+        pipe = Pipeline([("scale", StandardScaler()),
+                         ("svc", SVC(class_weight=self.class_weight, cache_size=500))])
+        cv = StratifiedKFold(n_splits=self.folds, shuffle=True, random_state=self.seed)
+        search = GridSearchCV(pipe, self._grid(), cv=cv, scoring="balanced_accuracy", n_jobs=1).fit(Xs, ys)
+        self.best_params_ = {k.removeprefix("svc__"): v for k, v in search.best_params_.items()}
+        self.cv_score_ = float(search.best_score_)
+        log.info("SVM: best %s (cv balanced accuracy %.3f)", self.best_params_, self.cv_score_)
+        self.pipeline_ = Pipeline([("scale", StandardScaler()),
+                                   ("svc", SVC(class_weight=self.class_weight, probability=True,
+                                               random_state=self.seed, cache_size=500, **self.best_params_))])
+        self.pipeline_.fit(X, y)
+        return self
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """(n, k) Platt-scaled posteriors; classes absent from training get probability 0."""
+        p = self.pipeline_.predict_proba(np.asarray(X, dtype=np.float64))
+        out = np.zeros((p.shape[0], len(self.classes_)))
+        out[:, self.pipeline_.classes_] = p
+        return out
+
+    def decision_scores(self, X: np.ndarray) -> np.ndarray:
+        """(n, k) one-vs-rest style decision scores (the SVC's ``decision_function``, ovr shape)."""
+        s = self.pipeline_.decision_function(np.asarray(X, dtype=np.float64))
+        if s.ndim == 1:
+            s = np.stack([-s, s], axis=1)
+        out = np.full((s.shape[0], len(self.classes_)), -np.inf)
+        out[:, self.pipeline_.classes_] = s
+        return out
