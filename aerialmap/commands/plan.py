@@ -1,0 +1,122 @@
+"""``aerialmap plan COST.tif --waypoints "x1,y1;x2,y2;..." --out path.geojson``: a route over a cost map.
+
+The command is a thin wrapper over :func:`plan_file`, the "tool" that the demo, the batch runner and the
+service can call directly.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from ..errors import OutputExistsError, WaypointError, require_file
+
+log = logging.getLogger(__name__)
+
+__all__ = ["parse_waypoints", "plan_file", "register"]
+
+
+def parse_waypoints(text: str) -> np.ndarray:
+    """Parse ``"x1,y1;x2,y2;..."`` into an ``(N, 2)`` float array.
+
+    Raises
+    ------
+    WaypointError
+        Naming the first waypoint (1-based) that is not two comma-separated numbers, or if fewer than 2 given.
+    """
+    parts = [p.strip() for p in str(text).strip().strip(";").split(";")]
+    out = []
+    for i, part in enumerate(parts, start=1):
+        xy = [v.strip() for v in part.split(",")]
+        try:
+            if len(xy) != 2:
+                raise ValueError
+            out.append((float(xy[0]), float(xy[1])))
+        except ValueError:
+            raise WaypointError(f"waypoint {i} {part!r} is not 'x,y'; "
+                                "write waypoints as \"x1,y1;x2,y2;...\"") from None
+    if len(out) < 2:
+        raise WaypointError(f"a route needs at least 2 waypoints, got {len(out)}; write \"x1,y1;x2,y2;...\"")
+    return np.asarray(out, dtype=np.float64)
+
+
+def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, planner: str = "dstar",
+              planner_options: dict | None = None, overwrite: bool = False, preview: bool = True):
+    """Plan a route over a cost GeoTIFF and write it as GeoJSON, with a PNG preview beside it.
+
+    Parameters
+    ----------
+    cost_path : path-like
+        Cost raster written by :func:`aerialmap.io.raster.write_cost_raster`.
+    waypoints : str or (N, 2) array-like
+        ``"x1,y1;x2,y2;..."`` or pairs, in ``waypoint_crs`` (the map CRS when None).
+    out : path-like
+        Output GeoJSON; the preview is ``out`` with the suffix ``.png``.
+    waypoint_crs : str, optional
+        CRS of the waypoints, e.g. ``EPSG:4326`` (then give lon,lat).
+    planner : str
+        ``dstar``, ``wavefront`` or ``ompl``.
+    planner_options : dict, optional
+        Extra planner options (e.g. ``{"time_limit": 5.0}`` for OMPL).
+    overwrite : bool
+        Replace existing outputs.
+    preview : bool
+        Write the PNG preview.
+
+    Returns
+    -------
+    aerialmap.plan.route.Route
+    """
+    from ..io.raster import read_cost_raster
+    from ..io.vector import write_route_geojson
+    from ..plan.route import plan_route, transform_waypoints
+
+    out = Path(out)
+    png = out.with_suffix(".png")
+    if not overwrite:
+        for p in (out, png) if preview else (out,):
+            if p.exists():
+                raise OutputExistsError(f"{p} exists; pass --overwrite to replace it")
+    src = require_file(cost_path, "cost raster")
+    cost, grid, _ = read_cost_raster(src)
+    w = parse_waypoints(waypoints) if isinstance(waypoints, str) else np.asarray(waypoints, dtype=np.float64)
+    if waypoint_crs:
+        w = transform_waypoints(w, waypoint_crs, grid.crs)
+    route = plan_route(cost, grid, w, planner=planner, planner_options=planner_options)
+    write_route_geojson(out, route, grid.crs)
+    log.info("route: %d cells, cost %.1f, %.1f m (%s) -> %s", len(route.path_rc), route.cost, route.length_m,
+             route.planner, out)
+    if preview:
+        from ..io.preview import cost_preview
+
+        cost_preview(png, cost, title=f"{route.planner}: cost {route.cost:.0f}, {route.length_m:.0f} m",
+                     paths=[route.path_rc], waypoints=route.waypoints_rc)
+    return route
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``plan`` command to the CLI."""
+
+    @app.command("plan")
+    def plan(
+        cost: Path = typer.Argument(..., help="Cost GeoTIFF (from 'aerialmap costmap')."),
+        waypoints: str = typer.Option(..., "--waypoints", help='Ordered waypoints "x1,y1;x2,y2;..." .'),
+        waypoint_crs: str | None = typer.Option(None, "--waypoint-crs",
+                                                help="CRS of the waypoints, e.g. EPSG:4326 (lon,lat); "
+                                                     "default: the map CRS."),
+        planner: str = typer.Option("dstar", "--planner", help="dstar, wavefront or ompl."),
+        out: Path = typer.Option(..., "--out", help="Output GeoJSON; a PNG preview is written beside it."),
+        time_limit: float | None = typer.Option(None, "--time-limit",
+                                                help="Seconds per leg for the ompl planner."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+    ) -> None:
+        """Plan a route through waypoints over a cost map; write GeoJSON and a PNG preview."""
+        use_limit = time_limit is not None and planner.strip().lower() == "ompl"
+        opts = {"time_limit": time_limit} if use_limit else None
+        route = plan_file(cost, waypoints, out=out, waypoint_crs=waypoint_crs, planner=planner,
+                          planner_options=opts, overwrite=overwrite)
+        typer.echo(f"{out}: {len(route.path_rc)} cells, cost {route.cost:.1f}, length {route.length_m:.1f} m "
+                   f"({route.planner})")
