@@ -112,8 +112,8 @@ class CellModel:
             "context_iterations": self.context_iterations, "context_window": self.context_window,
             "networks": self.networks,
             "info": dict(self.info),
-            "versions": {"aerialmap": aerialmap.__version__, "torch": torch.__version__,
-                         "numpy": np.__version__},
+            "versions": {"aerialmap": aerialmap.__version__, "torch": str(torch.__version__),
+                         "numpy": str(np.__version__)},
         }
 
     def save(self, path) -> Path:

@@ -9,6 +9,7 @@ Two presets:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Literal
 
@@ -52,6 +53,20 @@ def preset(name: str) -> MLPConfig:
 
 
 _ACT = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU}
+
+
+@contextlib.contextmanager
+def torch_threads(n: int = 1):
+    """Run a block with ``n`` torch intra-op threads, restoring the previous setting afterwards.
+
+    The networks are tiny: one thread is fastest, and avoids contention with parallel tile workers.
+    """
+    prev = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
 
 
 def build_network(n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
@@ -100,18 +115,20 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
     loss_fn = nn.CrossEntropyLoss()
     net.train()
     b = config.batch_per_class
-    for _step in range(config.steps):
-        picks = np.concatenate([idx[rng.integers(0, idx.size, b)] for idx in by_class])
-        if b == 1:
-            picks = picks  # one example per class per step: alternating presentation
-        else:
-            rng.shuffle(picks)
-        sel = torch.from_numpy(picks)
-        opt.zero_grad()
-        loss = loss_fn(net(Xt[sel]), yt[sel])
-        loss.backward()
-        opt.step()
-        sched.step()
+    # all draws up front: (steps, classes * b) indices, one example of each class in turn when b == 1
+    draws = np.stack([idx[rng.integers(0, idx.size, (config.steps, b))] for idx in by_class], axis=1)
+    draws = draws.reshape(config.steps, n_classes * b)
+    if b > 1:
+        draws = rng.permuted(draws, axis=1)
+    draws_t = torch.from_numpy(draws)
+    with torch_threads(1):
+        for step in range(config.steps):
+            sel = draws_t[step]
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(net(Xt[sel]), yt[sel])
+            loss.backward()
+            opt.step()
+            sched.step()
     net.eval()
     return net
 
@@ -119,7 +136,7 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
 def predict_proba(net: nn.Sequential, X: np.ndarray, *, batch: int = 262144) -> np.ndarray:
     """Softmax class probabilities (n, k) as float32."""
     out = []
-    with torch.inference_mode():
+    with torch.inference_mode(), torch_threads(1):
         for s in range(0, X.shape[0], batch):
             xb = torch.from_numpy(np.ascontiguousarray(X[s:s + batch], dtype=np.float32))
             out.append(torch.softmax(net(xb), dim=1).numpy())

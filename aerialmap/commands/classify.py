@@ -1,0 +1,36 @@
+"""``aerialmap classify``: apply a trained model to tiles."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ._common import progress_printer
+
+
+def classify(
+    las: list[Path] = typer.Argument(..., help="LAS/LAZ tiles to classify."),
+    model: Path = typer.Option(..., "--model", "-m", help="Model file written by 'aerialmap train'."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    crs: str = typer.Option(None, "--crs", help="CRS of the tiles if their headers have none."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Classify tiles: OUT/classes.tif (one tile) or OUT/<tile>/classes.tif per tile plus a mosaic."""
+    from ..pipeline import classify_tool
+
+    with progress_printer(quiet) as show:
+        if len(las) == 1:
+            show(f"classifying {las[0].name}")
+            r = classify_tool(las[0], model, out, crs=crs)
+            typer.echo(f"wrote {r['classes']}: {r['points']} points, {r['cells']} cells, "
+                       f"{r['unclassified_cells']} unclassified")
+            return
+        from ..batch.runner import classify_tiles_tool
+
+        r = classify_tiles_tool(list(las), model, out, crs=crs, progress=show)
+        typer.echo(f"wrote {r['mosaic']}: {r['tiles']} tiles")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("classify")(classify)
