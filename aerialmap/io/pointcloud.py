@@ -21,6 +21,13 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK = 2_000_000
 
+try:  # the LAZ backend raises its own error type for truncated or corrupt chunks
+    from lazrs import LazrsError as _LazrsError
+except ImportError:  # pragma: no cover - lazrs is a dependency
+    _LazrsError = laspy.errors.LaspyException
+
+_READ_ERRORS = (laspy.errors.LaspyException, _LazrsError, OSError, ValueError, EOFError)
+
 
 @dataclass
 class PointCloud:
@@ -146,7 +153,7 @@ def read_info(path) -> LasInfo:
                 zrange=(float(h.mins[2]), float(h.maxs[2])), crs=_header_crs(h, p),
                 version=f"{h.version.major}.{h.version.minor}", point_format=int(h.point_format.id),
                 has_rgb=has_rgb)
-    except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+    except _READ_ERRORS as err:
         raise _open_error(p, err) from None
 
 
@@ -188,7 +195,7 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
     override = normalise_crs(crs)
     try:
         reader = laspy.open(p)
-    except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+    except _READ_ERRORS as err:
         raise _open_error(p, err) from None
     with reader:
         h = reader.header
@@ -205,7 +212,7 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
                     if not keep.all():
                         cloud = cloud.subset(keep)
                 yield cloud
-        except (laspy.errors.LaspyException, OSError, ValueError, EOFError) as err:
+        except _READ_ERRORS as err:
             raise _open_error(p, err) from None
 
 
@@ -245,7 +252,7 @@ def write_las(path, cloud: PointCloud, *, point_format: int = 3, scale: float = 
     fmt = point_format
     if cloud.rgb is not None and fmt not in (2, 3, 5, 7, 8, 10):
         fmt = 3 if fmt < 6 else 7
-    header = laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2")
+    header = laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 4 else "1.2")
     header.scales = np.array([scale, scale, scale])
     if len(cloud):
         header.offsets = np.array([np.floor(cloud.x.min()), np.floor(cloud.y.min()), np.floor(cloud.z.min())])
