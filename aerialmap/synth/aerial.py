@@ -18,9 +18,11 @@ material the return hit and drops for later returns of a pulse.
 
 Size
 ----
-The number of points is about ``POINTS_PER_PULSE * density_per_m2 * area`` (with the default scene about
-1.1 points per pulse): the default 120 m x 120 m survey holds about 0.29 M points, ``size_m=(230, 230)``
-about 1 M and ``size_m=(725, 725)`` about 10 M; :func:`config_for_points` picks the size for a count.
+The number of points is about ``POINTS_PER_PULSE * density_per_m2 * area`` (about 1.29 points per pulse
+with the default scene: extra crown returns, minus no-data patches and lost pulses): the default
+120 m x 120 m survey holds about 0.32 M points, ``size_m=(208, 208)`` about 1 M and ``size_m=(656, 656)``
+about 10 M; :func:`config_for_points` picks the size for a count. Generation is vectorised (one numpy pass
+per object over the scan lines beneath it) and runs at roughly 0.5 M points per second on one core.
 """
 
 from __future__ import annotations
@@ -44,13 +46,14 @@ log = logging.getLogger(__name__)
 CLASS_NAMES = ["road", "grass", "tree", "building"]
 ASPRS_CODES = np.array([11, 3, 5, 6], dtype=np.uint8)  # per class index
 ASPRS_NOISE = 7
-POINTS_PER_PULSE = 1.1  # measured on the default scene (see the module docstring)
+POINTS_PER_PULSE = 1.29  # measured on default scenes of 120 m to 660 m
 _MAX_RETURNS = 5
 _GRASS_GREEN = np.array([0.33, 0.47, 0.20])
 _GRASS_DRY = np.array([0.52, 0.49, 0.33])
 # mean intensity (fraction of 65535) of a return by class hit; roofs are deliberately close to asphalt
 _INTENSITY = np.array([0.14, 0.40, 0.30, 0.15])
 _WALL_INTENSITY = 0.25
+_ATTENUATION = 0.7 ** np.arange(_MAX_RETURNS + 1)
 
 Range = tuple[float, float]
 
@@ -69,7 +72,7 @@ class SurveyConfig(StrictModel):
     relief_m: float = Field(2.0, ge=0, le=50, description="amplitude of the undulations and bumps")
     road_spacing_m: float = Field(60.0, gt=10)
     road_width_m: Range = (4.0, 8.0)
-    buildings_per_ha: float = Field(7.0, ge=0)
+    buildings_per_ha: float = Field(10.0, ge=0)
     building_size_m: Range = (8.0, 25.0)
     building_height_m: Range = (3.0, 12.0)
     gabled_fraction: float = Field(0.5, ge=0, le=1)
@@ -168,7 +171,8 @@ def _colour_of_pulses(cfg, layout: sc.Layout, x, y, mat, obj, tree, canopy, rng)
     c[g] = ((1 - dry) * _GRASS_GREEN + dry * _GRASS_DRY) * bright[:, None]
     r = ~canopy & (mat == sc.ROAD)
     tones = np.array([rd.tone for rd in layout.roads])
-    c[r] = tones[obj[r]][:, None] * np.array([1.0, 1.0, 1.03])
+    wear = 1.0 + 0.12 * np.sin(xr[r] / 9.0 + 0.7) * np.sin(yr[r] / 13.0 + 2.1)  # patched, worn asphalt
+    c[r] = (tones[obj[r]] * wear)[:, None] * np.array([1.0, 1.0, 1.03])
     b = ~canopy & (mat == sc.BUILDING)
     btones = np.array([bd.tone for bd in layout.buildings] or [0.4])
     tint = 1.0 + 0.02 * np.sin(np.arange(btones.shape[0]) * 2.3)[:, None] * np.array([1.0, 0.0, -1.0])
@@ -181,28 +185,36 @@ def _returns(cfg, scene_p: dict, rng: np.random.Generator) -> dict:
     """Expand pulses into returns: pulse index, height above terrain, class hit, rank, returns per pulse."""
     hs, top, bot, mat = scene_p["hs"], scene_p["top"], scene_p["bot"], scene_p["mat"]
     n = hs.shape[0]
-    top_n = top + rng.normal(0.0, 0.3, n).astype(np.float32)  # leaves make the crown surface rough
-    canopy = np.isfinite(top) & (top_n > hs + 0.3)
-    lo = np.where(canopy, np.maximum(np.nan_to_num(bot), hs), hs)
-    first = np.where(canopy, np.maximum(top_n - rng.exponential(0.4, n), lo), hs)
-    n_int = np.where(canopy, np.minimum(rng.poisson(0.25 * np.maximum(first - lo, 0.0)), 2), 0)
-    pen = np.zeros(n, dtype=np.int64)
-    pen[canopy] = rng.random(int(canopy.sum())) < scene_p["pen"][canopy]
-    total = np.where(canopy, 1 + n_int + pen, 1).astype(np.int64)
-    total = np.minimum(total, _MAX_RETURNS)
+    crown = np.flatnonzero(np.isfinite(top))
+    top_n = top[crown] + 0.3 * rng.standard_normal(crown.shape[0], dtype=np.float32)  # rough leaf surface
+    vis = top_n > hs[crown] + 0.3
+    c, top_c = crown[vis], top_n[vis]
+    canopy = np.zeros(n, dtype=bool)
+    canopy[c] = True
+    lo = np.maximum(bot[c], hs[c])
+    first = np.maximum(top_c - rng.exponential(0.4, c.shape[0]).astype(np.float32), lo)
+    n_int = np.minimum(rng.poisson(0.25 * np.maximum(first - lo, 0.0)), 2)
+    pen = rng.random(c.shape[0]) < scene_p["pen"][c]
+    total = np.ones(n, dtype=np.int64)
+    total[c] = np.minimum(1 + n_int + pen, _MAX_RETURNS)
     pulse = np.repeat(np.arange(n), total)
     start = np.cumsum(total) - total
     rank = np.arange(pulse.shape[0]) - start[pulse]
     tot = total[pulse]
-    is_can = canopy[pulse]
-    ground_ret = ~is_can | ((pen[pulse] == 1) & (rank == tot - 1))
-    inter = is_can & ~ground_ret & (rank > 0)
-    h = np.where(ground_ret, hs[pulse], first[pulse]).astype(np.float64)
-    k = (rank[inter] - 1 + rng.random(int(inter.sum()))) / (n_int[pulse[inter]] + 1)
-    h[inter] = first[pulse[inter]] - (first[pulse[inter]] - lo[pulse[inter]]) * k
-    grass_hit = ground_ret & (mat[pulse] == sc.GRASS)
-    h[grass_hit] += np.abs(rng.normal(0.0, 0.03, int(grass_hit.sum())))
-    cls = np.where(ground_ret, mat[pulse], sc.TREE).astype(np.int8)
+    h = hs[pulse].astype(np.float64)
+    cls = mat[pulse].astype(np.int8)
+    # canopy returns: every return of a crown pulse except a penetrating pulse's last one
+    k_of = np.full(n, -1, dtype=np.int64)
+    k_of[c] = np.arange(c.shape[0])
+    ret_c = np.flatnonzero(canopy[pulse])
+    kc, rc = k_of[pulse[ret_c]], rank[ret_c]
+    in_crown = ~(pen[kc] & (rc == tot[ret_c] - 1))
+    ret_c, kc, rc = ret_c[in_crown], kc[in_crown], rc[in_crown]
+    frac = np.where(rc > 0, (rc - 1 + rng.random(rc.shape[0])) / (n_int[kc] + 1), 0.0)
+    h[ret_c] = first[kc] - (first[kc] - lo[kc]) * frac
+    cls[ret_c] = sc.TREE
+    grass_hit = np.flatnonzero(cls == sc.GRASS)
+    h[grass_hit] += np.abs(0.03 * rng.standard_normal(grass_hit.shape[0]))
     return {"pulse": pulse, "h": h, "cls": cls, "rank": rank, "total": tot, "canopy": canopy}
 
 
@@ -251,13 +263,79 @@ def _train_box(cfg: SurveyConfig, x, y, cls) -> tuple[float, float, float, float
     return (xmin, ymin, min(xmin + bw * step, ox + w), min(ymin + bh * step, oy + h))
 
 
+def _pulse_part(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator) -> dict:
+    """Scan the scene: every return of every pulse, with its colour, mean intensity and class."""
+    lat = _scan_lattice(cfg, rng)
+    ground = layout.terrain.on_lattice(lat)
+    painted = sc.paint_scene(layout, lat, ground)
+    (w, h), (ox, oy) = cfg.size_m, cfg.origin
+    keep = ((painted.material != sc.NODATA) & (lat.X < ox + w) & (lat.Y < oy + h)
+            & (rng.random(lat.X.shape) >= cfg.dropout_fraction))
+    idx = np.flatnonzero(keep)
+    px, py, pt = lat.X.ravel()[idx], lat.Y.ravel()[idx], ground.ravel()[idx]
+    del lat, ground
+    mat, obj, tree = painted.material.ravel()[idx], painted.obj.ravel()[idx], painted.tree.ravel()[idx]
+    t = layout.trees
+    pen = t.penetration[np.maximum(tree, 0)] if len(t) else np.zeros(idx.shape[0])
+    ret = _returns(cfg, {"hs": painted.surface_h.ravel()[idx], "top": painted.canopy_top.ravel()[idx],
+                         "bot": painted.canopy_bottom.ravel()[idx], "mat": mat, "pen": pen}, rng)
+    del painted
+    pulse, cls, rank = ret["pulse"], ret["cls"], ret["rank"]
+    x, y = px[pulse], py[pulse]
+    later = np.flatnonzero(rank > 0)  # off-nadir beams: later returns are displaced a little
+    x[later] = np.clip(x[later] + 0.1 * rng.standard_normal(later.shape[0]), ox, ox + w - 1e-3)
+    y[later] = np.clip(y[later] + 0.1 * rng.standard_normal(later.shape[0]), oy, oy + h - 1e-3)
+    z = pt[pulse] + ret["h"] + cfg.z_noise_m * rng.standard_normal(pulse.shape[0])
+    colour = _colour_of_pulses(cfg, layout, px, py, mat, obj, tree, ret["canopy"], rng)[pulse]
+    inten = _INTENSITY[cls] * _ATTENUATION[rank]  # later returns of a pulse carry less energy
+    hit_obj = obj[pulse]
+    for code, objs in ((sc.ROAD, layout.roads), (sc.BUILDING, layout.buildings)):
+        sel = np.flatnonzero(cls == code)
+        factor = 1.0 + 0.2 * (np.array([o.tone for o in objs] or [0.4]) - 0.4) / 0.07
+        inten[sel] *= factor[hit_obj[sel]]
+    return {"x": x, "y": y, "z": z, "colour": colour, "inten": inten, "cls": cls,
+            "rn": (rank + 1).astype(np.uint8), "nr": ret["total"].astype(np.uint8)}
+
+
+def _wall_part(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator) -> dict:
+    """Sparse single returns on building walls, inside the survey."""
+    xyz, b = _wall_points(cfg, layout, rng)
+    (w, h), (ox, oy) = cfg.size_m, cfg.origin
+    inside = (xyz[:, 0] >= ox) & (xyz[:, 0] < ox + w) & (xyz[:, 1] >= oy) & (xyz[:, 1] < oy + h)
+    xyz, b = xyz[inside], b[inside]
+    n = b.shape[0]
+    tones = np.array([bd.tone for bd in layout.buildings] or [0.4], dtype=np.float32)
+    one = np.ones(n, dtype=np.uint8)
+    return {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2] + cfg.z_noise_m * rng.standard_normal(n),
+            "colour": np.repeat(1.1 * tones[b][:, None], 3, axis=1), "inten": np.full(n, _WALL_INTENSITY),
+            "cls": np.full(n, sc.BUILDING, dtype=np.int8), "rn": one, "nr": one.copy()}
+
+
+def _outlier_part(cfg: SurveyConfig, part: dict, rng: np.random.Generator) -> dict:
+    """Noise points (birds, multipath): copies of random returns moved far above or below; class -1."""
+    n = round(cfg.outlier_fraction * part["x"].shape[0])
+    src = np.sort(rng.choice(part["x"].shape[0], n, replace=False)) if n else np.zeros(0, dtype=np.int64)
+    dz = np.where(rng.random(n) < 0.7, rng.uniform(8.0, 40.0, n), -rng.uniform(2.0, 10.0, n))
+    one = np.ones(n, dtype=np.uint8)
+    return {"x": part["x"][src], "y": part["y"][src], "z": part["z"][src] + dz, "colour": part["colour"][src],
+            "inten": part["inten"][src], "cls": np.full(n, -1, dtype=np.int8), "rn": one, "nr": one.copy()}
+
+
+def _on_mm_lattice(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Round to the 1 mm LAS lattice, keeping ``lo <= v < hi``."""
+    q = np.round(v, 3)
+    q[q >= hi] -= 0.001
+    q[q < lo] += 0.001
+    return q
+
+
 def make_survey(config: SurveyConfig | None = None) -> SyntheticSurvey:
     """Generate a synthetic colourised aerial lidar survey with per-point ground truth.
 
     Parameters
     ----------
     config : SurveyConfig, optional
-        Scene and scan settings; the defaults give a 120 m x 120 m survey of about 0.29 M points.
+        Scene and scan settings; the defaults give a 120 m x 120 m survey of about 0.32 M points.
 
     Returns
     -------
@@ -269,72 +347,26 @@ def make_survey(config: SurveyConfig | None = None) -> SyntheticSurvey:
     layout_ss, scan_ss = np.random.SeedSequence(cfg.seed).spawn(2)
     rng = np.random.default_rng(scan_ss)
     layout = sc.make_layout(cfg, np.random.default_rng(layout_ss))
-    terrain = layout.terrain
-    lat = _scan_lattice(cfg, rng)
-    ground = terrain(lat.X, lat.Y)
-    painted = sc.paint_scene(layout, lat, ground)
-    (w, h), (ox, oy) = cfg.size_m, cfg.origin
-    keep = ((painted.material != sc.NODATA) & (lat.X < ox + w) & (lat.Y < oy + h)
-            & (rng.random(lat.X.shape) >= cfg.dropout_fraction))
-    idx = np.flatnonzero(keep)
-    px, py, pt = lat.X.ravel()[idx], lat.Y.ravel()[idx], ground.ravel()[idx]
-    mat, obj, tree = painted.material.ravel()[idx], painted.obj.ravel()[idx], painted.tree.ravel()[idx]
-    t = layout.trees
-    pen = np.where(tree >= 0, t.penetration[np.maximum(tree, 0)] if len(t) else 0.0, 0.0)
-    ret = _returns(cfg, {"hs": painted.surface_h.ravel()[idx], "top": painted.canopy_top.ravel()[idx],
-                         "bot": painted.canopy_bottom.ravel()[idx], "mat": mat, "pen": pen}, rng)
-    pulse, cls, rank = ret["pulse"], ret["cls"], ret["rank"]
-    m = pulse.shape[0]
-    jit = np.where(rank > 0, 1.0, 0.0)[:, None] * rng.normal(0.0, 0.1, (m, 2))  # off-nadir spread
-    x = np.clip(px[pulse] + jit[:, 0], ox, ox + w - 1e-3)
-    y = np.clip(py[pulse] + jit[:, 1], oy, oy + h - 1e-3)
-    z = pt[pulse] + ret["h"] + rng.normal(0.0, cfg.z_noise_m, m)
-    colour = _colour_of_pulses(cfg, layout, px, py, mat, obj, tree, ret["canopy"], rng)[pulse]
-    inten = _INTENSITY[cls] * np.where(ret["canopy"][pulse], 0.7 ** rank, 1.0)
-    hit_obj = obj[pulse]
-    for code, objs in ((sc.ROAD, layout.roads), (sc.BUILDING, layout.buildings)):
-        sel = cls == code
-        factor = 1.0 + 0.2 * (np.array([o.tone for o in objs] or [0.4]) - 0.4) / 0.07
-        inten[sel] *= factor[hit_obj[sel]]
-    rn, nr = rank + 1, ret["total"]
-    # walls, then outliers
-    wall_xyz, wall_b = _wall_points(cfg, layout, rng)
-    inside = ((wall_xyz[:, 0] >= ox) & (wall_xyz[:, 0] < ox + w) & (wall_xyz[:, 1] >= oy)
-              & (wall_xyz[:, 1] < oy + h))
-    wall_xyz, wall_b = wall_xyz[inside], wall_b[inside]
-    nw = wall_b.shape[0]
-    btones = np.array([b.tone for b in layout.buildings] or [0.4])
-    x, y, z = (np.concatenate([x, wall_xyz[:, 0]]), np.concatenate([y, wall_xyz[:, 1]]),
-               np.concatenate([z, wall_xyz[:, 2] + rng.normal(0.0, cfg.z_noise_m, nw)]))
-    colour = np.concatenate([colour, np.repeat(btones[wall_b][:, None], 3, axis=1) * 1.1])
-    inten = np.concatenate([inten, np.full(nw, _WALL_INTENSITY)])
-    cls = np.concatenate([cls, np.full(nw, sc.BUILDING, dtype=np.int8)])
-    rn = np.concatenate([rn, np.ones(nw, dtype=np.int64)])
-    nr = np.concatenate([nr, np.ones(nw, dtype=np.int64)])
-    n_out = round(cfg.outlier_fraction * x.shape[0])
-    src = rng.choice(x.shape[0], n_out, replace=False) if n_out else np.zeros(0, dtype=np.int64)
-    up = rng.random(n_out) < 0.7
-    dz = np.where(up, rng.uniform(8.0, 40.0, n_out), -rng.uniform(2.0, 10.0, n_out))
-    x, y, z = np.concatenate([x, x[src]]), np.concatenate([y, y[src]]), np.concatenate([z, z[src] + dz])
-    colour = np.concatenate([colour, colour[src]])
-    inten = np.concatenate([inten, inten[src]])
-    cls = np.concatenate([cls, np.full(n_out, -1, dtype=np.int8)])
-    rn = np.concatenate([rn, np.ones(n_out, dtype=np.int64)])
-    nr = np.concatenate([nr, np.ones(n_out, dtype=np.int64)])
-    n = x.shape[0]
-    colour = colour + rng.normal(0.0, cfg.color_noise, (n, 3))
+    pulses = _pulse_part(cfg, layout, rng)
+    walls = _wall_part(cfg, layout, rng)
+    outliers = _outlier_part(cfg, pulses, rng)
+    pts = {k: np.concatenate([pulses[k], walls[k], outliers[k]]) for k in pulses}
+    n = pts["x"].shape[0]
+    colour = pts["colour"] + cfg.color_noise * rng.standard_normal((n, 3), dtype=np.float32)
     rgb = np.round(np.clip(colour, 0.0, 1.0) * 65535).astype(np.uint16)
-    inten = inten * np.exp(rng.normal(0.0, cfg.intensity_noise, n))
+    inten = pts["inten"] * np.exp(cfg.intensity_noise * rng.standard_normal(n, dtype=np.float32))
     intensity = np.round(np.clip(inten, 0.0, 1.0) * 65535).astype(np.uint16)
+    cls = pts["cls"]
     classification = np.where(cls >= 0, ASPRS_CODES[np.maximum(cls, 0)], ASPRS_NOISE).astype(np.uint8)
-    cloud = PointCloud(x=np.round(x, 3), y=np.round(y, 3), z=np.round(z, 3), intensity=intensity, rgb=rgb,
-                       return_number=rn.astype(np.uint8), number_of_returns=nr.astype(np.uint8),
-                       classification=classification, crs=normalise_crs(cfg.crs))
+    (w, h), (ox, oy) = cfg.size_m, cfg.origin
+    cloud = PointCloud(x=_on_mm_lattice(pts["x"], ox, ox + w), y=_on_mm_lattice(pts["y"], oy, oy + h),
+                       z=np.round(pts["z"], 3), intensity=intensity, rgb=rgb, return_number=pts["rn"],
+                       number_of_returns=pts["nr"], classification=classification, crs=normalise_crs(cfg.crs))
     box = _train_box(cfg, cloud.x, cloud.y, cls)
-    log.info("synthetic survey: %d points (%d pulses, %d roads, %d buildings, %d trees)", n, idx.shape[0],
-             len(layout.roads), len(layout.buildings), len(t))
+    log.info("synthetic survey: %d points (%d roads, %d buildings, %d trees)", n, len(layout.roads),
+             len(layout.buildings), len(layout.trees))
     return SyntheticSurvey(cloud=cloud, point_class=cls, class_names=list(CLASS_NAMES), train_box=box,
-                           dtm=terrain, bounds=(ox, oy, ox + w, oy + h), config=cfg)
+                           dtm=layout.terrain, bounds=(ox, oy, ox + w, oy + h), config=cfg)
 
 
 def write_survey(survey: SyntheticSurvey, path, *, point_format: int = 7) -> Path:

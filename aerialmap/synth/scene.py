@@ -12,7 +12,7 @@ surfaces that return no pulse (water, absorbing roofing, occlusions).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,14 +39,38 @@ class Terrain:
     waves: np.ndarray  # (k, 4): amplitude, kx, ky, phase
     bumps: np.ndarray  # (m, 4): height, cx, cy, sigma (cx, cy relative to origin)
 
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        xr = np.asarray(x, dtype=np.float64) - self.origin[0]
-        yr = np.asarray(y, dtype=np.float64) - self.origin[1]
+    def _smooth(self, xr: np.ndarray, yr: np.ndarray) -> np.ndarray:
         z = self.base + self.gradient[0] * xr + self.gradient[1] * yr
         for amp, kx, ky, ph in self.waves:
             z += amp * np.sin(kx * xr + ky * yr + ph)
+        return z
+
+    @staticmethod
+    def _bump(xr, yr, h, cx, cy, s):
+        """Mask and value of a bump, truncated at 4 sigma (where it is below 0.04 % of its height)."""
+        d2 = (xr - cx) ** 2 + (yr - cy) ** 2
+        m = d2 < 16.0 * s * s
+        return m, h * np.exp(-d2[m] / (2.0 * s * s))
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        xr = np.asarray(x, dtype=np.float64) - self.origin[0]
+        yr = np.asarray(y, dtype=np.float64) - self.origin[1]
+        z = self._smooth(xr, yr)
         for h, cx, cy, s in self.bumps:
-            z += h * np.exp(-((xr - cx) ** 2 + (yr - cy) ** 2) / (2.0 * s * s))
+            m, v = self._bump(xr, yr, h, cx, cy, s)
+            z[m] += v
+        return z
+
+    def on_lattice(self, lat: Lattice) -> np.ndarray:
+        """The same values as ``self(lat.X, lat.Y)``, touching only the lattice windows under each bump."""
+        z = self._smooth(lat.X - self.origin[0], lat.Y - self.origin[1])
+        for h, cx, cy, s in self.bumps:
+            x0, y0 = self.origin[0] + cx, self.origin[1] + cy
+            win = lat.window(x0 - 4 * s, y0 - 4 * s, x0 + 4 * s, y0 + 4 * s)
+            if win is None:
+                continue
+            m, v = self._bump(lat.X[win] - self.origin[0], lat.Y[win] - self.origin[1], h, cx, cy, s)
+            z[win][m] += v
         return z
 
 
@@ -255,13 +279,13 @@ def _place_patches(config: SurveyConfig, rng, occ: np.ndarray, grid: Lattice) ->
     return np.array(out, dtype=np.float64).reshape(-1, 5)
 
 
-def _place_buildings(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarray,
-                     grid: Lattice) -> list[Building]:
+def _place_buildings(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarray, grid: Lattice,
+                     road_tones: list[float]) -> list[Building]:
     (w, h), (ox, oy) = config.size_m, config.origin
     n = int(rng.poisson(config.buildings_per_ha * w * h / 1e4))
     h0, h1 = config.building_height_m
     out: list[Building] = []
-    for _ in range(n * 40):
+    for _ in range(n * 80):
         if len(out) >= n:
             break
         length, width = sorted(rng.uniform(*config.building_size_m, 2))[::-1]
@@ -278,12 +302,14 @@ def _place_buildings(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarra
         if rng.random() < config.gabled_fraction:
             ridge = min(0.5 * width * math.tan(math.radians(rng.uniform(20.0, 40.0))), 0.5 * (h1 - h0))
         eave = rng.uniform(h0, max(h0, h1 - ridge))
-        base = float(terrain(np.append(corners[:, 0], cx), np.append(corners[:, 1], cy)).min())
-        b = Building(cx, cy, length, width, angle, base, eave, ridge, tone=rng.uniform(0.33, 0.47))
+        tone = road_tones[rng.integers(len(road_tones))] * rng.uniform(0.92, 1.08)  # roofs look like asphalt
+        b = Building(cx, cy, length, width, angle, 0.0, eave, ridge, tone=tone)
         win, u, v = _rect_local(grid, b, margin=2.5)
         au, av = np.abs(u) - 0.5 * length, np.abs(v) - 0.5 * width
         if (occ[win][(au <= 2.5) & (av <= 2.5)] != _OCC_FREE).any():
             continue
+        base = terrain(np.append(corners[:, 0], cx), np.append(corners[:, 1], cy)).min()
+        b = replace(b, base_z=float(base))
         occ[win][(au <= 0.5) & (av <= 0.5)] = _OCC_BUILDING
         out.append(b)
     return out
@@ -348,7 +374,7 @@ def make_layout(config: SurveyConfig, rng: np.random.Generator) -> Layout:
     roads = _make_roads(config, rng)
     _paint_roads(grid, roads, occ, _OCC_ROAD, pad=2.0)
     patches = _place_patches(config, rng, occ, grid)
-    buildings = _place_buildings(config, rng, terrain, occ, grid)
+    buildings = _place_buildings(config, rng, terrain, occ, grid, [r.tone for r in roads])
     trees = _place_trees(config, rng, terrain, occ, grid, buildings)
     (w, h), (ox, oy) = config.size_m, config.origin
     n_sh = int(rng.poisson(config.shrubs_per_ha * w * h / 1e4))
