@@ -52,8 +52,10 @@ def parse_features(spec: str) -> list[str]:
     names = [s.strip() for s in spec.split("+") if s.strip()]
     bad = [s for s in names if s not in FEATURE_SETS]
     if bad or not names:
-        raise ConfigError(f"unknown feature set {'+'.join(bad) or spec!r}; use one of "
-                          f"{', '.join(FEATURE_SETS + (ALL,))} or join sets with '+' (e.g. fs1+color)")
+        raise ConfigError(
+            f"unknown feature set {'+'.join(bad) or spec!r}; use one of "
+            f"{', '.join(FEATURE_SETS + (ALL,))} or join sets with '+' (e.g. fs1+color)"
+        )
     return names
 
 
@@ -62,10 +64,10 @@ def feature_names(config: FeatureConfig) -> list[str]:
     names: list[str] = []
     for s in config.sets():
         if s == "fs1":
-            for b in range(4 ** config.fs1_level):
+            for b in range(4**config.fs1_level):
                 names += [f"fs1_b{b}_{p}" for p in tx.GLCM_PROPS]
         elif s == "fs2":
-            names += [f"fs2_leaf{i}" for i in range(4 ** config.fs2_level)]
+            names += [f"fs2_leaf{i}" for i in range(4**config.fs2_level)]
         elif s == "fs3":
             for d in config.fs3_distances:
                 names += [f"fs3_d{d}_{p}" for p in tx.GLCM_PROPS]

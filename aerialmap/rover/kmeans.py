@@ -43,8 +43,15 @@ class SemiSupervisedKMeans:
         Seed of the per-class seeding k-means.
     """
 
-    def __init__(self, classes: list[str], *, clusters_per_class: int = 2, max_iter: int = 50,
-                 tol: float = 1e-4, seed: int = 0) -> None:
+    def __init__(
+        self,
+        classes: list[str],
+        *,
+        clusters_per_class: int = 2,
+        max_iter: int = 50,
+        tol: float = 1e-4,
+        seed: int = 0,
+    ) -> None:
         self.classes_ = list(classes)
         self.clusters_per_class = int(clusters_per_class)
         self.max_iter = int(max_iter)
@@ -62,8 +69,10 @@ class SemiSupervisedKMeans:
         for k in range(len(self.classes_)):
             Zk = Z[y == k]
             if len(Zk) == 0:
-                raise LabelError(f"class '{self.classes_[k]}' has no labelled windows; semi-supervised "
-                                 f"k-means needs at least one labelled window per class")
+                raise LabelError(
+                    f"class '{self.classes_[k]}' has no labelled windows; semi-supervised "
+                    f"k-means needs at least one labelled window per class"
+                )
             m = min(self.clusters_per_class, len(np.unique(Zk, axis=0)))
             if m == 1:
                 cents.append(Zk.mean(0, keepdims=True))

@@ -56,8 +56,9 @@ class LabelSet(StrictModel):
 
     def index(self, name: str) -> int:
         if name not in self.names:
-            raise ConfigError(f"unknown class '{name}' in label set '{self.name}'; classes are: "
-                              f"{', '.join(self.names)}")
+            raise ConfigError(
+                f"unknown class '{name}' in label set '{self.name}'; classes are: {', '.join(self.names)}"
+            )
         return self.names.index(name)
 
 
@@ -70,8 +71,10 @@ def load_label_set(name_or_path: str = "ai4mars") -> LabelSet:
         path = ROVER_CONFIGS / f"labels_{name_or_path}.yaml"
         if not path.is_file():
             known = sorted(q.stem.removeprefix("labels_") for q in ROVER_CONFIGS.glob("labels_*.yaml"))
-            raise ConfigError(f"unknown label set '{name_or_path}'; known: {', '.join(known)} "
-                              f"(or give a path to a .yaml file)")
+            raise ConfigError(
+                f"unknown label set '{name_or_path}'; known: {', '.join(known)} "
+                f"(or give a path to a .yaml file)"
+            )
     return load_yaml(path, LabelSet)
 
 
@@ -85,8 +88,9 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         img = np.asarray(iio.imread(p))
     except Exception as err:  # imageio raises many types for corrupt or unknown files
-        raise InputError(f"cannot read image {p}: {type(err).__name__} "
-                         f"(give a PNG, JPEG or TIFF image)") from None
+        raise InputError(
+            f"cannot read image {p}: {type(err).__name__} (give a PNG, JPEG or TIFF image)"
+        ) from None
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
     if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.size == 0:
@@ -107,8 +111,9 @@ def decode_mask(raw: np.ndarray, labels: LabelSet, *, source: str = "mask") -> n
     if labels.encoding == "grey":
         if raw.ndim == 3:
             if not (np.all(raw[..., 0] == raw[..., 1]) and np.all(raw[..., 0] == raw[..., 2])):
-                raise InputError(f"{source}: expected a grey-value mask for label set '{labels.name}', "
-                                 f"got colour")
+                raise InputError(
+                    f"{source}: expected a grey-value mask for label set '{labels.name}', got colour"
+                )
             raw = raw[..., 0]
         lut = np.full(256, -1, dtype=np.int16)
         for i, c in enumerate(labels.classes):
@@ -122,8 +127,10 @@ def decode_mask(raw: np.ndarray, labels: LabelSet, *, source: str = "mask") -> n
         out = lut[raw]
         if (out < 0).any():
             vals = sorted(int(v) for v in np.unique(raw[out < 0]))[:5]
-            raise InputError(f"{source}: unknown label values {vals} for label set '{labels.name}' (valid: "
-                             f"{sorted(int(v) for v in np.nonzero(lut >= 0)[0])})")
+            raise InputError(
+                f"{source}: unknown label values {vals} for label set '{labels.name}' (valid: "
+                f"{sorted(int(v) for v in np.nonzero(lut >= 0)[0])})"
+            )
         return out.astype(np.int64)
     if raw.ndim != 3 or raw.shape[2] < 3:
         raise InputError(f"{source}: label set '{labels.name}' needs an RGB mask, got shape {raw.shape}")
@@ -151,8 +158,10 @@ def read_mask(path: str | Path, labels: LabelSet, *, shape: tuple[int, ...] | No
     except Exception as err:
         raise InputError(f"cannot read label mask {p}: {type(err).__name__} (give a PNG mask)") from None
     if shape is not None and tuple(raw.shape[:2]) != tuple(shape[:2]):
-        raise InputError(f"label mask {p.name} is {raw.shape[0]}x{raw.shape[1]} but its image is "
-                         f"{shape[0]}x{shape[1]}; give the mask made for this image")
+        raise InputError(
+            f"label mask {p.name} is {raw.shape[0]}x{raw.shape[1]} but its image is "
+            f"{shape[0]}x{shape[1]}; give the mask made for this image"
+        )
     return decode_mask(raw, labels, source=str(p))
 
 
@@ -160,7 +169,7 @@ def _stem_key(path: Path) -> str:
     s = path.stem
     for prefix in ("img_", "image_", "mask_"):
         if s.startswith(prefix):
-            return s[len(prefix):]
+            return s[len(prefix) :]
     return s
 
 
@@ -186,6 +195,8 @@ def pair_images_masks(images: str | Path, masks: str | Path) -> list[tuple[Path,
     by_key = {_stem_key(m): m for m in mks}
     pairs = [(im, by_key[_stem_key(im)]) for im in ims if _stem_key(im) in by_key]
     if not pairs:
-        raise LabelError(f"no image in {images} has a mask of the same name in {masks}; masks must share the "
-                         f"image's file stem (e.g. a.jpg / a.png, or img_1.png / mask_1.png)")
+        raise LabelError(
+            f"no image in {images} has a mask of the same name in {masks}; masks must share the "
+            f"image's file stem (e.g. a.jpg / a.png, or img_1.png / mask_1.png)"
+        )
     return pairs

@@ -25,13 +25,28 @@ class MLPClassifier:
     seed : int
     """
 
-    def __init__(self, classes: list[str], *, hidden: tuple[int, ...] = (64, 32), steps: int = 1500,
-                 lr: float = 0.005, weight_decay: float = 1e-3, batch_per_class: int = 64,
-                 seed: int = 0) -> None:
+    def __init__(
+        self,
+        classes: list[str],
+        *,
+        hidden: tuple[int, ...] = (64, 32),
+        steps: int = 1500,
+        lr: float = 0.005,
+        weight_decay: float = 1e-3,
+        batch_per_class: int = 64,
+        seed: int = 0,
+    ) -> None:
         self.classes_ = list(classes)
-        self.config = _mlp.MLPConfig(hidden=tuple(hidden), activation="tanh", optimizer="adam", lr=lr,
-                                     weight_decay=weight_decay, steps=steps, batch_per_class=batch_per_class,
-                                     seed=seed)
+        self.config = _mlp.MLPConfig(
+            hidden=tuple(hidden),
+            activation="tanh",
+            optimizer="adam",
+            lr=lr,
+            weight_decay=weight_decay,
+            steps=steps,
+            batch_per_class=batch_per_class,
+            seed=seed,
+        )
 
     def _scale(self, X: np.ndarray) -> np.ndarray:
         return np.clip(2.0 * (np.asarray(X, dtype=np.float64) - self.lo_) / self.span_ - 1.0, -3.0, 3.0)
@@ -49,8 +64,13 @@ class MLPClassifier:
         self.present_ = present
         remap = np.full(len(self.classes_), -1, dtype=np.int64)
         remap[present] = np.arange(len(present))
-        net = _mlp.train_network(self._scale(X), remap[y], len(present), self.config,
-                                 class_names=[self.classes_[k] for k in present])
+        net = _mlp.train_network(
+            self._scale(X),
+            remap[y],
+            len(present),
+            self.config,
+            class_names=[self.classes_[k] for k in present],
+        )
         self.n_in_ = X.shape[1]
         self.state_ = _mlp.network_state(net)
         self._net = net

@@ -35,9 +35,16 @@ class MoGClassifier:
     seed : int
     """
 
-    def __init__(self, classes: list[str], *, components: tuple[int, ...] = (3, 4, 5),
-                 covariance: str = "full", reg_covar: float = 1e-2, priors: str = "equal",
-                 seed: int = 0) -> None:
+    def __init__(
+        self,
+        classes: list[str],
+        *,
+        components: tuple[int, ...] = (3, 4, 5),
+        covariance: str = "full",
+        reg_covar: float = 1e-2,
+        priors: str = "equal",
+        seed: int = 0,
+    ) -> None:
         self.classes_ = list(classes)
         self.components = tuple(int(c) for c in components)
         self.covariance = covariance
@@ -63,16 +70,24 @@ class MoGClassifier:
         for k, name in enumerate(self.classes_):
             Zk = Z[y == k]
             if len(Zk) < 2:
-                raise LabelError(f"class '{name}' has {len(Zk)} training rows; a mixture of Gaussians "
-                                 f"needs at least 2 (label more of it or drop the class)")
+                raise LabelError(
+                    f"class '{name}' has {len(Zk)} training rows; a mixture of Gaussians "
+                    f"needs at least 2 (label more of it or drop the class)"
+                )
             best, best_bic = None, np.inf
             for m in self.components:
                 m_eff = max(1, min(m, len(Zk) // 2))
                 cov = self.covariance
                 if cov == "full" and len(Zk) < 5 * d * m_eff:
                     cov = "diag"
-                gm = GaussianMixture(n_components=m_eff, covariance_type=cov, reg_covar=self.reg_covar,
-                                     random_state=self.seed, max_iter=200, n_init=1).fit(Zk)
+                gm = GaussianMixture(
+                    n_components=m_eff,
+                    covariance_type=cov,
+                    reg_covar=self.reg_covar,
+                    random_state=self.seed,
+                    max_iter=200,
+                    n_init=1,
+                ).fit(Zk)
                 bic = gm.bic(Zk)
                 if bic < best_bic:
                     best, best_bic = gm, bic

@@ -25,8 +25,9 @@ def roc_curves(proba: np.ndarray, truth: np.ndarray, names: list[str]) -> dict[s
     return out
 
 
-def roc_preview(path, curves: dict[str, Curve], *, colors: list[str] | None = None,
-                title: str = "ROC (one class vs rest)") -> Path:
+def roc_preview(
+    path, curves: dict[str, Curve], *, colors: list[str] | None = None, title: str = "ROC (one class vs rest)"
+) -> Path:
     """PNG of ROC curves, one per class, with the area under each in the legend."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 5))
@@ -43,9 +44,17 @@ def roc_preview(path, curves: dict[str, Curve], *, colors: list[str] | None = No
     return save_figure(fig, path)
 
 
-def overlay_preview(path, image: np.ndarray, classes: np.ndarray, *, window: int, names: list[str],
-                    colors: list[str], title: str = "classified windows",
-                    path_rc: np.ndarray | None = None) -> Path:
+def overlay_preview(
+    path,
+    image: np.ndarray,
+    classes: np.ndarray,
+    *,
+    window: int,
+    names: list[str],
+    colors: list[str],
+    title: str = "classified windows",
+    path_rc: np.ndarray | None = None,
+) -> Path:
     """PNG of a rover image with its window classes drawn over it (and a planned path through windows)."""
     plt = _plt()
     from matplotlib.patches import Patch

@@ -2,7 +2,9 @@
 
 The model is a pipeline of standardisation (training statistics) and ``SVC(probability=True)``; a stratified
 k-fold grid search over the kernels (linear, polynomial, RBF), ``C`` and ``gamma`` picks the setting with the
-best balanced accuracy, then the SVC is refitted on all training rows with Platt-scaled probabilities.
+best balanced accuracy, then the SVC is refitted on all training rows, its probabilities Platt-scaled (sigmoid
+calibration by
+cross-validation, ``CalibratedClassifierCV(..., ensemble=False)``).
 """
 
 from __future__ import annotations
@@ -36,10 +38,18 @@ class SVMClassifier:
     seed : int
     """
 
-    def __init__(self, classes: list[str], *, kernels: tuple[str, ...] = ("linear", "poly", "rbf"),
-                 C: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0), gamma: tuple = ("scale", 0.01),
-                 folds: int = 3, max_search_rows: int = 1500, class_weight: str | None = "balanced",
-                 seed: int = 0) -> None:
+    def __init__(
+        self,
+        classes: list[str],
+        *,
+        kernels: tuple[str, ...] = ("linear", "poly", "rbf"),
+        C: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0),
+        gamma: tuple = ("scale", 0.01),
+        folds: int = 3,
+        max_search_rows: int = 1500,
+        class_weight: str | None = "balanced",
+        seed: int = 0,
+    ) -> None:
         self.classes_ = list(classes)
         self.kernels = tuple(kernels)
         self.C = tuple(C)
@@ -55,14 +65,21 @@ class SVMClassifier:
             if k == "linear":
                 grid.append({"svc__kernel": ["linear"], "svc__C": list(self.C)})
             elif k == "poly":
-                grid.append({"svc__kernel": ["poly"], "svc__degree": [2, 3], "svc__C": list(self.C),
-                             "svc__gamma": list(self.gamma)})
+                grid.append(
+                    {
+                        "svc__kernel": ["poly"],
+                        "svc__degree": [2, 3],
+                        "svc__C": list(self.C),
+                        "svc__gamma": list(self.gamma),
+                    }
+                )
             else:
                 grid.append({"svc__kernel": [k], "svc__C": list(self.C), "svc__gamma": list(self.gamma)})
         return grid
 
     def fit(self, X: np.ndarray, y: np.ndarray) -> SVMClassifier:
         """Grid search, then refit on every labelled row (rows with ``y < 0`` are ignored)."""
+        from sklearn.calibration import CalibratedClassifierCV
         from sklearn.model_selection import GridSearchCV, StratifiedKFold, train_test_split
         from sklearn.pipeline import Pipeline
         from sklearn.preprocessing import StandardScaler
@@ -74,23 +91,27 @@ class SVMClassifier:
         X, y = X[keep], y[keep]
         counts = np.bincount(y, minlength=len(self.classes_))
         if (counts[np.unique(y)] < self.folds).any() or len(np.unique(y)) < 2:
-            raise LabelError(f"SVM needs at least two classes with {self.folds} or more training rows each; "
-                             f"counts per class: {dict(zip(self.classes_, counts.tolist(), strict=True))}")
+            raise LabelError(
+                f"SVM needs at least two classes with {self.folds} or more training rows each; "
+                f"counts per class: {dict(zip(self.classes_, counts.tolist(), strict=True))}"
+            )
         self.present_ = np.unique(y)
         Xs, ys = X, y
         if len(X) > self.max_search_rows:
-            Xs, _, ys, _ = train_test_split(X, y, train_size=self.max_search_rows, stratify=y,
-                                            random_state=self.seed)
-        pipe = Pipeline([("scale", StandardScaler()),
-                         ("svc", SVC(class_weight=self.class_weight, cache_size=500))])
+            Xs, _, ys, _ = train_test_split(
+                X, y, train_size=self.max_search_rows, stratify=y, random_state=self.seed
+            )
+        pipe = Pipeline(
+            [("scale", StandardScaler()), ("svc", SVC(class_weight=self.class_weight, cache_size=500))]
+        )
         cv = StratifiedKFold(n_splits=self.folds, shuffle=True, random_state=self.seed)
         search = GridSearchCV(pipe, self._grid(), cv=cv, scoring="balanced_accuracy", n_jobs=1).fit(Xs, ys)
         self.best_params_ = {k.removeprefix("svc__"): v for k, v in search.best_params_.items()}
         self.cv_score_ = float(search.best_score_)
         log.info("SVM: best %s (cv balanced accuracy %.3f)", self.best_params_, self.cv_score_)
-        self.pipeline_ = Pipeline([("scale", StandardScaler()),
-                                   ("svc", SVC(class_weight=self.class_weight, probability=True,
-                                               random_state=self.seed, cache_size=500, **self.best_params_))])
+        svc = SVC(class_weight=self.class_weight, cache_size=500, **self.best_params_)
+        platt = CalibratedClassifierCV(svc, method="sigmoid", cv=self.folds, ensemble=False)
+        self.pipeline_ = Pipeline([("scale", StandardScaler()), ("svc", platt)])
         self.pipeline_.fit(X, y)
         return self
 
@@ -103,7 +124,8 @@ class SVMClassifier:
 
     def decision_scores(self, X: np.ndarray) -> np.ndarray:
         """(n, k) one-vs-rest style decision scores (the SVC's ``decision_function``, ovr shape)."""
-        s = self.pipeline_.decision_function(np.asarray(X, dtype=np.float64))
+        scaled = self.pipeline_[0].transform(np.asarray(X, dtype=np.float64))
+        s = self.pipeline_[1].calibrated_classifiers_[0].estimator.decision_function(scaled)
         if s.ndim == 1:
             s = np.stack([-s, s], axis=1)
         out = np.full((s.shape[0], len(self.classes_)), -np.inf)

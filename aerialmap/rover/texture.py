@@ -79,7 +79,7 @@ def glcm(q: np.ndarray, *, levels: int, distances: tuple[int, ...] = (1,)) -> np
             if r1 <= r0 or c1 <= c0:
                 continue
             a = q[:, r0:r1, c0:c1]
-            b = q[:, r0 + r:r1 + r, c0 + c:c1 + c]
+            b = q[:, r0 + r : r1 + r, c0 + c : c1 + c]
             idx = (base + a * levels + b).ravel()
             cnt = np.bincount(idx, minlength=n * levels * levels).astype(np.float64)
             cnt = cnt.reshape(n, levels, levels)
@@ -134,9 +134,11 @@ def wavelet_packet(windows: np.ndarray, *, level: int, wavelet: str = "haar") ->
         (``a`` approximation, ``h``/``v``/``d`` details).
     """
     w = _check_batch(windows)
-    if level < 1 or w.shape[1] % (2 ** level) or w.shape[2] % (2 ** level):
-        raise InputError(f"window size {w.shape[1]}x{w.shape[2]} is not divisible by 2**{level}; "
-                         f"use a window size that is a multiple of {2 ** level}")
+    if level < 1 or w.shape[1] % (2**level) or w.shape[2] % (2**level):
+        raise InputError(
+            f"window size {w.shape[1]}x{w.shape[2]} is not divisible by 2**{level}; "
+            f"use a window size that is a multiple of {2**level}"
+        )
     nodes: list[tuple[str, np.ndarray]] = [("", w)]
     for _ in range(level):
         nxt = []
@@ -155,8 +157,14 @@ def _band_range(path: str) -> tuple[float, float]:
     return -0.25 * gain, 0.25 * gain
 
 
-def fs1_features(windows: np.ndarray, *, level: int = 1, levels: int = 16, distances: tuple[int, ...] = (1,),
-                 wavelet: str = "haar") -> np.ndarray:
+def fs1_features(
+    windows: np.ndarray,
+    *,
+    level: int = 1,
+    levels: int = 16,
+    distances: tuple[int, ...] = (1,),
+    wavelet: str = "haar",
+) -> np.ndarray:
     """FS1: GLCM energy, entropy, contrast and correlation of each wavelet-packet sub-band.
 
     Parameters
@@ -184,8 +192,9 @@ def fs1_features(windows: np.ndarray, *, level: int = 1, levels: int = 16, dista
     return np.concatenate(feats, axis=1)
 
 
-def fs2_features(windows: np.ndarray, *, level: int = 3, wavelet: str = "haar",
-                 log: bool = True) -> np.ndarray:
+def fs2_features(
+    windows: np.ndarray, *, level: int = 3, wavelet: str = "haar", log: bool = True
+) -> np.ndarray:
     """FS2: energies (mean squared coefficient) of the leaves of a wavelet-packet decomposition.
 
     Parameters
@@ -242,8 +251,9 @@ def color_features(windows_rgb: np.ndarray) -> np.ndarray:
     return np.concatenate([w.mean(axis=(1, 2)), w.std(axis=(1, 2))], axis=1)
 
 
-def fractal_signature(gray: np.ndarray, *, sizes: tuple[int, ...] = (7, 9, 11), levels: int = 3,
-                      wavelet: str = "haar") -> np.ndarray:
+def fractal_signature(
+    gray: np.ndarray, *, sizes: tuple[int, ...] = (7, 9, 11), levels: int = 3, wavelet: str = "haar"
+) -> np.ndarray:
     """Per-pixel fractal-dimension signature of the H, D and V wavelet detail directions.
 
     A stationary (undecimated) ``levels``-level wavelet transform gives detail coefficients ``d_j`` at every
@@ -273,7 +283,7 @@ def fractal_signature(gray: np.ndarray, *, sizes: tuple[int, ...] = (7, 9, 11), 
     if levels < 2:
         raise InputError(f"fractal signature needs at least 2 wavelet levels, got {levels}")
     H, W = g.shape
-    m = 2 ** levels
+    m = 2**levels
     ph, pw = (-H) % m, (-W) % m
     gp = np.pad(g, ((0, ph), (0, pw)), mode="reflect") if (ph or pw) else g
     coeffs = pywt.swt2(gp, wavelet, level=levels, trim_approx=False)
@@ -286,15 +296,17 @@ def fractal_signature(gray: np.ndarray, *, sizes: tuple[int, ...] = (7, 9, 11), 
         if s < 1:
             raise InputError(f"fractal signature window sizes must be positive, got {sizes}")
         for k, di in enumerate((0, 2, 1)):  # pywt order is (H, V, D); output order H, D, V
-            logs = np.stack([np.log2(uniform_filter(d[di] ** 2, size=s, mode="reflect") + 1e-12)
-                             for d in details], axis=0)[:, :H, :W]
+            logs = np.stack(
+                [np.log2(uniform_filter(d[di] ** 2, size=s, mode="reflect") + 1e-12) for d in details], axis=0
+            )[:, :H, :W]
             beta = np.tensordot(jc, logs - logs.mean(axis=0), axes=(0, 0)) / float((jc * jc).sum())
             out[..., k] += 3.0 - (beta / 2.0 - 1.0)
     return out / len(sizes)
 
 
-def texture_window_features(gray: np.ndarray, *, window: int,
-                            sizes: tuple[int, ...] = (7, 9, 11)) -> np.ndarray:
+def texture_window_features(
+    gray: np.ndarray, *, window: int, sizes: tuple[int, ...] = (7, 9, 11)
+) -> np.ndarray:
     """Mean and standard deviation over each window of the per-pixel fractal signature (6 features)."""
     from .windows import extract_windows
 

@@ -66,8 +66,10 @@ def window_shape(shape: tuple[int, ...], window: int) -> tuple[int, int]:
     w = check_window(window)
     rows, cols = int(shape[0]) // w, int(shape[1]) // w
     if rows == 0 or cols == 0:
-        raise InputError(f"image of {shape[0]}x{shape[1]} pixels is smaller than one {w}x{w} window; "
-                         f"use a smaller --window")
+        raise InputError(
+            f"image of {shape[0]}x{shape[1]} pixels is smaller than one {w}x{w} window; "
+            f"use a smaller --window"
+        )
     return rows, cols
 
 
@@ -134,8 +136,9 @@ def pixels_to_windows(values: np.ndarray, window: int = 32) -> np.ndarray:
     return wins.mean(axis=(1, 2))
 
 
-def window_labels(mask: np.ndarray, *, window: int = 32, n_classes: int, ignore: int = 255,
-                  min_labelled: float = 0.5) -> np.ndarray:
+def window_labels(
+    mask: np.ndarray, *, window: int = 32, n_classes: int, ignore: int = 255, min_labelled: float = 0.5
+) -> np.ndarray:
     """Truth of each window: the majority label of its labelled pixels.
 
     Parameters
@@ -162,8 +165,10 @@ def window_labels(mask: np.ndarray, *, window: int = 32, n_classes: int, ignore:
     bad = (m != ignore) & ((m < 0) | (m >= n_classes))
     if bad.any():
         vals = sorted({int(v) for v in np.unique(m[bad])})[:5]
-        raise InputError(f"label mask holds unknown label values {vals}; valid values are 0..{n_classes - 1} "
-                         f"and {ignore} (unlabelled)")
+        raise InputError(
+            f"label mask holds unknown label values {vals}; valid values are 0..{n_classes - 1} "
+            f"and {ignore} (unlabelled)"
+        )
     wins = extract_windows(m, window).reshape(-1, int(window) * int(window))
     labelled = wins != ignore
     frac = labelled.mean(axis=1)

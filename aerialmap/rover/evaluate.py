@@ -1,0 +1,389 @@
+"""Tool functions of the rover image path: evaluate a feature set and classifier on labelled images, and
+classify new images into class and cost grids (with a planned route over the window grid).
+
+These are the jobs behind ``aerialmap rover evaluate`` and ``aerialmap rover classify``; the CLI only parses
+arguments. Window truth is the majority label of a window's labelled pixels when at least half of its pixels
+are labelled (:func:`aerialmap.rover.windows.window_labels`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..classify.metrics import metrics_dict
+from ..errors import ConfigError, LabelError, NoPathFound, OutputExistsError
+from ..io.preview import confusion_preview, cost_preview
+from ..util import write_json_atomic
+from .features import FeatureConfig, window_features
+from .labels import LabelSet, load_label_set, pair_images_masks, read_image, read_mask
+from .model import RoverModel, load_model, make_classifier, save_model
+from .plots import overlay_preview, roc_curves, roc_preview
+from .windows import window_grid, window_labels, window_shape
+
+log = logging.getLogger(__name__)
+
+EXCLUDED = -2  # windows of classes left out of an evaluation (never used, not even as unlabelled rows)
+DEFAULT_VEHICLE = Path(__file__).resolve().parents[1] / "configs" / "rover" / "vehicle_rover.yaml"
+
+
+@dataclass
+class WindowData:
+    """Window features and truth of a set of labelled images."""
+
+    X: np.ndarray  # (n, d)
+    y: np.ndarray  # (n,) class index of the label set, -1 without truth
+    image: np.ndarray  # (n,) index of the image each window comes from
+    names: list[str]  # image file names
+
+
+@dataclass(frozen=True)
+class Target:
+    """The classes an evaluation predicts and how label-set classes map onto them."""
+
+    names: list[str]
+    colors: list[str]
+    navigable: list[bool]
+    lut: np.ndarray  # label-set class index -> target index, EXCLUDED for left-out classes
+    kind: str
+
+
+def make_target(labels: LabelSet, *, target: str = "classes", classes: list[str] | None = None) -> Target:
+    """Target classes: the label set's classes (optionally a subset) or ``navigable`` / ``not_navigable``."""
+    k = len(labels.classes)
+    keep = list(range(k)) if not classes else [labels.index(c) for c in classes]
+    if target == "navigable":
+        lut = np.full(k, EXCLUDED, dtype=np.int64)
+        for i in keep:
+            lut[i] = 0 if labels.classes[i].navigable else 1
+        return Target(["navigable", "not_navigable"], ["#7fbf5f", "#b0302a"], [True, False], lut, target)
+    if target != "classes":
+        raise ConfigError(f"unknown target '{target}'; use 'classes' or 'navigable'")
+    lut = np.full(k, EXCLUDED, dtype=np.int64)
+    lut[keep] = np.arange(len(keep))
+    return Target(
+        [labels.classes[i].name for i in keep],
+        [labels.classes[i].color for i in keep],
+        [labels.classes[i].navigable for i in keep],
+        lut,
+        target,
+    )
+
+
+def map_truth(y: np.ndarray, target: Target) -> np.ndarray:
+    """Label-set window truth -> target indices (``-1`` stays unlabelled, left-out classes become
+    ``EXCLUDED``)."""
+    y = np.asarray(y, dtype=np.int64)
+    return np.where(y >= 0, target.lut[np.clip(y, 0, None)], y)
+
+
+def load_windows(pairs: list[tuple[Path, Path]], labels: LabelSet, features: FeatureConfig) -> WindowData:
+    """Read image/mask pairs and compute every window's features and truth.
+
+    Raises
+    ------
+    InputError
+        An image cannot be read, a mask does not match its image's size or holds an unknown label.
+    """
+    Xs, ys, ids, names = [], [], [], []
+    ignore = 255 if labels.ignore is None else labels.ignore
+    for i, (im_path, mask_path) in enumerate(pairs):
+        img = read_image(im_path)
+        mask = read_mask(mask_path, labels, shape=img.shape)
+        Xs.append(window_features(img, features))
+        ys.append(window_labels(mask, window=features.window, n_classes=len(labels.classes), ignore=ignore))
+        ids.append(np.full(len(ys[-1]), i, dtype=np.int64))
+        names.append(Path(im_path).name)
+    if not Xs:
+        raise LabelError("no labelled images given; give folders of images and masks of the same names")
+    return WindowData(np.concatenate(Xs), np.concatenate(ys), np.concatenate(ids), names)
+
+
+def fit_classifier(X: np.ndarray, y: np.ndarray, *, classifier: str, classes: list[str], seed: int = 0):
+    """Fit a classifier on target-index labels (``-1`` rows are unlabelled: only k-means uses them)."""
+    keep = y != EXCLUDED
+    Xf, yf = X[keep], y[keep]
+    if classifier != "kmeans":
+        Xf, yf = Xf[yf >= 0], yf[yf >= 0]
+    present = np.unique(yf[yf >= 0])
+    if present.size < 2:
+        raise LabelError(
+            f"training windows hold {present.size} class(es); need labelled windows of at least two "
+            f"classes (check the masks, --classes and --window)"
+        )
+    model = make_classifier(classifier, classes, seed=seed)
+    return model.fit(Xf, yf)
+
+
+def evaluate_windows(model, X: np.ndarray, y: np.ndarray, target: Target) -> tuple[dict, np.ndarray]:
+    """Metrics (keys of ``metrics.json``) of a fitted classifier on the windows with truth, and the
+    posteriors of those windows."""
+    keep = y >= 0
+    proba = model.predict_proba(X[keep])
+    pred = np.argmax(proba, axis=1)
+    m = metrics_dict(y[keep], pred, target.names)
+    curves = roc_curves(proba, y[keep], target.names)
+    m["roc_auc"] = {k: round(float(v[2]), 4) for k, v in curves.items()}
+    return m, proba
+
+
+def _check_out(out: Path, overwrite: bool, names: list[str]) -> None:
+    existing = [n for n in names if (out / n).exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(f"{out / existing[0]} exists; pass --overwrite or choose another --out")
+
+
+def evaluate_pairs(
+    train_pairs: list[tuple[Path, Path]],
+    test_pairs: list[tuple[Path, Path]],
+    *,
+    labels: str | LabelSet = "ai4mars",
+    features: FeatureConfig | None = None,
+    classifier: str = "svm",
+    target: str = "classes",
+    classes: list[str] | None = None,
+    seed: int = 0,
+    out: str | Path | None = None,
+    overwrite: bool = False,
+) -> dict:
+    """Train on the windows of ``train_pairs``, test on those of ``test_pairs``.
+
+    Parameters
+    ----------
+    train_pairs, test_pairs : list of (image path, mask path)
+    labels : str or LabelSet
+        Label set name (``ai4mars``, ``marsdata``) or object.
+    features : FeatureConfig
+        Window size, feature sets and context (default: all sets, 32-pixel windows).
+    classifier : {"kmeans", "mog", "svm", "mlp"}
+    target : {"classes", "navigable"}
+    classes : list of str, optional
+        Evaluate only these classes of the label set (windows of the others are left out of training and
+        test).
+    out : path, optional
+        Folder for ``metrics.json``, ``roc.png``, ``confusion.png`` and ``model.joblib`` (+ ``model.json``).
+
+    Returns
+    -------
+    dict
+        The metrics (also written to ``out/metrics.json``).
+    """
+    ls = load_label_set(labels) if isinstance(labels, str) else labels
+    fc = features or FeatureConfig()
+    tgt = make_target(ls, target=target, classes=classes)
+    outp = Path(out) if out is not None else None
+    if outp is not None:
+        _check_out(outp, overwrite, ["metrics.json", "model.joblib"])
+    train = load_windows(train_pairs, ls, fc)
+    test = load_windows(test_pairs, ls, fc)
+    ytr, yte = map_truth(train.y, tgt), map_truth(test.y, tgt)
+    log.info(
+        "rover evaluate: %d training windows (%d labelled), %d test windows with truth",
+        len(ytr),
+        int((ytr >= 0).sum()),
+        int((yte >= 0).sum()),
+    )
+    model = fit_classifier(train.X, ytr, classifier=classifier, classes=tgt.names, seed=seed)
+    metrics, proba = evaluate_windows(model, test.X, yte, tgt)
+    metrics.update(
+        {
+            "classifier": classifier,
+            "features": fc.features,
+            "window": fc.window,
+            "context": fc.context,
+            "label_set": ls.name,
+            "target": tgt.kind,
+            "train_images": len(train.names),
+            "test_images": len(test.names),
+            "train_windows": int((ytr >= 0).sum()),
+            "unlabelled_train_windows": int((ytr == -1).sum()),
+            "train_counts": {n: int((ytr == i).sum()) for i, n in enumerate(tgt.names)},
+            "test_counts": {n: int((yte == i).sum()) for i, n in enumerate(tgt.names)},
+        }
+    )
+    if outp is not None:
+        outp.mkdir(parents=True, exist_ok=True)
+        rm = RoverModel(
+            classifier=model,
+            classifier_name=classifier,
+            class_names=tgt.names,
+            colors=tgt.colors,
+            navigable=tgt.navigable,
+            features=fc,
+            label_set=ls.name,
+            target=tgt.kind,
+            extra={"train": {"images": train.names, "windows": metrics["train_windows"]}},
+        )
+        save_model(outp / "model.joblib", rm)
+        keep = yte >= 0
+        title = f"{classifier} on {fc.features}{' + context' if fc.context else ''}"
+        roc_preview(
+            outp / "roc.png",
+            roc_curves(proba, yte[keep], tgt.names),
+            colors=tgt.colors,
+            title=f"ROC, {title}",
+        )
+        confusion_preview(
+            outp / "confusion.png",
+            np.array(metrics["confusion_percent"], dtype=float),
+            tgt.names,
+            title=f"confusion (%), {title}",
+        )
+        write_json_atomic(outp / "metrics.json", metrics)
+    return metrics
+
+
+def evaluate_tool(
+    train_images: str | Path,
+    train_masks: str | Path,
+    test_images: str | Path,
+    test_masks: str | Path,
+    **options,
+) -> dict:
+    """:func:`evaluate_pairs` on folders of images and masks matched by file stem."""
+    return evaluate_pairs(
+        pair_images_masks(train_images, train_masks), pair_images_masks(test_images, test_masks), **options
+    )
+
+
+# ---------------------------------------------------------------------------------------------- classify
+def classify_image(model: RoverModel, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Class grid ``(rows, cols)`` and posteriors ``(rows, cols, k)`` of an image's windows."""
+    rows, cols = window_shape(np.shape(image), model.features.window)
+    X = window_features(image, model.features)
+    proba = model.classifier.predict_proba(X)
+    return np.argmax(proba, axis=1).reshape(rows, cols), proba.reshape(rows, cols, -1)
+
+
+def _nearest_passable(cost: np.ndarray, row: int, col: int) -> tuple[int, int] | None:
+    ok = np.isfinite(cost)
+    if not ok.any():
+        return None
+    rr, cc = np.nonzero(ok)
+    d = (rr - row) ** 2 * 4 + (cc - col) ** 2  # prefer staying in the same row
+    i = int(np.argmin(d))
+    return int(rr[i]), int(cc[i])
+
+
+def plan_on_grid(
+    cost: np.ndarray,
+    *,
+    cell_size: float,
+    planner: str = "wavefront",
+    start: tuple[int, int] | None = None,
+    goal: tuple[int, int] | None = None,
+) -> dict:
+    """Plan over a window cost grid with a planner of :mod:`aerialmap.plan` (default start: bottom-centre
+    window, the rover's position; goal: top-centre window). Start and goal move to the nearest passable
+    window.
+
+    Returns
+    -------
+    dict
+        ``path`` (list of [row, col]), ``cost``, ``start``, ``goal``, ``planner``; or ``error`` with the
+        reason.
+    """
+    from ..plan.registry import get_planner
+
+    rows, cols = cost.shape
+    s0 = start if start is not None else (rows - 1, cols // 2)
+    g0 = goal if goal is not None else (0, cols // 2)
+    s = _nearest_passable(cost, *s0)
+    g = _nearest_passable(cost, *g0)
+    if s is None or g is None:
+        return {"planner": planner, "error": "every window is impassable"}
+    try:
+        path, total = get_planner(planner)(cost, s, g, cell_size=cell_size)
+    except NoPathFound as err:
+        return {"planner": planner, "start": list(s), "goal": list(g), "error": str(err)}
+    return {
+        "planner": planner,
+        "start": list(s),
+        "goal": list(g),
+        "cost": float(total),
+        "path": np.asarray(path).tolist(),
+    }
+
+
+def classify_tool(
+    images: list[str | Path],
+    *,
+    model: str | Path,
+    out: str | Path,
+    vehicle: str | Path | None = None,
+    gsd: float | None = None,
+    planner: str | None = "wavefront",
+    overwrite: bool = False,
+) -> list[dict]:
+    """Classify rover images window by window; write class and cost grids, previews and a summary.
+
+    For each image ``<stem>``: ``<stem>_classes.tif`` (uint8 class grid, no CRS; cell = one window),
+    ``<stem>_cost.tif`` (cost per metre from the vehicle profile), ``<stem>_preview.png`` (image with
+    classes and the planned path) and ``<stem>_cost.png``. ``summary.json`` lists class fractions and routes.
+
+    Parameters
+    ----------
+    images : list of paths
+    model : path
+        ``model.joblib`` written by :func:`evaluate_pairs`.
+    out : path
+        Output folder.
+    vehicle : str or path, optional
+        Vehicle profile name or YAML (default: ``configs/rover/vehicle_rover.yaml``).
+    gsd : float, optional
+        Ground sampling distance (m / pixel); cell sizes are then in metres.
+    planner : str or None
+        Planner of :mod:`aerialmap.plan.registry` used from the bottom-centre to the top-centre window;
+        None skips planning.
+    """
+    from ..cost import cost_from_classes, load_vehicle
+    from ..io.raster import write_class_raster, write_cost_raster
+
+    rm = load_model(model)
+    profile = load_vehicle(str(vehicle) if vehicle is not None else str(DEFAULT_VEHICLE))
+    outp = Path(out)
+    stems = [Path(p).stem for p in images]
+    _check_out(outp, overwrite, [f"{s}_classes.tif" for s in stems] + ["summary.json"])
+    outp.mkdir(parents=True, exist_ok=True)
+    results = []
+    for p, stem in zip(images, stems, strict=True):
+        img = read_image(p)
+        cls, proba = classify_image(rm, img)
+        grid = window_grid(img.shape, window=rm.features.window, gsd=gsd)
+        cost = cost_from_classes(cls, rm.class_names, profile, cell_size=grid.cell_size, probabilities=proba)
+        write_class_raster(
+            outp / f"{stem}_classes.tif",
+            cls,
+            grid,
+            rm.class_names,
+            rm.colors,
+            tags={"source_image": Path(p).name, "window": rm.features.window},
+        )
+        write_cost_raster(outp / f"{stem}_cost.tif", cost, grid, tags={"vehicle": profile.name})
+        route = plan_on_grid(cost, cell_size=grid.cell_size, planner=planner) if planner else {}
+        path_rc = np.asarray(route["path"]) if route.get("path") else None
+        overlay_preview(
+            outp / f"{stem}_preview.png",
+            img,
+            cls,
+            window=rm.features.window,
+            names=rm.class_names,
+            colors=rm.colors,
+            title=f"{rm.classifier_name} classes",
+            path_rc=path_rc,
+        )
+        cost_preview(
+            outp / f"{stem}_cost.png",
+            cost,
+            title=f"cost ({profile.name})",
+            paths=[path_rc] if path_rc is not None else None,
+        )
+        frac = {n: round(float(np.mean(cls == i)), 4) for i, n in enumerate(rm.class_names)}
+        results.append({"image": str(p), "grid": grid.to_dict(), "class_fractions": frac, "route": route})
+    write_json_atomic(
+        outp / "summary.json", {"model": str(model), "vehicle": profile.name, "images": results}
+    )
+    return results

@@ -1,0 +1,162 @@
+"""Trained rover models: the classifier factory, and saving / loading a model with all needed to apply it.
+
+A model file (``*.joblib``) holds the fitted classifier (scikit-learn objects; the MLP's torch weights as a
+state dict) and a metadata dictionary; the same metadata is written beside it as ``<model>.json`` for people
+and tools. Metadata: format version, class names and colours, navigability per class, the label set and
+target the model was trained for, the feature configuration (window size, feature sets, context), feature
+names, classifier name and parameters, library versions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..classify.base import Classifier
+from ..errors import ConfigError, MissingPathError, ModelError
+from ..util import atomic_path, write_json_atomic
+from .features import FeatureConfig, feature_names
+
+FORMAT = "aerialmap-rover-model"
+FORMAT_VERSION = 1
+CLASSIFIERS = ("kmeans", "mog", "svm", "mlp")
+
+
+def make_classifier(name: str, classes: list[str], *, seed: int = 0) -> Classifier:
+    """A fresh classifier following :class:`aerialmap.classify.base.Classifier`.
+
+    Parameters
+    ----------
+    name : {"kmeans", "mog", "svm", "mlp"}
+    classes : list of str
+    seed : int
+    """
+    if name == "kmeans":
+        from .kmeans import SemiSupervisedKMeans
+
+        return SemiSupervisedKMeans(classes, seed=seed)
+    if name == "mog":
+        from .mog import MoGClassifier
+
+        return MoGClassifier(classes, seed=seed)
+    if name == "svm":
+        from .svm import SVMClassifier
+
+        return SVMClassifier(classes, seed=seed)
+    if name == "mlp":
+        from .mlp import MLPClassifier
+
+        return MLPClassifier(classes, seed=seed)
+    raise ConfigError(f"unknown classifier '{name}'; use one of {', '.join(CLASSIFIERS)}")
+
+
+@dataclass
+class RoverModel:
+    """A fitted classifier with the metadata needed to apply it to new rover images."""
+
+    classifier: Classifier
+    classifier_name: str
+    class_names: list[str]
+    colors: list[str]
+    navigable: list[bool]
+    features: FeatureConfig
+    label_set: str
+    target: str = "classes"
+    extra: dict = field(default_factory=dict)
+
+    def metadata(self) -> dict:
+        import sklearn
+        import torch
+
+        from .. import __version__
+
+        params = {}
+        for key in ("best_params_", "cv_score_", "n_iter_"):
+            if hasattr(self.classifier, key):
+                params[key.rstrip("_")] = getattr(self.classifier, key)
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "classifier": self.classifier_name,
+            "classifier_params": params,
+            "classes": self.class_names,
+            "colors": self.colors,
+            "navigable": self.navigable,
+            "label_set": self.label_set,
+            "target": self.target,
+            "features": self.features.model_dump(mode="json"),
+            "feature_names": feature_names(self.features),
+            "versions": {
+                "aerialmap": __version__,
+                "numpy": np.__version__,
+                "sklearn": sklearn.__version__,
+                "torch": torch.__version__,
+            },
+            **self.extra,
+        }
+
+
+def save_model(path: str | Path, model: RoverModel) -> Path:
+    """Write ``path`` (joblib) and ``path`` with suffix ``.json`` (metadata), atomically."""
+    import joblib
+
+    p = Path(path)
+    meta = model.metadata()
+    with atomic_path(p) as tmp:
+        joblib.dump({"metadata": meta, "classifier": model.classifier}, tmp, compress=3)
+    write_json_atomic(p.with_suffix(".json"), meta)
+    return p
+
+
+def load_model(path: str | Path) -> RoverModel:
+    """Read a model written by :func:`save_model`.
+
+    Raises
+    ------
+    MissingPathError
+        The file does not exist.
+    ModelError
+        The file is not a rover model or was written by an incompatible format version.
+    """
+    import joblib
+
+    p = Path(path)
+    if not p.is_file():
+        raise MissingPathError(
+            f"model not found: {p} (train one with 'aerialmap rover evaluate ... --out DIR', "
+            f"which writes DIR/model.joblib)"
+        )
+    try:
+        blob = joblib.load(p)
+    except Exception as err:  # unpickling failures come in many types
+        raise ModelError(
+            f"cannot read model {p}: {type(err).__name__}; is it a rover model.joblib?"
+        ) from None
+    meta = blob.get("metadata") if isinstance(blob, dict) else None
+    if not meta or meta.get("format") != FORMAT:
+        raise ModelError(f"{p} is not an aerialmap rover model (no '{FORMAT}' metadata)")
+    if int(meta.get("format_version", 0)) > FORMAT_VERSION:
+        raise ModelError(f"{p} was written by a newer aerialmap (format {meta['format_version']}); upgrade")
+    extra = {k: v for k, v in meta.items() if k in ("train", "metrics_summary")}
+    return RoverModel(
+        classifier=blob["classifier"],
+        classifier_name=meta["classifier"],
+        class_names=list(meta["classes"]),
+        colors=list(meta["colors"]),
+        navigable=[bool(v) for v in meta["navigable"]],
+        features=FeatureConfig.model_validate(meta["features"]),
+        label_set=meta["label_set"],
+        target=meta.get("target", "classes"),
+        extra=extra,
+    )
+
+
+def model_summary(path: str | Path) -> dict:
+    """The JSON metadata of a saved model (without loading the classifier)."""
+    p = Path(path).with_suffix(".json")
+    if not p.is_file():
+        raise MissingPathError(f"model metadata not found: {p}")
+    return json.loads(p.read_text())

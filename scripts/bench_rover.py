@@ -1,0 +1,181 @@
+"""Rover benchmark: the ai4mars table of docs/rover.md, the fusion comparison, and feature timings.
+
+Usage::
+
+    .venv/bin/python scripts/bench_rover.py [--data ../shared/data/images/ai4mars] [--out bench_rover]
+
+* ai4mars: images sorted by name, even positions train and odd positions test (54 / 54); every feature set
+  (fs1, fs2, fs3, color, texture, all; with and without 3x3 context) x every classifier (kmeans, mog, svm,
+  mlp), over soil / bedrock / sand windows, plus k-means into navigable / not navigable. Features are computed
+  once (all sets) and sliced by column name.
+* fusion: the embedded multi-sensor scenes (aerialmap.rover.scenes), every single sensor vs the three fusions.
+* timings: the vectorised GLCM of aerialmap.rover.texture against scikit-image's graycomatrix + graycoprops
+per
+  window, as a ratio measured in this process.
+
+Writes ``<out>/ai4mars.json``, ``<out>/ai4mars_table.md``, ``<out>/fusion.json`` and prints the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aerialmap.rover.evaluate import evaluate_windows, fit_classifier, load_windows, make_target, map_truth
+from aerialmap.rover.features import FEATURE_SETS, FeatureConfig, feature_names
+from aerialmap.rover.labels import load_label_set, pair_images_masks
+
+ROOT = Path(__file__).resolve().parents[1]
+CLASSIFIERS = ("kmeans", "mog", "svm", "mlp")
+
+
+def _columns(names: list[str], sets: list[str], context: bool) -> np.ndarray:
+    pick = [i for i, n in enumerate(names) if n.split("_")[0] in sets]
+    if context:
+        pick += [i for i, n in enumerate(names) if n.startswith("ctx_") and n.split("_")[1] in sets]
+    return np.array(sorted(pick))
+
+
+def bench_ai4mars(data: Path) -> dict:
+    ls = load_label_set("ai4mars")
+    pairs = pair_images_masks(data / "images", data / "masks")
+    train, test = pairs[0::2], pairs[1::2]
+    fc = FeatureConfig(features="all", context=True)
+    t0 = time.perf_counter()
+    tr = load_windows(train, ls, fc)
+    te = load_windows(test, ls, fc)
+    t_feat = time.perf_counter() - t0
+    names = feature_names(fc)
+    rows = []
+    for target, classes in (
+        ("classes", ["soil", "bedrock", "sand"]),
+        ("navigable", ["soil", "bedrock", "sand"]),
+    ):
+        tgt = make_target(ls, target=target, classes=classes)
+        ytr, yte = map_truth(tr.y, tgt), map_truth(te.y, tgt)
+        for context in (False, True):
+            for fs in [*FEATURE_SETS, "all"]:
+                sets = list(FEATURE_SETS) if fs == "all" else [fs]
+                cols = _columns(names, sets, context)
+                for clf in CLASSIFIERS:
+                    if target == "navigable" and clf != "kmeans":
+                        continue
+                    t = time.perf_counter()
+                    model = fit_classifier(tr.X[:, cols], ytr, classifier=clf, classes=tgt.names, seed=0)
+                    m, _ = evaluate_windows(model, te.X[:, cols], yte, tgt)
+                    rows.append(
+                        {
+                            "target": target,
+                            "features": fs,
+                            "context": context,
+                            "classifier": clf,
+                            "per_class": m["per_class_accuracy"],
+                            "mean": m["mean_class_accuracy"],
+                            "overall": m["overall_accuracy"],
+                            "kappa": m["kappa"],
+                            "auc": m["roc_auc"],
+                            "seconds": round(time.perf_counter() - t, 2),
+                        }
+                    )
+                    logging.info("%s %s ctx=%s %s: %.1f", target, fs, context, clf, m["mean_class_accuracy"])
+    return {
+        "train_images": len(train),
+        "test_images": len(test),
+        "feature_seconds": round(t_feat, 2),
+        "train_windows": int(
+            (map_truth(tr.y, make_target(ls, classes=["soil", "bedrock", "sand"])) >= 0).sum()
+        ),
+        "test_counts": {n: int((te.y == i).sum()) for i, n in enumerate(ls.names)},
+        "rows": rows,
+    }
+
+
+def table(res: dict) -> str:
+    lines = [
+        "| features | context | classifier | soil | bedrock | sand | mean | kappa |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        if r["target"] != "classes":
+            continue
+        pc = r["per_class"]
+        lines.append(
+            f"| {r['features']} | {'yes' if r['context'] else 'no'} | {r['classifier']} | "
+            f"{pc.get('soil', float('nan')):.1f} | {pc.get('bedrock', float('nan')):.1f} | "
+            f"{pc.get('sand', float('nan')):.1f} | **{r['mean']:.1f}** | {r['kappa']:.3f} |"
+        )
+    lines += [
+        "",
+        "| features | context | k-means navigable | not navigable | mean |",
+        "|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        if r["target"] == "navigable":
+            pc = r["per_class"]
+            lines.append(
+                f"| {r['features']} | {'yes' if r['context'] else 'no'} | {pc.get('navigable', 0):.1f} | "
+                f"{pc.get('not_navigable', 0):.1f} | {r['mean']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def bench_glcm(n: int = 2000) -> dict:
+    from skimage.feature import graycomatrix, graycoprops
+
+    from aerialmap.rover.texture import glcm, glcm_props, quantize
+
+    rng = np.random.default_rng(0)
+    q = quantize(rng.random((n, 32, 32)), levels=16, lo=0, hi=1)
+    t = time.perf_counter()
+    ours = glcm_props(glcm(q, levels=16, distances=(1,)))
+    t_ours = time.perf_counter() - t
+    t = time.perf_counter()
+    angles = [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4]
+    ref = []
+    for w in q.astype(np.uint8):
+        p = graycomatrix(w, [1], angles, levels=16, symmetric=True, normed=True).mean(axis=3, keepdims=True)
+        ref.append([graycoprops(p, "contrast")[0, 0]])
+    t_ref = time.perf_counter() - t
+    assert np.allclose(np.array(ref)[:, 0], ours[:, 0, 2])
+    return {
+        "windows": n,
+        "vectorised_s": round(t_ours, 3),
+        "skimage_s": round(t_ref, 3),
+        "speedup": round(t_ref / t_ours, 1),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "images" / "ai4mars")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench_rover")
+    ap.add_argument("--skip-ai4mars", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    g = bench_glcm()
+    print(
+        f"GLCM (2000 windows 32x32, 16 levels): vectorised {g['vectorised_s']} s, skimage "
+        f"{g['skimage_s']} s, ratio {g['speedup']}x"
+    )
+    from aerialmap.rover.demo import fusion_benchmark
+
+    fus = fusion_benchmark(seed=0)
+    (args.out / "fusion.json").write_text(json.dumps(fus, indent=2))
+    print(fus["text"])
+    if not args.skip_ai4mars and args.data.is_dir():
+        res = bench_ai4mars(args.data)
+        res["glcm"] = g
+        (args.out / "ai4mars.json").write_text(json.dumps(res, indent=2))
+        md = table(res)
+        (args.out / "ai4mars_table.md").write_text(md + "\n")
+        print(md)
+
+
+if __name__ == "__main__":
+    main()
