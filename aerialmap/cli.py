@@ -29,6 +29,9 @@ app = typer.Typer(
 def _root(verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug).")):
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if verbose < 2:
+        # laspy logs decoding failures that aerialmap reports itself as one clear error line
+        logging.getLogger("laspy").setLevel(logging.CRITICAL)
 
 
 def _register_all() -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,11 +92,34 @@ def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = No
         labels.append(truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path))
     common = _common_names(cubes)
     cubes = [c.select(common) for c in cubes]
-    model = train_cell_model(cubes, labels, classes.names, class_colors=classes.colors, config=config.model,
+    names, colors = classes.names, classes.colors
+    if labels_path is None:
+        # a generic ASPRS mapping lists classes a survey may not have (water...): train on those present
+        labels, keep = drop_absent_classes(labels, cubes, len(names))
+        if len(keep) < len(names):
+            absent = [n for i, n in enumerate(names) if i not in keep]
+            warnings.warn(f"class(es) {', '.join(absent)} have no cells in the training data and are left out "
+                          f"of the model", stacklevel=2)
+            names, colors = [names[i] for i in keep], [colors[i] for i in keep]
+    model = train_cell_model(cubes, labels, names, class_colors=colors, config=config.model,
                              feature_config=config.features, progress=progress)
     model.info["trained_on"] = [str(p) for p in las_paths]
     model.save(out_model)
     return model
+
+
+def drop_absent_classes(labels: list[np.ndarray], cubes: list[FeatureCube], n_classes: int
+                        ) -> tuple[list[np.ndarray], list[int]]:
+    """Renumber labels to the classes that have valid labelled cells; returns the labels and kept indices."""
+    counts = np.zeros(n_classes, dtype=np.int64)
+    for lab, cube in zip(labels, cubes):
+        m = (lab >= 0) & cube.valid
+        counts += np.bincount(lab[m].astype(np.int64), minlength=n_classes)[:n_classes]
+    keep = [i for i in range(n_classes) if counts[i] > 0]
+    remap = np.full(n_classes + 1, -1, dtype=np.int16)
+    remap[keep] = np.arange(len(keep))
+    out = [np.where(lab >= 0, remap[np.clip(lab, 0, n_classes - 1)], -1).astype(np.int16) for lab in labels]
+    return out, keep
 
 
 def _common_names(cubes: list[FeatureCube]) -> list[str]:
