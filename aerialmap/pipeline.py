@@ -147,6 +147,42 @@ def classify_cloud(cloud: PointCloud, model: CellModel, *, grid: Grid | None = N
     return classes, probs, cube
 
 
+def model_halo_m(model: CellModel) -> float:
+    """Border (metres) a tile needs from its neighbours so its classes equal those of a whole-survey run.
+
+    The feature windows and neighbourhoods (``FeatureConfig.halo_m``) plus, for every context iteration, one
+    more context window (each iteration's neighbour mean reaches ``context_window // 2`` cells further).
+    """
+    fc = model.feature_config
+    ctx_cells = (model.context_window // 2) * model.context_iterations
+    # window features of the cells used by the context means must be exact too: add the feature halo once
+    return fc.halo_m() + (ctx_cells + 1) * fc.cell_size
+
+
+def tile_grid(bounds: tuple[float, float, float, float], cell_size: float, crs: str | None) -> Grid:
+    """Grid of a tile from its header bounds (on the global lattice; neighbouring tiles share edges)."""
+    return Grid.from_bounds(*bounds, cell_size, crs)
+
+
+def classify_tile(cloud: PointCloud, tile: Grid, model: CellModel, *, halo_m: float | None = None,
+                  timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
+    """Classify one tile from its points plus a halo of its neighbours' points, cropped to ``tile``.
+
+    ``cloud`` holds the tile's points and every neighbour point within ``halo_m`` (default
+    :func:`model_halo_m`) of the tile; the work grid is ``tile`` padded by the halo, so the result for each
+    cell equals that of classifying the whole survey at once.
+    """
+    halo = model_halo_m(model) if halo_m is None else halo_m
+    pad = int(np.ceil(halo / tile.cell_size))
+    work = tile.pad(pad)
+    inside = work.contains_point(cloud.x, cloud.y)
+    if not inside.all():
+        cloud = cloud.subset(inside)
+    classes, probs, cube = classify_cloud(cloud, model, grid=work, timings=timings)
+    rs, cs = tile.window_in(work)
+    return classes[rs, cs], probs[rs, cs], cube.crop(tile)
+
+
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True) -> dict:
     """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``."""
     from .io.preview import class_preview
