@@ -1,0 +1,339 @@
+"""Planner worker processes: planning never runs in the server process.
+
+The planners' compiled loops hold the GIL, so planning in a thread of the server would stall the event loop
+(and ``/healthz``). Each worker is a spawned process that keeps the cost maps it used (least recently used
+first out) and the D* Lite searches of the sessions placed on it; the server talks to it over a pipe. A
+request that overruns the planning time limit is stopped by ending its worker, which is restarted at once
+(sessions it held are lost and reported as such).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import multiprocessing as mp
+import re
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import AerialmapError
+
+log = logging.getLogger(__name__)
+
+
+class FieldError(AerialmapError, ValueError):
+    """Bad input tied to one request field (sent back by a worker)."""
+
+    def __init__(self, field: str, message: str, code: str = "invalid") -> None:
+        super().__init__(message)
+        self.field = field
+        self.code = code
+
+
+class WorkerUnavailable(AerialmapError, RuntimeError):
+    """No worker could answer: busy past the queue limit, time limit overrun, or a crashed worker."""
+
+    def __init__(self, message: str, code: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+# ================================================================================ worker process side
+class _WorkerState:
+    def __init__(self, maps_per_worker: int) -> None:
+        self.maps: OrderedDict[tuple, tuple[np.ndarray, Any]] = OrderedDict()
+        self.maps_per_worker = maps_per_worker
+        self.sessions: dict[str, dict] = {}
+
+    def cost_map(self, key: tuple) -> tuple[np.ndarray, Any]:
+        from ..io.raster import read_cost_raster
+
+        if key in self.maps:
+            self.maps.move_to_end(key)
+            return self.maps[key]
+        cost, grid, _ = read_cost_raster(key[0])
+        cost.setflags(write=False)
+        self.maps[key] = (cost, grid)
+        while len(self.maps) > self.maps_per_worker:
+            self.maps.popitem(last=False)
+        return cost, grid
+
+    # -------------------------------------------------------------------------------------------- ops
+    def op_ping(self, msg: dict) -> dict:
+        return {"pid": _pid(), "sessions": len(self.sessions), "maps": len(self.maps)}
+
+    def op_plan(self, msg: dict) -> dict:
+        from ..errors import NoPathFound, WaypointError
+        from ..plan.route import plan_route
+
+        cost, grid = self.cost_map(msg["map"])
+        try:
+            route = plan_route(cost, grid, msg["waypoints"], planner=msg["planner"])
+        except WaypointError as err:
+            raise FieldError(_waypoint_field(str(err), "waypoints"), str(err), "bad_waypoint") from None
+        except NoPathFound as err:
+            raise FieldError("waypoints", str(err), "no_path") from None
+        except ImportError as err:
+            raise FieldError("planner", f"planner '{msg['planner']}' is not available on this server "
+                             f"({err}); use 'dstar' or 'wavefront'", "planner_unavailable") from None
+        return {"path_xy": route.path_xy, "cost": route.cost, "length_m": route.length_m,
+                "planner": route.planner, "legs": [{"cost": lg.cost, "length_m": lg.length_m}
+                                                   for lg in route.legs]}
+
+    def op_session_open(self, msg: dict) -> dict:
+        from ..errors import WaypointError
+        from ..plan.dstar_lite import DStarLite
+        from ..plan.route import waypoints_to_cells
+
+        cost, grid = self.cost_map(msg["map"])
+        try:
+            cells = waypoints_to_cells(cost, grid, [msg["start"], msg["goal"]])
+        except WaypointError as err:
+            f = _waypoint_field(str(err), "start")
+            field = "goal" if f.endswith("[1]") else "start"
+            text = re.sub(r"^waypoint [12]", field, str(err))
+            raise FieldError(field, text, "bad_waypoint") from None
+        start, goal = tuple(int(v) for v in cells[0]), tuple(int(v) for v in cells[1])
+        d = DStarLite(cost, start, goal, cell_size=grid.cell_size)
+        s = {"dstar": d, "grid": grid, "base": cost, "replans": 0}
+        out = self._session_route(s, "start")
+        self.sessions[msg["sid"]] = s
+        return out
+
+    def op_session_update(self, msg: dict) -> dict:
+        s = self._session(msg["sid"])
+        d = s["dstar"]
+        rows, cols, costs, restore = msg["rows"], msg["cols"], msg["costs"], msg["restore"]
+        if len(rows):
+            costs = np.where(restore, s["base"][rows, cols], costs)
+            d.update_cells(rows, cols, costs)
+        if msg.get("position") is not None:
+            d.move_to(tuple(int(v) for v in msg["position"]))
+        s["replans"] += 1
+        return self._session_route(s, "position")
+
+    def op_session_close(self, msg: dict) -> dict:
+        return {"closed": self.sessions.pop(msg["sid"], None) is not None}
+
+    def _session(self, sid: str) -> dict:
+        if sid not in self.sessions:
+            raise FieldError("id", f"session {sid} is not on its worker (lost in a restart); open a new "
+                             "session", "unknown_session")
+        return self.sessions[sid]
+
+    @staticmethod
+    def _session_route(s: dict, where: str) -> dict:
+        from ..errors import NoPathFound
+        from ..plan.graph import path_length
+
+        d, grid = s["dstar"], s["grid"]
+        if not np.isfinite(d.cost[d.start]):
+            raise FieldError(where, f"the vehicle's cell {d.start} is impassable in the current costs; "
+                             "report a position on passable ground", "bad_waypoint")
+        try:
+            path, total = d.plan()
+        except NoPathFound as err:
+            raise FieldError("goal", str(err), "no_path") from None
+        x, y = grid.cell_to_world(path[:, 0], path[:, 1])
+        return {"path_xy": np.stack([x, y], axis=1), "cost": float(total),
+                "length_m": path_length(path, cell_size=grid.cell_size), "planner": "dstar",
+                "expanded_cells": int(d.last_expanded), "replans": s["replans"],
+                "start_rc": list(d.start), "goal_rc": list(d.goal)}
+
+
+def _pid() -> int:
+    import os
+
+    return os.getpid()
+
+
+def _waypoint_field(message: str, default: str) -> str:
+    m = re.match(r"waypoint (\d+)", message)
+    return f"waypoints[{int(m.group(1)) - 1}]" if m else default
+
+
+def worker_main(conn, maps_per_worker: int) -> None:
+    """Loop of a worker process: one message in, one reply out, until the pipe closes."""
+    logging.basicConfig(level=logging.WARNING)
+    state = _WorkerState(maps_per_worker)
+    try:  # compile / load the planners' kernels before declaring the worker ready
+        from ..grid import Grid
+        from ..plan.route import plan_route
+
+        plan_route(np.ones((4, 4)), Grid(0, 3, 4, 4, 1.0), [(0.5, 0.5), (3.5, 3.5)])
+    except Exception:  # noqa: BLE001 - a broken planner is reported on the first real request
+        log.exception("planner warm-up failed")
+    conn.send(("ready", _pid()))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        op = getattr(state, f"op_{msg.get('op')}", None)
+        try:
+            if op is None:
+                raise FieldError("op", f"unknown worker operation {msg.get('op')!r}")
+            reply = ("ok", op(msg))
+        except FieldError as err:
+            reply = ("field_error", err.field, str(err), err.code)
+        except AerialmapError as err:
+            reply = ("field_error", "body", str(err), type(err).__name__)
+        except Exception as err:  # noqa: BLE001 - reported to the server as an internal error, never raised
+            log.exception("worker operation %s failed", msg.get("op"))
+            reply = ("internal", f"{type(err).__name__}: {err}")
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, OSError):
+            return
+
+
+# ================================================================================ server side
+@dataclass
+class _Worker:
+    index: int
+    proc: Any = None
+    conn: Any = None
+    lock: asyncio.Lock | None = None
+    waiting: int = 0
+    generation: int = 0
+    jobs: int = 0
+
+
+class WorkerPool:
+    """A fixed number of planner processes, each serving one request at a time.
+
+    Parameters
+    ----------
+    n : int
+        Number of worker processes.
+    maps_per_worker : int
+        Cost maps each keeps in memory.
+
+    Notes
+    -----
+    A worker replaced after a time-limit overrun or a crash has a new :meth:`generation`; sessions placed on
+    the old one are gone.
+    """
+
+    def __init__(self, n: int, *, maps_per_worker: int) -> None:
+        self._ctx = mp.get_context("spawn")
+        self._workers = [_Worker(i) for i in range(n)]
+        self._maps_per_worker = maps_per_worker
+        self.restarts = 0
+
+    # -------------------------------------------------------------------------------- lifecycle
+    def _spawn(self, w: _Worker) -> None:
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(target=worker_main, args=(child, self._maps_per_worker), daemon=True,
+                                 name=f"aerialmap-planner-{w.index}")
+        proc.start()
+        child.close()
+        w.proc, w.conn = proc, parent
+        w.generation += 1
+
+    @staticmethod
+    def _wait_ready(w: _Worker, timeout: float) -> None:
+        if not w.conn.poll(timeout):
+            raise WorkerUnavailable(f"planner worker {w.index} did not start within {timeout:.0f} s",
+                                    "worker_start")
+        w.conn.recv()
+
+    async def start(self, *, timeout: float = 180.0) -> None:
+        """Start every worker and wait until all are ready (kernels loaded)."""
+        for w in self._workers:
+            w.lock = asyncio.Lock()
+            self._spawn(w)
+        await asyncio.gather(*(asyncio.to_thread(self._wait_ready, w, timeout) for w in self._workers))
+
+    def _stop(self, w: _Worker) -> None:
+        if w.conn is not None:
+            with contextlib.suppress(OSError):
+                w.conn.close()
+        if w.proc is not None and w.proc.is_alive():
+            w.proc.kill()
+            w.proc.join(5)
+        w.proc = w.conn = None
+
+    async def close(self) -> None:
+        """Stop every worker."""
+        for w in self._workers:
+            self._stop(w)
+
+    def _restart(self, w: _Worker) -> None:
+        self._stop(w)
+        self._spawn(w)
+        self._wait_ready(w, 180.0)
+        self.restarts += 1
+
+    # -------------------------------------------------------------------------------- calls
+    @property
+    def size(self) -> int:
+        return len(self._workers)
+
+    def busy(self) -> int:
+        """Workers computing right now."""
+        return sum(1 for w in self._workers if w.lock is not None and w.lock.locked())
+
+    def pick(self) -> int:
+        """The worker a stateless request should use: an idle one, else the one with the shortest queue."""
+        def load(w: _Worker):
+            return (w.lock.locked() if w.lock else False, w.waiting, w.jobs)
+
+        return min(self._workers, key=load).index
+
+    def generation(self, index: int) -> int:
+        return self._workers[index].generation
+
+    def _roundtrip(self, w: _Worker, msg: dict, timeout: float):
+        w.conn.send(msg)
+        if not w.conn.poll(timeout):
+            log.warning("worker %d overran the %.1f s limit on %s; restarting it", w.index, timeout,
+                        msg["op"])
+            self._restart(w)
+            raise WorkerUnavailable(f"planning took longer than the {timeout:g} s limit; plan shorter legs "
+                                    "or ask the operator to raise plan_timeout_s", "plan_timeout")
+        return w.conn.recv()
+
+    async def call(self, index: int, msg: dict, *, timeout: float, queue_timeout: float) -> dict:
+        """Send ``msg`` to worker ``index`` and return its result.
+
+        Raises
+        ------
+        FieldError
+            The worker rejected the input (the field is named).
+        WorkerUnavailable
+            Queue wait or time limit exceeded, or the worker died (it is restarted).
+        """
+        w = self._workers[index]
+        w.waiting += 1
+        try:
+            await asyncio.wait_for(w.lock.acquire(), queue_timeout)
+        except TimeoutError:
+            raise WorkerUnavailable(f"all planners are busy (waited {queue_timeout:g} s); retry later",
+                                    "busy") from None
+        finally:
+            w.waiting -= 1
+        try:
+            w.jobs += 1
+            t0 = time.perf_counter()
+            try:
+                reply = await asyncio.to_thread(self._roundtrip, w, msg, timeout)
+            except (EOFError, OSError) as err:
+                log.error("worker %d died (%s); restarting it", w.index, err)
+                await asyncio.to_thread(self._restart, w)
+                raise WorkerUnavailable("the planner process stopped unexpectedly and was restarted; retry",
+                                        "worker_crash") from None
+            log.debug("worker %d %s in %.3f s", w.index, msg["op"], time.perf_counter() - t0)
+        finally:
+            w.lock.release()
+        kind = reply[0]
+        if kind == "ok":
+            return reply[1]
+        if kind == "field_error":
+            raise FieldError(reply[1], reply[2], reply[3])
+        raise RuntimeError(f"planner worker failed: {reply[1]}")
