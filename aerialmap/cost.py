@@ -366,7 +366,7 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
     cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, probabilities=probabilities,
                              dtm=dtm)
     tags = {"vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
-            "classes": ",".join(names)}
+            "classes": ",".join(names), "classes_file": Path(classes_tif).name}
     write_cost_raster(out, cost, grid, tags=tags)
     if png is not None:
         from .io.preview import cost_preview

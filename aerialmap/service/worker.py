@@ -202,6 +202,7 @@ class _Worker:
     waiting: int = 0
     generation: int = 0
     jobs: int = 0
+    starting: bool = False
 
 
 class WorkerPool:
@@ -235,13 +236,17 @@ class WorkerPool:
         child.close()
         w.proc, w.conn = proc, parent
         w.generation += 1
+        w.starting = True
 
     @staticmethod
     def _wait_ready(w: _Worker, timeout: float) -> None:
+        if not w.starting:
+            return
         if not w.conn.poll(timeout):
             raise WorkerUnavailable(f"planner worker {w.index} did not start within {timeout:.0f} s",
                                     "worker_start")
         w.conn.recv()
+        w.starting = False
 
     async def start(self, *, timeout: float = 180.0) -> None:
         """Start every worker and wait until all are ready (kernels loaded)."""
@@ -265,9 +270,9 @@ class WorkerPool:
             self._stop(w)
 
     def _restart(self, w: _Worker) -> None:
+        """Replace a worker; the replacement loads in the background (the next call waits for it)."""
         self._stop(w)
         self._spawn(w)
-        self._wait_ready(w, 180.0)
         self.restarts += 1
 
     # -------------------------------------------------------------------------------- calls
@@ -322,10 +327,12 @@ class WorkerPool:
             w.jobs += 1
             t0 = time.perf_counter()
             try:
+                if w.starting:
+                    await asyncio.to_thread(self._wait_ready, w, 300.0)
                 reply = await asyncio.to_thread(self._roundtrip, w, msg, timeout)
             except (EOFError, OSError) as err:
                 log.error("worker %d died (%s); restarting it", w.index, err)
-                await asyncio.to_thread(self._restart, w)
+                self._restart(w)
                 raise WorkerUnavailable("the planner process stopped unexpectedly and was restarted; retry",
                                         "worker_crash") from None
             log.debug("worker %d %s in %.3f s", w.index, msg["op"], time.perf_counter() - t0)

@@ -1,0 +1,126 @@
+"""``aerialmap serve`` as a user runs it (a subprocess): token from the environment, the planning time limit
+(the overrunning worker is replaced), session idle expiry, and a clean stop that leaves no worker behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import psutil
+import pytest
+
+from aerialmap.grid import Grid
+from aerialmap.io.raster import write_cost_raster
+
+TOKEN = "env-token"
+TINY = Grid(1_000_000, 10_000_000, 40, 40, 0.5, "EPSG:32631")
+LARGE = Grid(1_000_000, 10_000_000, 1500, 1500, 0.5, "EPSG:32631")
+
+
+def xy(grid: Grid, row: float, col: float) -> list[float]:
+    x, y = grid.cell_to_world(row, col)
+    return [float(x), float(y)]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    d = tmp_path_factory.mktemp("maps")
+    rng = np.random.default_rng(5)
+    write_cost_raster(d / "tiny.tif", rng.uniform(40, 180, TINY.shape), TINY)
+    write_cost_raster(d / "large.tif", rng.uniform(40, 180, LARGE.shape), LARGE)
+    port = free_port()
+    exe = Path(sys.executable).with_name("aerialmap")
+    cmd = [str(exe), "serve", "--maps", str(d), "--port", str(port), "--workers", "1", "--plan-timeout", "1",
+           "--session-idle", "6"]
+    env = {**os.environ, "AERIALMAP_TOKEN": TOKEN}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 300
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"aerialmap serve exited: {proc.stdout.read()}")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("aerialmap serve did not start")
+        time.sleep(0.2)
+    yield proc, url
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(30)
+
+
+def auth() -> dict:
+    return {"Authorization": f"Bearer {TOKEN}"}
+
+
+def test_token_comes_from_the_environment(served):
+    _, url = served
+    assert httpx.get(f"{url}/v1/maps").status_code == 401
+    r = httpx.get(f"{url}/v1/maps", headers=auth())
+    assert r.status_code == 200 and [m["id"] for m in r.json()["maps"]] == ["large", "tiny"]
+
+
+def test_plan_over_the_time_limit_is_stopped_and_the_service_recovers(served):
+    _, url = served
+    r = httpx.post(f"{url}/v1/sessions", headers=auth(), timeout=60,
+                   json={"map": "tiny", "start": xy(TINY, 1, 1), "goal": xy(TINY, 30, 35)})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    before = httpx.get(f"{url}/healthz").json()["restarts"]
+    r = httpx.post(f"{url}/v1/plan", headers=auth(), timeout=120, json={
+        "map": "large", "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 1499, 1499), xy(LARGE, 0, 1499)]})
+    assert r.status_code == 503, r.text
+    assert r.json()["error"] == "plan_timeout" and "1 s limit" in r.json()["message"]
+    # the session lived on the worker that was replaced
+    r = httpx.post(f"{url}/v1/sessions/{sid}/observations", headers=auth(), json={})
+    assert r.status_code == 404 and "restarted" in r.json()["message"], r.text
+    health = httpx.get(f"{url}/healthz").json()
+    assert health["restarts"] == before + 1 and health["workers"] == 1
+    r = httpx.post(f"{url}/v1/plan", headers=auth(), timeout=300,
+                   json={"map": "tiny", "waypoints": [xy(TINY, 1, 1), xy(TINY, 30, 35)]})
+    assert r.status_code == 200, r.text
+
+
+def test_session_expires_when_idle(served):
+    _, url = served
+    r = httpx.post(f"{url}/v1/sessions", headers=auth(),
+                   json={"map": "tiny", "start": xy(TINY, 1, 1), "goal": xy(TINY, 30, 35)}, timeout=60)
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    assert httpx.get(f"{url}/healthz").json()["sessions"] == 1
+    deadline = time.monotonic() + 120
+    while httpx.get(f"{url}/healthz").json()["sessions"]:  # (polling healthz does not touch the session)
+        assert time.monotonic() < deadline, "session never expired"
+        time.sleep(0.2)
+    r = httpx.get(f"{url}/v1/sessions/{sid}", headers=auth())
+    assert r.status_code == 404 and r.json()["error"] == "unknown_session"
+
+
+def test_interrupt_stops_the_server_and_its_workers(served):
+    proc, url = served
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    assert workers, "no planner worker processes"
+    proc.send_signal(signal.SIGINT)
+    proc.wait(60)
+    gone, alive = psutil.wait_procs(workers, timeout=30)
+    assert not alive, f"worker processes left behind: {alive}"
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"{url}/healthz", timeout=2)
