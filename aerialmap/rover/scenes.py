@@ -28,7 +28,7 @@ from .windows import extract_windows, window_labels
 
 TEXTURE_SOURCES = {"regolith": "moon", "gravel": "gravel", "brick": "brick", "grass": "grass"}
 MULTISENSOR_CLASSES = ("rock", "sand", "mixed")
-_TINTS = {"rock": (0.52, 0.46, 0.42), "sand": (0.80, 0.63, 0.44), "mixed": (0.68, 0.56, 0.45)}
+_TINTS = {"rock": (0.62, 0.52, 0.45), "sand": (0.74, 0.60, 0.45), "mixed": (0.68, 0.56, 0.45)}
 
 
 @cache
@@ -111,15 +111,17 @@ def texture_scene(
 
 @cache
 def _relief() -> np.ndarray:
-    """Unit-variance relief from the real motorcycle stereo pair: its depth minus the large-scale trend."""
+    """Relief from the real motorcycle stereo pair: its depth minus the large-scale trend, locally normalised."""
     import skimage.data
 
     _, _, disp = skimage.data.stereo_motorcycle()
     z = points_from_disparity(disp, MOTORCYCLE)[..., 2]
     z = np.where(np.isfinite(z), z, np.nanmedian(z))
     z = np.clip(z, *np.percentile(z, [2, 98]))
-    detail = z - gaussian_filter(z, 25)
-    return (detail - detail.mean()) / detail.std()
+    detail = z - gaussian_filter(z, 8)
+    local = np.sqrt(gaussian_filter(detail**2, 16)) + 1e-6
+    rel = np.clip(detail / local, -3.0, 3.0)  # locally unit variance: the same roughness everywhere
+    return (rel - rel.mean()) / rel.std()
 
 
 def _relief_crop(size: int, part: str, rng: np.random.Generator) -> np.ndarray:
@@ -186,12 +188,12 @@ def multisensor_scene(
     light = np.clip(light, 0.5, 1.1)
     tint = np.array([_TINTS[c] for c in classes])[mask]
     rgb = np.clip(
-        gray[..., None] * 1.6 * tint * light[..., None] + rng.normal(0, 0.03, (size, size, 3)), 0, 1
+        gray[..., None] * 1.6 * tint * light[..., None] + rng.normal(0, 0.05, (size, size, 3)), 0, 1
     )
     # range: relief amplitude by terrain (m), smoothed for sand; sensor noise 5 mm
     rel = _relief_crop(size, part, rng)
     smooth = gaussian_filter(rel, 4)
-    height = np.where(mask == 0, 0.06 * rel, np.where(mask == 1, 0.02 * smooth, 0.02 * rel + 0.015 * smooth))
+    height = np.where(mask == 0, 0.03 * rel, np.where(mask == 1, 0.02 * smooth, 0.012 * rel + 0.01 * smooth))
     height = height + 0.005 * rng.normal(size=height.shape)
     # per-patch truth and sensor data
     y = window_labels(mask, window=patch, n_classes=3, ignore=255)

@@ -62,7 +62,7 @@ def glcm(q: np.ndarray, *, levels: int, distances: tuple[int, ...] = (1,)) -> np
     Returns
     -------
     (n, len(distances), levels, levels) float64 array
-        Each matrix is averaged over the four angles and sums to 1.
+        Each matrix is averaged over the angles that have pixel pairs and sums to 1.
     """
     q = np.asarray(q)
     if q.ndim == 2:
@@ -72,6 +72,7 @@ def glcm(q: np.ndarray, *, levels: int, distances: tuple[int, ...] = (1,)) -> np
     base = (np.arange(n, dtype=np.int64) * levels * levels)[:, None, None]
     for di, d in enumerate(distances):
         acc = np.zeros((n, levels * levels), dtype=np.float64)
+        used = 0
         for dr, dc in _ANGLE_STEPS:
             r, c = dr * d, dc * d
             r0, r1 = max(0, -r), h - max(0, r)
@@ -86,7 +87,10 @@ def glcm(q: np.ndarray, *, levels: int, distances: tuple[int, ...] = (1,)) -> np
             cnt = cnt + cnt.transpose(0, 2, 1)
             tot = cnt.sum(axis=(1, 2), keepdims=True)
             acc += (cnt / np.where(tot > 0, tot, 1.0)).reshape(n, -1)
-        out[:, di] = (acc / len(_ANGLE_STEPS)).reshape(n, levels, levels)
+            used += 1
+        if used == 0:
+            raise InputError(f"windows of {h}x{w} pixels hold no pixel pairs at distance {d}")
+        out[:, di] = (acc / used).reshape(n, levels, levels)
     return out
 
 

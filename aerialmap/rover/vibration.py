@@ -54,9 +54,9 @@ def log_psd(windows: np.ndarray, *, rate: float, nperseg: int = 64) -> tuple[np.
 
 #: Terrain vibration models: impacts per second, impact amplitude, sinkage noise amplitude, resonance (Hz).
 TERRAIN_VIBRATION = {
-    "rock": (9.0, 1.0, 0.15, 45.0),
-    "mixed": (4.0, 0.6, 0.25, 38.0),
-    "sand": (1.0, 0.3, 0.35, 30.0),
+    "rock": (6.0, 0.8, 0.25, 40.0),
+    "mixed": (4.0, 0.6, 0.28, 37.0),
+    "sand": (2.0, 0.45, 0.32, 34.0),
 }
 
 
@@ -91,7 +91,7 @@ def synthetic_vibration(
     th = 2 * np.pi * f_res / rate
     b, a = [1.0], [1.0, -2 * r * np.cos(th), r * r]
     for i in range(n_windows):
-        gain = rng.uniform(0.6, 1.4)  # speed and load vary from window to window
+        gain = rng.uniform(0.5, 1.5)  # speed and load vary from window to window
         imp = np.zeros(n)
         k = rng.poisson(lam * gain)
         if k:
