@@ -9,6 +9,11 @@ in :mod:`aerialmap.plan._kernels`.
 The heuristic is the octile distance times the smallest finite cell cost times the cell size, a consistent
 lower bound of the move costs. If a change lowers the smallest cost, every queued key is recomputed for the
 new heuristic (and ``km`` restarts at 0), which keeps the search exact.
+
+Cells of zero cost would make ``g`` flat over a region, and the path extraction (which follows the cheapest
+neighbour) could wander in circles there. Inside the search such cells therefore cost a tiny positive amount,
+``1e-12`` times the smallest positive cost, so ties break towards fewer moves; the reported path cost is
+computed with the true zero.
 """
 
 from __future__ import annotations
@@ -62,6 +67,9 @@ class DStarLite:
         self.goal: tuple[int, int] = check_cell(goal, self.shape, "goal")
         rows, cols = self.shape
         n = rows * cols
+        positive = c[np.isfinite(c) & (c > 0)]
+        self._zero = 1e-12 * (float(positive.min()) if positive.size else 1.0)
+        c[c == 0] = self._zero
         self._cost = c.ravel()
         self._g = np.full(n, np.inf)
         self._rhs = np.full(n, np.inf)
@@ -89,6 +97,16 @@ class DStarLite:
         finite = self._cost[np.isfinite(self._cost)]
         return float(finite.min()) if finite.size else 0.0
 
+    def _true_cost(self, flat: np.ndarray) -> float:
+        """Path cost with the true zero costs (the search uses a tiny positive stand-in)."""
+        vals = self._cost[flat]
+        vals = np.where(vals == self._zero, 0.0, vals)
+        cols = self.shape[1]
+        r, c = flat // cols, flat % cols
+        diag = (np.diff(r) != 0) & (np.diff(c) != 0)
+        step = np.where(diag, _kernels.SQRT2 * self.cell_size, self.cell_size)
+        return float(np.cumsum((vals[:-1] + vals[1:]) * 0.5 * step)[-1]) if len(flat) > 1 else 0.0
+
     @property
     def start(self) -> tuple[int, int]:
         """The vehicle's current cell."""
@@ -96,10 +114,9 @@ class DStarLite:
 
     @property
     def cost(self) -> np.ndarray:
-        """Read-only view of the current cost map (``inf`` where impassable or no data)."""
-        v = self._cost.reshape(self.shape).view()
-        v.flags.writeable = False
-        return v
+        """Copy of the current cost map (``inf`` where impassable or no data)."""
+        c = self._cost.reshape(self.shape)
+        return np.where(c == self._zero, 0.0, c)
 
     def cost_to_goal(self, cell) -> float:
         """Current ``g`` value of ``cell``: its cost to the goal if the search settled it, else ``inf``."""
@@ -142,8 +159,7 @@ class DStarLite:
         if flat.size == 0:  # pragma: no cover - would mean an inconsistent search
             raise NoPathFound(f"path extraction from {self._start} to {self.goal} failed")
         path = np.stack([flat // cols, flat % cols], axis=1)
-        total = float(_kernels.path_cost_flat(self._cost, cols, self.cell_size, flat))
-        return path, total
+        return path, self._true_cost(flat)
 
     def update_cells(self, rows, cols, new_costs) -> None:
         """Change the cost of some cells; the next :meth:`plan` repairs the search incrementally.
@@ -164,6 +180,7 @@ class DStarLite:
         if v.shape != r.shape:
             raise InputError(f"new_costs must be a scalar or one value per cell ({r.size}), got {v.size}")
         v[np.isnan(v)] = np.inf
+        v[v == 0] = self._zero
         if np.any(v < 0):
             raise InputError("new costs must be >= 0, +inf (impassable) or NaN (no data)")
         if r.size == 0:

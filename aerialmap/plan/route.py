@@ -186,7 +186,7 @@ def plan_route(cost: np.ndarray, grid: Grid, waypoints_xy, *, planner: str = "ds
         raise InputError(f"cost map shape {c.shape} does not match its grid {grid.shape}")
     plan = get_planner(planner)
     opts = dict(planner_options or {})
-    cells = waypoints_to_cells(c, grid, waypoints_xy)
+    cells = waypoints_to_cells(np.asarray(cost), grid, waypoints_xy)
     legs: list[Leg] = []
     pieces: list[np.ndarray] = []
     for i in range(len(cells) - 1):

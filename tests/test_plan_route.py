@@ -1,0 +1,189 @@
+"""Routes through waypoints, waypoint errors, GeoJSON round trip and the ``aerialmap plan`` CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from skimage.graph import MCP_Geometric
+
+from aerialmap.cli import main
+from aerialmap.commands.plan import parse_waypoints, plan_file
+from aerialmap.errors import ConfigError, CRSError, NoPathFound, WaypointError
+from aerialmap.grid import Grid
+from aerialmap.io.raster import write_cost_raster
+from aerialmap.io.vector import read_points, read_polygons, read_route_geojson, write_route_geojson
+from aerialmap.plan.route import plan_route, transform_waypoints
+
+CRS = "EPSG:32633"
+
+
+@pytest.fixture
+def scene():
+    """A 40 x 60 map at 0.5 m with a wall (gap at the bottom) and a no-data patch; UTM 33N."""
+    rng = np.random.default_rng(5)
+    cost = rng.uniform(40.0, 180.0, (40, 60))
+    cost[0:32, 30] = np.inf
+    cost[5:8, 5:8] = np.nan
+    grid = Grid(col0=1000, row0=10000, rows=40, cols=60, cell_size=0.5, crs=CRS)
+    return cost, grid
+
+
+def xy(grid, r, c):
+    x, y = grid.cell_to_world(r, c)
+    return float(x), float(y)
+
+
+def leg_oracle(cost, a, b, s):
+    c = np.where(np.isnan(cost), np.inf, cost)
+    cum, _ = MCP_Geometric(c, sampling=(s, s)).find_costs([a], [b])
+    return float(cum[b])
+
+
+def test_route_through_three_waypoints(scene):
+    cost, grid = scene
+    cells = [(10, 10), (10, 50), (35, 20)]
+    route = plan_route(cost, grid, [xy(grid, *c) for c in cells], planner="dstar")
+    expected = leg_oracle(cost, cells[0], cells[1], 0.5) + leg_oracle(cost, cells[1], cells[2], 0.5)
+    assert route.cost == pytest.approx(expected, rel=1e-9)
+    assert [lg.index for lg in route.legs] == [1, 2]
+    assert tuple(route.path_rc[0]) == cells[0] and tuple(route.path_rc[-1]) == cells[2]
+    assert any(tuple(p) == cells[1] for p in route.path_rc)
+    assert len(route.path_rc) == len(route.legs[0].path_rc) + len(route.legs[1].path_rc) - 1
+    assert np.all(np.abs(np.diff(route.path_rc, axis=0)).max(axis=1) == 1)
+    # The wall is passed through its gap at the bottom (rows >= 32).
+    crossing = route.path_rc[route.path_rc[:, 1] == 30]
+    assert np.all(crossing[:, 0] >= 32)
+    # Map coordinates are the cell centres.
+    np.testing.assert_allclose(route.path_xy[0], xy(grid, *cells[0]))
+    steps = np.hypot(*np.diff(route.path_xy, axis=0).T)
+    assert route.length_m == pytest.approx(steps.sum())
+    assert route.planner == "dstar"
+
+
+@pytest.mark.parametrize("bad, match", [
+    ((9999.0, 0.0), r"waypoint 2 \(9999\.000, 0\.000\) is off the map"),
+    ("wall", r"waypoint 2 .* impassable; move it onto passable ground"),
+    ("nodata", r"waypoint 2 .* has no data"),
+])
+def test_waypoint_errors_name_the_waypoint(scene, bad, match):
+    cost, grid = scene
+    if bad == "wall":
+        bad = xy(grid, 10, 30)
+    elif bad == "nodata":
+        bad = xy(grid, 6, 6)
+    with pytest.raises(WaypointError, match=match):
+        plan_route(cost, grid, [xy(grid, 1, 1), bad, xy(grid, 2, 2)])
+
+
+def test_no_path_names_the_leg(scene):
+    cost, grid = scene
+    cost = cost.copy()
+    cost[:, 30] = np.inf
+    with pytest.raises(NoPathFound, match=r"leg 2 \(waypoint 2 -> waypoint 3"):
+        plan_route(cost, grid, [xy(grid, 1, 1), xy(grid, 20, 10), xy(grid, 20, 50)])
+    with pytest.raises(WaypointError, match="at least 2 waypoints"):
+        plan_route(cost, grid, [xy(grid, 1, 1)])
+    with pytest.raises(ConfigError, match="unknown planner"):
+        plan_route(cost, grid, [xy(grid, 1, 1), xy(grid, 2, 2)], planner="nope")
+
+
+def test_wavefront_route_and_repeated_waypoint(scene):
+    cost, grid = scene
+    pts = [xy(grid, 10, 10), xy(grid, 10, 10), xy(grid, 12, 20)]
+    route = plan_route(cost, grid, pts, planner="wavefront")
+    assert route.legs[0].cost == 0.0 and len(route.legs[0].path_rc) == 1
+    assert route.cost >= leg_oracle(cost, (10, 10), (12, 20), 0.5) * (1 - 1e-12)
+
+
+def test_transform_waypoints_round_trip():
+    from pyproj import Transformer
+
+    lonlat = np.array([[15.0, 52.0], [15.001, 52.001]])
+    out = transform_waypoints(lonlat, "EPSG:4326", CRS)
+    back = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True).transform(out[:, 0], out[:, 1])
+    np.testing.assert_allclose(np.stack(back, axis=1), lonlat, atol=1e-9)
+    assert 400000 < out[0, 0] < 600000  # UTM easting near the central meridian
+    with pytest.raises(CRSError, match="invalid waypoint CRS"):
+        transform_waypoints(lonlat, "EPSG:0", CRS)
+    with pytest.raises(CRSError, match="no CRS"):
+        transform_waypoints(lonlat, "EPSG:4326", None)
+
+
+def test_geojson_round_trip(scene, tmp_path):
+    cost, grid = scene
+    route = plan_route(cost, grid, [xy(grid, 10, 10), xy(grid, 10, 50), xy(grid, 35, 20)])
+    out = write_route_geojson(tmp_path / "r.geojson", route, grid.crs)
+    doc = json.loads(out.read_text())
+    assert doc["crs"]["properties"]["name"] == "urn:ogc:def:crs:EPSG::32633"
+    line = doc["features"][0]
+    assert line["geometry"]["type"] == "LineString"
+    assert set(line["properties"]) >= {"cost", "length_m", "planner"}
+    back = read_route_geojson(out)
+    np.testing.assert_array_equal(back.path_xy, route.path_xy)
+    assert back.cost == route.cost and back.length_m == route.length_m and back.planner == "dstar"
+    assert back.crs == "EPSG:32633"
+    np.testing.assert_array_equal(back.waypoints_xy, route.path_xy[[0, len(route.legs[0].path_rc) - 1, -1]])
+    pts, props, crs = read_points(out)
+    assert len(pts) == 3 and [p["waypoint"] for p in props] == [1, 2, 3] and crs == "EPSG:32633"
+    assert not list(tmp_path.glob(".*part*")), "no temporary file is left behind"
+
+
+def test_read_polygons(tmp_path):
+    doc = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"label": "road"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [2, 0], [2, 1], [0, 1], [0, 0]]]}},
+        {"type": "Feature", "properties": {}, "geometry": {"type": "Point", "coordinates": [1, 1]}}]}
+    p = tmp_path / "labels.geojson"
+    p.write_text(json.dumps(doc))
+    polys, crs = read_polygons(p)
+    assert len(polys) == 1 and polys[0][1] == {"label": "road"} and polys[0][0].area == 2.0 and crs is None
+
+
+def test_parse_waypoints():
+    np.testing.assert_array_equal(parse_waypoints("1,2; 3.5,-4;"), [[1, 2], [3.5, -4]])
+    with pytest.raises(WaypointError, match="waypoint 2 '3' is not 'x,y'"):
+        parse_waypoints("1,2;3")
+    with pytest.raises(WaypointError, match="at least 2"):
+        parse_waypoints("1,2")
+
+
+def test_cli_on_a_geotiff(scene, tmp_path, capsys):
+    cost, grid = scene
+    tif = write_cost_raster(tmp_path / "cost.tif", cost, grid)
+    pts = ";".join(f"{x},{y}" for x, y in (xy(grid, 10, 10), xy(grid, 10, 50), xy(grid, 35, 20)))
+    out = tmp_path / "path.geojson"
+    assert main(["plan", str(tif), "--waypoints", pts, "--out", str(out)]) == 0
+    assert out.exists() and (tmp_path / "path.png").stat().st_size > 1000
+    back = read_route_geojson(out)
+    # float32 on disk: compare with the route planned on the float32-rounded map.
+    ref = plan_route(cost.astype(np.float32).astype(np.float64), grid,
+                     [xy(grid, 10, 10), xy(grid, 10, 50), xy(grid, 35, 20)])
+    assert back.cost == pytest.approx(ref.cost, rel=1e-9)
+    assert back.planner == "dstar"
+    # Existing outputs are kept unless --overwrite.
+    assert main(["plan", str(tif), "--waypoints", pts, "--out", str(out)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["plan", str(tif), "--waypoints", pts, "--planner", "wavefront", "--out", str(out),
+                 "--overwrite"]) == 0
+    assert read_route_geojson(out).planner == "wavefront"
+    # A bad waypoint: one line naming it, exit 2.
+    capsys.readouterr()
+    bad = f"{pts};1,1"
+    assert main(["plan", str(tif), "--waypoints", bad, "--out", str(tmp_path / "x.geojson")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: waypoint 4 (1.000, 1.000) is off the map") and "\n" not in err
+
+
+def test_cli_waypoint_crs(scene, tmp_path):
+    from pyproj import Transformer
+
+    cost, grid = scene
+    tif = write_cost_raster(tmp_path / "cost.tif", cost, grid)
+    to_ll = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+    pts = [to_ll.transform(*xy(grid, r, c)) for r, c in ((10, 10), (20, 40))]
+    text = ";".join(f"{lon!r},{lat!r}" for lon, lat in pts)
+    route = plan_file(tif, text, out=tmp_path / "p.geojson", waypoint_crs="EPSG:4326", preview=False)
+    assert tuple(route.path_rc[0]) == (10, 10) and tuple(route.path_rc[-1]) == (20, 40)
+    assert not (tmp_path / "p.png").exists()
