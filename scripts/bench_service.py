@@ -1,0 +1,163 @@
+"""Bounded loopback load test of the planning service: concurrent POST /v1/plan on a 2000 x 2000 cost map.
+
+Starts ``aerialmap serve`` on 127.0.0.1 (a subprocess, so the load generator does not share the server's
+process), sends ``--requests`` plans from ``--concurrency`` concurrent clients, and reports requests per
+second, latency percentiles and failures. The baseline is the same plans computed in this process with
+``plan_route`` one after the other; ``service_vs_direct`` divides the service's mean time per request by the
+direct mean (the cost of HTTP, JSON and the worker round trip, and of queueing when the workers are busy).
+The last line printed is one JSON object.
+
+    .venv/bin/python scripts/bench_service.py [--requests 40] [--concurrency 4] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from aerialmap.grid import Grid
+from aerialmap.io.raster import read_cost_raster, write_cost_raster
+from aerialmap.plan.route import plan_route
+
+log = logging.getLogger("bench_service")
+SIZE = 2000
+GRID = Grid(1_000_000, 10_000_000, SIZE, SIZE, 0.5, "EPSG:32631")
+
+
+def make_map(path: Path, seed: int = 0) -> None:
+    """Random costs 40..180 with 300 rectangular obstacles (about 4 % of the cells)."""
+    rng = np.random.default_rng(seed)
+    cost = rng.uniform(40, 180, GRID.shape)
+    for _ in range(300):
+        r, c = rng.integers(0, SIZE - 40, 2)
+        h, w = rng.integers(5, 40, 2)
+        cost[r:r + h, c:c + w] = np.inf
+    write_cost_raster(path, cost, GRID, tags={"vehicle": "ugv"})
+
+
+def make_requests(cost: np.ndarray, n: int, seed: int = 1) -> list[list[list[float]]]:
+    """``n`` start/goal pairs on passable cells, 100..600 cells apart (50..300 m)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        a = rng.integers(0, SIZE, 2)
+        d = rng.uniform(100, 600)
+        t = rng.uniform(0, 2 * np.pi)
+        b = np.round(a + d * np.array([np.sin(t), np.cos(t)])).astype(int)
+        if not ((0 <= b).all() and (b < SIZE).all()) or not (np.isfinite(cost[tuple(a)])
+                                                             and np.isfinite(cost[tuple(b)])):
+            continue
+        out.append([list(map(float, GRID.cell_to_world(*a))), list(map(float, GRID.cell_to_world(*b)))])
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def run_load(url: str, requests: list, concurrency: int) -> tuple[list[float], list[str], float]:
+    """Send every request with ``concurrency`` clients; latencies (s), failures, wall time."""
+    queue: asyncio.Queue = asyncio.Queue()
+    for w in requests:
+        queue.put_nowait(w)
+    latencies: list[float] = []
+    failures: list[str] = []
+
+    async def client() -> None:
+        async with httpx.AsyncClient(base_url=url, timeout=600) as c:
+            while not queue.empty():
+                w = queue.get_nowait()
+                t0 = time.perf_counter()
+                try:
+                    r = await c.post("/v1/plan", json={"map": "bench", "waypoints": w})
+                    if r.status_code != 200:
+                        failures.append(f"{r.status_code}: {r.text[:120]}")
+                except httpx.HTTPError as err:
+                    failures.append(repr(err))
+                latencies.append(time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client() for _ in range(concurrency)))
+    return latencies, failures, time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--requests", type=int, default=40)
+    ap.add_argument("--concurrency", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        make_map(d / "bench.tif")
+        cost, grid, _ = read_cost_raster(d / "bench.tif")
+        reqs = make_requests(cost, args.requests)
+
+        plan_route(cost, grid, reqs[0])  # compile
+        t0 = time.perf_counter()
+        for w in reqs:
+            plan_route(cost, grid, w)
+        direct_mean = (time.perf_counter() - t0) / len(reqs)
+
+        port = free_port()
+        exe = Path(sys.executable).with_name("aerialmap")
+        proc = subprocess.Popen([str(exe), "serve", "--maps", str(d), "--port", str(port), "--workers",
+                                 str(args.workers), "--plan-timeout", "300"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                env={k: v for k, v in os.environ.items() if k != "AERIALMAP_TOKEN"})
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 300
+            while True:
+                try:
+                    if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit("the service did not start")
+                time.sleep(0.2)
+            # warm up: every worker loads the map once
+            asyncio.run(run_load(url, reqs[:args.workers], args.workers))
+            lat, failures, wall = asyncio.run(run_load(url, reqs, args.concurrency))
+        finally:
+            proc.terminate()
+            proc.wait(60)
+
+    lat_ms = np.array(lat) * 1000
+    res = {"map": f"{SIZE}x{SIZE}", "requests": len(reqs), "concurrency": args.concurrency,
+           "workers": args.workers, "failed": len(failures), "req_per_s": len(reqs) / wall,
+           "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
+           "mean_ms": float(lat_ms.mean()), "direct_mean_ms": direct_mean * 1000,
+           "direct_req_per_s": 1 / direct_mean,
+           "service_vs_direct": float(wall / len(reqs)) / direct_mean}
+    print(f"{'map':>10} {'reqs':>5} {'conc':>5} {'workers':>7} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
+          f"{'direct req/s':>12} {'failed':>6}")
+    print(f"{res['map']:>10} {res['requests']:>5} {res['concurrency']:>5} {res['workers']:>7} "
+          f"{res['req_per_s']:>7.2f} {res['p50_ms']:>8.0f} {res['p99_ms']:>8.0f} "
+          f"{res['direct_req_per_s']:>12.2f} {res['failed']:>6}")
+    for f in failures[:5]:
+        log.info("failure: %s", f)
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
