@@ -15,7 +15,8 @@ What works with ompl 2.0.1's bindings (tested in tests/test_plan_ompl.py and doc
 subclass of ``ompl.base.OptimizationObjective`` overriding ``motionCost`` and ``motionCostHeuristic``, and of
 ``ompl.base.MotionValidator`` overriding ``checkMotion``, with the single-threaded asymptotically optimal
 planners ``RRTstar``, ``InformedRRTstar``, ``SORRTstar``, ``BITstar``, ``AORRTC``, ``FMT`` and ``BFMT``.
-``PRMstar`` (and ``PRM``) deadlock with a Python objective (they grow the roadmap in a second thread that
+``FMT`` and ``BFMT`` are not anytime planners: they fail when the time limit ends before their fixed sample
+set (about one sample per two cells here) is processed. ``PRMstar`` (and ``PRM``) deadlock with a Python objective (they grow the roadmap in a second thread that
 needs the GIL), and overriding ``stateCost`` of ``StateCostIntegralObjective`` has no effect (the C++ side
 never calls the Python override), so neither is offered.
 """
@@ -101,6 +102,7 @@ def _traverse(cost, x0, y0, x1, y1, cells_out):
 
 
 _NO_CELLS = np.empty((0, 2), dtype=np.int64)
+_FMT_MAX_SAMPLES = 50_000
 
 
 def segment_cost(cost: np.ndarray, p0, p1) -> float:
@@ -276,6 +278,9 @@ def ompl_solve(cost: np.ndarray, start, goal, *, cell_size: float, time_limit: f
     objective = _CostIntegral(si)
     pdef.setOptimizationObjective(objective)
     planner = getattr(og, algorithm)(si)
+    if algorithm in ("FMT", "BFMT"):
+        # FMT* draws a fixed sample set up front; narrow gaps need it dense enough: ~1 sample per 2 cells.
+        planner.setNumSamples(int(min(max(rows * cols // 2, 1000), _FMT_MAX_SAMPLES)))
     planner.setProblemDefinition(pdef)
     planner.setup()
     t0 = time.perf_counter()
