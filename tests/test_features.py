@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from aerialmap.features.color import has_colour, rgb_scale, rgb_to_hsv_features
-from aerialmap.features.geometry import pca_moments, pca_open3d
+from aerialmap.features.geometry import pca_moments, pca_open3d, pca_radius
 from aerialmap.features.window import neighbour_mean, window_mean_std
 from aerialmap.grid import Grid
 
@@ -97,7 +97,7 @@ def _scene(kind: str, rng):
     return x, y, z
 
 
-@pytest.mark.parametrize("method", [pca_moments, pca_open3d])
+@pytest.mark.parametrize("method", [pca_moments, pca_open3d, pca_radius])
 def test_pca_features_separate_plane_line_volume(method):
     rng = np.random.default_rng(0)
     out = {}
@@ -105,7 +105,7 @@ def test_pca_features_separate_plane_line_volume(method):
         x, y, z = _scene(kind, rng)
         g = Grid.from_points(x, y, 0.3)
         idx = g.bin_points(x, y)
-        f = method(x, y, z, idx, g, radius_m=0.6)
+        f = method(x, y, z, idx, g, radius_m=1.0)
         out[kind] = np.nanmedian(f.reshape(-1, 3), axis=0)  # scatter, linear, surface
     # normalised eigenvalues: a plane has l0 ~ l1 >> l2, so surface-ness ~ 0.5 and scatter ~ 0
     assert out["plane"][2] > 0.35 and out["plane"][0] < 0.01
@@ -126,3 +126,16 @@ def test_pca_moments_translation_invariant():
     both = ~np.isnan(f1) & ~np.isnan(f2)
     assert (np.isnan(f1) == np.isnan(f2)).mean() > 0.98 and both.any()
     assert np.abs(f1[both] - f2[both]).max() < 1e-4
+
+
+def test_numba_radius_pca_equals_open3d_reference():
+    from aerialmap.synth.aerial import SurveyConfig, make_survey
+
+    c = make_survey(SurveyConfig(size_m=(30.0, 30.0), seed=4)).cloud
+    g = Grid.from_points(c.x, c.y, 0.3)
+    idx = g.bin_points(c.x, c.y)
+    a = pca_radius(c.x, c.y, c.z, idx, g, radius_m=0.6)
+    b = pca_open3d(c.x, c.y, c.z, idx, g, radius_m=0.6)
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    ok = ~np.isnan(a)
+    assert ok.mean() > 0.5 and np.abs(a[ok] - b[ok]).max() < 1e-5

@@ -5,8 +5,9 @@ sum, so the features do not depend on the neighbourhood's size or the survey's d
 
 * ``moments`` (default, O(N)): per-cell sums of 1, x, y, z and their products (``bincount``), summed over a
   square window of cells; each cell's covariance follows from the sums. One pass, no neighbour search.
-* ``open3d``: per-point covariance of the points within a radius (open3d's KD-tree), averaged per cell,
-  as in the paper.
+* ``radius`` (default): per-point covariance of the points within a 3-D radius, averaged per cell, as in
+  the paper; a compiled (numba) search over the points of the neighbouring cells, in parallel over cells.
+* ``open3d``: the same through open3d's KD-tree (the reference implementation; slower).
 """
 
 from __future__ import annotations
@@ -85,11 +86,37 @@ def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gr
     return out.reshape(grid.rows, grid.cols, 3)
 
 
+def pca_radius(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
+               radius_m: float = 0.6, min_points: int = 3) -> np.ndarray:
+    """Per-cell mean of per-point eigenvalue features of the points within ``radius_m`` (3-D ball).
+
+    Points whose ball holds fewer than ``min_points`` points are ignored; a cell with no usable point gets
+    NaN. Exact: every point within the radius is used (no neighbour cap).
+    """
+    from ._pca_kernels import counting_sort, radius_features_per_cell
+
+    if radius_m <= 0:
+        raise InputError(f"PCA radius must be positive, got {radius_m}")
+    out = np.empty((grid.size, 3), dtype=np.float64)
+    if len(x) == 0:
+        out[:] = np.nan
+        return out.astype(np.float32).reshape(grid.rows, grid.cols, 3)
+    order, start = counting_sort(np.asarray(idx, dtype=np.int64), grid.size)
+    # coordinates relative to the grid origin, in float64 so that differences stay exact at mm scale
+    xs = np.ascontiguousarray(x[order] - grid.xmin, dtype=np.float64)
+    ys = np.ascontiguousarray(y[order] - grid.ymin, dtype=np.float64)
+    zs = np.ascontiguousarray(z[order], dtype=np.float64)
+    reach = int(np.ceil(radius_m / grid.cell_size))
+    radius_features_per_cell(xs, ys, zs, start, grid.rows, grid.cols, reach, float(radius_m), int(min_points), out)
+    return out.astype(np.float32).reshape(grid.rows, grid.cols, 3)
+
+
 def pca_open3d(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
-               radius_m: float = 0.6, max_nn: int = 30, min_points: int = 4) -> np.ndarray:
+               radius_m: float = 0.6, max_nn: int = 1000) -> np.ndarray:
     """Per-cell mean of per-point eigenvalue features of the points within ``radius_m`` (open3d).
 
-    Points with fewer than ``min_points`` neighbours are ignored; a cell with no usable point gets NaN.
+    Points with fewer than 3 points in their ball are ignored (open3d marks them with an identity
+    covariance); a cell with no usable point gets NaN. ``max_nn`` caps the neighbours (open3d's hybrid search).
     """
     import open3d as o3d
 
@@ -107,10 +134,8 @@ def pca_open3d(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gri
     covs = np.asarray(o3d.geometry.PointCloud.estimate_point_covariances(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn)))
     feats = _eig_features(covs)
-    # open3d gives a zero covariance to isolated points; drop them (no neighbourhood shape to speak of)
-    usable = covs.reshape(n, 9).any(axis=1)
-    if min_points > 1:
-        usable &= np.trace(covs, axis1=1, axis2=2) > 0
+    # open3d gives points with fewer than 3 neighbours an identity covariance: no shape to speak of, drop them
+    usable = ~np.all(covs.reshape(n, 9) == np.eye(3).ravel(), axis=1) & covs.reshape(n, 9).any(axis=1)
     cnt = np.bincount(idx[usable], minlength=grid.size).astype(np.float64)
     for j in range(3):
         s = np.bincount(idx[usable], weights=feats[usable, j], minlength=grid.size)

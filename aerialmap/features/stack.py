@@ -14,7 +14,7 @@ from ..errors import InputError
 from ..grid import Grid
 from ..io.pointcloud import PointCloud
 from .color import has_colour, intensity_feature, rgb_to_hsv_features
-from .geometry import PCA_NAMES, pca_moments, pca_open3d
+from .geometry import PCA_NAMES, pca_moments, pca_open3d, pca_radius
 from .ground import GroundConfig, ground_surface, height_above_ground, required_halo_m
 from .window import window_mean_std
 
@@ -38,14 +38,16 @@ class FeatureConfig(StrictModel):
     cell_size: float = Field(default=0.3, gt=0)
     groups: tuple[FeatureGroup, ...] = ALL_GROUPS
     ground: GroundConfig = Field(default_factory=GroundConfig)
-    pca_method: Literal["moments", "open3d"] = "moments"
+    pca_method: Literal["radius", "moments", "open3d"] = "radius"
     pca_radius_m: float = Field(default=0.6, gt=0)
     window: int = Field(default=5, ge=1)
     min_valid: int = Field(default=3, ge=1)
+    local_window: int = Field(default=1, ge=0, description="also the mean over this smaller window: 1 = the "
+                              "cell's own values (0: off, window features only as in the paper)")
 
     def halo_m(self) -> float:
         """Width of the border a tile needs from its neighbours for its features to be exact."""
-        win = (self.window // 2 + 1) * self.cell_size
+        win = (max(self.window, self.local_window) // 2 + 1) * self.cell_size
         return float(required_halo_m(self.ground)) + self.pca_radius_m + win + self.cell_size
 
 
@@ -146,7 +148,7 @@ def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
         chans.append(_cell_mean(idx, intensity_feature(cloud.intensity).astype(np.float64), cnt, n_cells))
         names += list(GROUP_CHANNELS["intensity"])
     if "pca" in groups:
-        fn = pca_moments if config.pca_method == "moments" else pca_open3d
+        fn = {"radius": pca_radius, "moments": pca_moments, "open3d": pca_open3d}[config.pca_method]
         pca = fn(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=config.pca_radius_m).reshape(n_cells, 3)
         for j in range(3):
             chans.append(pca[:, j])
@@ -184,9 +186,16 @@ def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
         raise InputError(f"grid cell size {grid.cell_size} differs from the configured {config.cell_size}")
     raw, names, cnt, dtm = raw_cell_features(cloud, grid, config, groups=groups)
     mean, std, valid = window_mean_std(raw, size=config.window, min_valid=config.min_valid)
-    del raw
-    values = np.concatenate([mean, std], axis=2)
-    del mean, std
+    parts = [mean, std]
     all_names = [f"{n}_mean" for n in names] + [f"{n}_std" for n in names]
+    if config.local_window and config.local_window < config.window:
+        # a finer scale keeps class edges sharp; where its window is empty it falls back to the wide mean
+        local, _, _ = window_mean_std(raw, size=config.local_window, min_valid=1)
+        parts.append(np.where(np.isnan(local), mean, local))
+        suffix = "cell" if config.local_window == 1 else f"mean{config.local_window}"
+        all_names += [f"{n}_{suffix}" for n in names]
+    del raw
+    values = np.concatenate(parts, axis=2)
+    del parts, mean, std
     used = tuple(g for g in ALL_GROUPS if any(c in names for c in GROUP_CHANNELS[g]))
     return FeatureCube(grid, values, valid, all_names, cnt > 0, dtm, used)

@@ -1,0 +1,120 @@
+"""numba kernels of the radius-neighbourhood eigenvalue features (see :func:`geometry.pca_radius`)."""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def counting_sort(idx: np.ndarray, n_cells: int):
+    """Order of points sorted by cell (stable) and the start offset of every cell (length n_cells + 1)."""
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    for i in range(idx.size):
+        start[idx[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(idx.size, dtype=np.int64)
+    for i in range(idx.size):
+        c = idx[i]
+        order[fill[c]] = i
+        fill[c] += 1
+    return order, start
+
+
+@nb.njit(cache=True, inline="always")
+def _eig3(a00, a01, a02, a11, a12, a22):
+    """Eigenvalues (largest first) of a symmetric 3x3 matrix, closed form (Smith 1961)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    if p2 <= 1e-300:
+        return q, q, q
+    p = math.sqrt(p2 / 6.0)
+    inv = 1.0 / p
+    c00, c11, c22 = b00 * inv, b11 * inv, b22 * inv
+    c01, c02, c12 = a01 * inv, a02 * inv, a12 * inv
+    det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
+    r = det / 2.0
+    if r <= -1.0:
+        phi = math.pi / 3.0
+    elif r >= 1.0:
+        phi = 0.0
+    else:
+        phi = math.acos(r) / 3.0
+    e0 = q + 2.0 * p * math.cos(phi)
+    e2 = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    e1 = 3.0 * q - e0 - e2
+    return e0, e1, e2
+
+
+@nb.njit(parallel=True, cache=True)
+def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_points, out):
+    """Mean over each cell's points of [l2, l0-l1, l1-l2]/sum of the covariance of the points within
+    ``radius`` (3-D) of each point. Points are sorted by cell (``start`` offsets); ``out`` is (cells, 3)."""
+    r2 = radius * radius
+    n_cells = rows * cols
+    for cell in nb.prange(n_cells):
+        a, b = start[cell], start[cell + 1]
+        if a == b:
+            out[cell, 0] = np.nan
+            out[cell, 1] = np.nan
+            out[cell, 2] = np.nan
+            continue
+        row = cell // cols
+        col = cell - row * cols
+        acc0 = 0.0
+        acc1 = 0.0
+        acc2 = 0.0
+        used = 0
+        for i in range(a, b):
+            px, py, pz = xs[i], ys[i], zs[i]
+            n = 0
+            sx = sy = sz = 0.0
+            sxx = sxy = sxz = syy = syz = szz = 0.0
+            for r in range(max(0, row - reach), min(rows, row + reach + 1)):
+                for c in range(max(0, col - reach), min(cols, col + reach + 1)):
+                    nc = r * cols + c
+                    for j in range(start[nc], start[nc + 1]):
+                        dx = xs[j] - px
+                        dy = ys[j] - py
+                        dz = zs[j] - pz
+                        if dx * dx + dy * dy + dz * dz <= r2:
+                            n += 1
+                            sx += dx
+                            sy += dy
+                            sz += dz
+                            sxx += dx * dx
+                            sxy += dx * dy
+                            sxz += dx * dz
+                            syy += dy * dy
+                            syz += dy * dz
+                            szz += dz * dz
+            if n < min_points:
+                continue
+            inv = 1.0 / n
+            mx, my, mz = sx * inv, sy * inv, sz * inv
+            e0, e1, e2 = _eig3(sxx * inv - mx * mx, sxy * inv - mx * my, sxz * inv - mx * mz,
+                               syy * inv - my * my, syz * inv - my * mz, szz * inv - mz * mz)
+            e0 = max(e0, 0.0)
+            e1 = max(e1, 0.0)
+            e2 = max(e2, 0.0)
+            tot = e0 + e1 + e2
+            if tot <= 0.0:
+                continue
+            acc0 += e2 / tot
+            acc1 += (e0 - e1) / tot
+            acc2 += (e1 - e2) / tot
+            used += 1
+        if used == 0:
+            out[cell, 0] = np.nan
+            out[cell, 1] = np.nan
+            out[cell, 2] = np.nan
+        else:
+            out[cell, 0] = acc0 / used
+            out[cell, 1] = acc1 / used
+            out[cell, 2] = acc2 / used
