@@ -1,0 +1,121 @@
+"""numba kernels of the ground filter: raster loops that numpy would do with many full-array passes."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def jacobi_relax(values: np.ndarray, unknown_rc: np.ndarray, iterations: int) -> None:
+    """In place: ``iterations`` Jacobi sweeps of the 4-neighbour mean over the listed cells.
+
+    Parameters
+    ----------
+    values : (rows, cols) float64
+        Raster; only the cells in ``unknown_rc`` change. A neighbour outside the raster counts as the cell
+        itself (edge replication).
+    unknown_rc : (k, 2) int64
+        ``(row, col)`` of the cells to relax.
+    iterations : int
+        Sweeps; each reads the previous sweep's values only (order independent).
+    """
+    rows, cols = values.shape
+    k = unknown_rc.shape[0]
+    new = np.empty(k)
+    for _ in range(iterations):
+        for i in range(k):
+            r = unknown_rc[i, 0]
+            c = unknown_rc[i, 1]
+            v = values[r, c]
+            up = values[r - 1, c] if r > 0 else v
+            dn = values[r + 1, c] if r < rows - 1 else v
+            lf = values[r, c - 1] if c > 0 else v
+            rt = values[r, c + 1] if c < cols - 1 else v
+            new[i] = 0.25 * (up + dn + lf + rt)
+        for i in range(k):
+            values[unknown_rc[i, 0], unknown_rc[i, 1]] = new[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def third_lowest(zmin: np.ndarray, half: int) -> np.ndarray:
+    """Third-lowest finite value in the ``(2 half + 1)^2`` window of each finite cell (``inf`` otherwise).
+
+    Empty cells are ``+inf`` in ``zmin`` and never count; the cell itself does.
+    """
+    rows, cols = zmin.shape
+    out = np.full((rows, cols), np.inf)
+    for r in range(rows):
+        for c in range(cols):
+            if not np.isfinite(zmin[r, c]):
+                continue
+            a = np.inf
+            b = np.inf
+            t = np.inf
+            for rr in range(max(r - half, 0), min(r + half + 1, rows)):
+                for cc in range(max(c - half, 0), min(c + half + 1, cols)):
+                    v = zmin[rr, cc]
+                    if v < t:
+                        if v < b:
+                            t = b
+                            if v < a:
+                                b = a
+                                a = v
+                            else:
+                                b = v
+                        else:
+                            t = v
+            out[r, c] = t
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear_at(raster: np.ndarray, fr: float, fc: float) -> float:
+    rows, cols = raster.shape
+    fr = min(max(fr, 0.0), rows - 1.0)
+    fc = min(max(fc, 0.0), cols - 1.0)
+    r0 = min(int(fr), max(rows - 2, 0))
+    c0 = min(int(fc), max(cols - 2, 0))
+    r1 = min(r0 + 1, rows - 1)
+    c1 = min(c0 + 1, cols - 1)
+    tr = fr - r0
+    tc = fc - c0
+    top = raster[r0, c0] + (raster[r0, c1] - raster[r0, c0]) * tc
+    bot = raster[r1, c0] + (raster[r1, c1] - raster[r1, c0]) * tc
+    return top + (bot - top) * tr
+
+
+@numba.njit(cache=True, nogil=True)
+def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float, row_origin: float,
+             inv_cell: float) -> np.ndarray:
+    """Bilinear values of a raster (values at cell centres) at points, clamped at the outer centres.
+
+    The fractional cell position of a point is ``(row_origin - y * inv_cell, x * inv_cell - col_origin)``.
+    """
+    n = x.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = _bilinear_at(raster, row_origin - y[i] * inv_cell, x[i] * inv_cell - col_origin)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def near_surface_sums(surface: np.ndarray, tolerance: np.ndarray, x: np.ndarray, y: np.ndarray,
+                      z: np.ndarray, keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
+                      inv_cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`near_surface`, plus the count and the sum of ``z`` of the selected points per flat cell."""
+    n = x.shape[0]
+    size = surface.size
+    out = np.zeros(n, dtype=np.bool_)
+    cnt = np.zeros(size, dtype=np.int64)
+    tot = np.zeros(size)
+    for i in range(n):
+        if not keep[i]:
+            continue
+        fr = row_origin - y[i] * inv_cell
+        fc = x[i] * inv_cell - col_origin
+        if abs(z[i] - _bilinear_at(surface, fr, fc)) <= _bilinear_at(tolerance, fr, fc):
+            out[i] = True
+            cnt[idx[i]] += 1
+            tot[idx[i]] += z[i]
+    return out, cnt, tot

@@ -1,0 +1,448 @@
+"""Ground models: the bare-earth elevation under a point cloud, and which points lie on it.
+
+Two methods, selected by :class:`GroundConfig` ``method``:
+
+``lowest``
+    The papers' feature: the lowest elevation found within ``search_radius_m`` of each cell centre of the
+    output grid (minimum over the cells whose centres lie within the disk). Fast and simple; biased low on
+    slopes (by ``slope * radius``) and blind to buildings wider than the search diameter.
+
+``smrf`` (default)
+    A simple morphological filter after Pingel et al. (2013), on a raster of its own (``cell_size_m``,
+    snapped to the global lattice so that tiles agree):
+
+    1. per-cell minimum elevation ``zmin``; *low outliers* (points more than ``low_outlier_m`` below the
+       third-lowest cell minimum within ``low_outlier_window_m``) are rejected first, twice;
+    2. empty cells are filled (nearest cell, then harmonic relaxation);
+    3. progressive opening with square windows of half-width 1 .. ``max_window_m / cell_size_m`` cells;
+       a cell is an object when an opening lowers the surface by more than ``slope`` times the window
+       half-width (the slope is raised where the large-scale terrain itself is steep, so hillsides survive);
+    4. the ground cells form a provisional surface; object and empty cells are interpolated;
+    5. a point is ground when it lies within ``elevation_threshold_m + elevation_scaler * local slope`` of
+       the provisional surface (bilinear);
+    6. the final DTM is the mean elevation of the ground points per cell, gaps interpolated, and is
+       sampled bilinearly at the cell centres of the requested grid.
+
+Everything runs on rasters (scipy.ndimage); per-point work is vectorised binning and bilinear sampling.
+A cell's result depends only on points within :func:`required_halo_m` of it (up to the interpolation of
+gaps wider than that), so tiles processed with that halo and cropped match the whole-survey run.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+
+from ..config import StrictModel
+from ..errors import InputError
+from ..grid import Grid
+from ._ground_kernels import bilinear, jacobi_relax, near_surface_sums, third_lowest
+
+log = logging.getLogger(__name__)
+
+GroundMethod = Literal["lowest", "smrf"]
+
+
+class GroundConfig(StrictModel):
+    """Options of the ground model (see the module docstring for the algorithm).
+
+    Attributes
+    ----------
+    method : {"smrf", "lowest"}
+        Ground model. ``smrf`` measures better on the ISPRS filter test (docs/ground.md).
+    search_radius_m : float
+        ``lowest``: search distance around each cell centre.
+    cell_size_m : float
+        ``smrf``: cell of the filter's own ground raster.
+    max_window_m : float
+        ``smrf``: largest half-width of the opening window; objects up to about twice this wide are removed.
+    slope : float
+        ``smrf``: terrain slope (rise over run) tolerated by the openings on flat ground.
+    elevation_threshold_m, elevation_scaler : float
+        ``smrf``: a point is ground when within ``elevation_threshold_m + elevation_scaler * slope`` of the
+        provisional surface, the slope being the local gradient of that surface. ``lowest`` uses
+        ``elevation_threshold_m`` alone.
+    low_outlier_m, low_outlier_window_m : float
+        ``smrf``: a cell whose lowest point is this far below the third-lowest cell minimum of its window
+        is a low outlier (multipath, noise); its low points are rejected.
+    terrain_window_m : float
+        ``smrf``: scale of the large-scale terrain slope added to ``slope``.
+    relax_iterations : int
+        ``smrf``: harmonic relaxation sweeps when interpolating gaps.
+    """
+
+    method: GroundMethod = "smrf"
+    search_radius_m: float = Field(10.0, gt=0)
+    cell_size_m: float = Field(1.5, gt=0)
+    max_window_m: float = Field(18.0, gt=0)
+    slope: float = Field(0.15, ge=0)
+    elevation_threshold_m: float = Field(0.3, ge=0)
+    elevation_scaler: float = Field(1.25, ge=0)
+    low_outlier_m: float = Field(2.5, gt=0)
+    low_outlier_window_m: float = Field(5.0, gt=0)
+    opening_offset_m: float = Field(0.2, ge=0)
+    relax_iterations: int = Field(30, ge=0)
+    refine_passes: int = Field(8, ge=0)
+
+
+@dataclass(frozen=True)
+class GroundModel:
+    """Result of the ground filter on its own raster.
+
+    Attributes
+    ----------
+    grid : Grid
+        The filter's raster (cell ``cell_size_m``, on the global lattice).
+    dtm : (rows, cols) float64
+        Ground elevation at the cell centres of ``grid``, filled everywhere.
+    ground : (n,) bool
+        Per point: on the ground.
+    low_outlier : (n,) bool
+        Per point: rejected as a low outlier.
+    """
+
+    grid: Grid
+    dtm: np.ndarray
+    ground: np.ndarray
+    low_outlier: np.ndarray
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _check_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    if not (x.ndim == y.ndim == z.ndim == 1) or not (x.shape == y.shape == z.shape):
+        raise InputError(f"x, y, z must be 1-D arrays of one length, got shapes {x.shape}, {y.shape}, "
+                         f"{z.shape}")
+    if x.size == 0:
+        raise InputError("ground model needs at least one point; the input holds none")
+    if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(z).all()):
+        raise InputError("point coordinates contain NaN or infinity; remove those points first")
+    return x, y, z
+
+
+def _cells(r_m: float, cell: float) -> int:
+    return max(1, int(math.ceil(r_m / cell - 1e-9)))
+
+
+def required_halo_m(config: GroundConfig) -> float:
+    """Halo (metres) around a tile such that its cropped ground surface equals the whole-survey run.
+
+    ``lowest`` depends on points within ``search_radius_m``; ``smrf`` on points within twice the largest
+    opening window, plus the outlier window and the reach of the relaxation. Gaps in the data wider than
+    the halo (lakes, missing strips) are interpolated from what the halo holds and may differ slightly.
+    """
+    if config.method == "lowest":
+        return float(config.search_radius_m + 1.0)
+    c = config.cell_size_m
+    reach = 2 * _cells(config.max_window_m, c) + 2 * _cells(config.low_outlier_window_m / 2, c)
+    reach += 8
+    return float(reach * c)
+
+
+def cell_minimum(idx: np.ndarray, z: np.ndarray, size: int) -> np.ndarray:
+    """Minimum of ``z`` per flat cell index (``+inf`` for empty cells)."""
+    out = np.full(size, np.inf)
+    np.minimum.at(out, idx, z)
+    return out
+
+
+def fill_gaps(values: np.ndarray, known: np.ndarray, *, iterations: int = 30) -> np.ndarray:
+    """Fill the unknown cells of a raster: nearest known cell, then harmonic relaxation.
+
+    Known cells keep their value. Each unknown cell first takes the value of the nearest known cell
+    (Euclidean, scipy's distance transform), then ``iterations`` Jacobi sweeps of the 4-neighbour average
+    (known cells fixed; mirror boundary) smooth the fill towards the harmonic interpolant. Small gaps
+    converge to it; large gaps keep a smoothed nearest-neighbour shape. Local and translation invariant.
+
+    Parameters
+    ----------
+    values : (rows, cols) array
+        Raster; values at unknown cells are ignored.
+    known : (rows, cols) bool
+        Cells whose value is known.
+    iterations : int
+        Relaxation sweeps.
+
+    Returns
+    -------
+    (rows, cols) float64
+    """
+    values = np.asarray(values, dtype=np.float64)
+    known = np.asarray(known, dtype=bool)
+    if known.all():
+        return values.copy()
+    if not known.any():
+        raise InputError("cannot fill a raster with no known cell; the ground filter found no ground")
+    _, (ri, ci) = ndimage.distance_transform_edt(~known, return_indices=True)
+    out = values[ri, ci]
+    if iterations > 0:
+        jacobi_relax(out, np.argwhere(~known).astype(np.int64), int(iterations))
+    return out
+
+
+def _origins(grid: Grid) -> tuple[float, float, float]:
+    """``(col_origin, row_origin, 1 / cell)`` mapping world coordinates to fractional cell positions."""
+    return grid.col0 + 0.5, grid.row0 + 0.5, 1.0 / grid.cell_size
+
+
+def sample_bilinear(raster: np.ndarray, grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of a raster (values at cell centres) at points; clamped at the edges.
+
+    Parameters
+    ----------
+    raster : (grid.rows, grid.cols) array
+        Values at the cell centres of ``grid``.
+    grid : Grid
+        The raster's grid.
+    x, y : (n,) arrays
+        Point coordinates.
+
+    Returns
+    -------
+    (n,) float64
+    """
+    raster = np.ascontiguousarray(raster, dtype=np.float64)
+    if raster.shape != grid.shape or grid.size == 0:
+        raise InputError(f"raster shape {raster.shape} does not match its grid {grid.shape} (or is empty)")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1:
+        raise InputError(f"x and y must be 1-D arrays of one length, got shapes {x.shape}, {y.shape}")
+    return bilinear(raster, x, y, *_origins(grid))
+
+
+def _axis_weights(f: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    f = np.clip(f, 0.0, n - 1.0)
+    i0 = np.minimum(f.astype(np.int64), max(n - 2, 0))
+    i1 = np.minimum(i0 + 1, n - 1)
+    return i0, i1, f - i0
+
+
+def _resample_to(raster: np.ndarray, src: Grid, dst: Grid) -> np.ndarray:
+    """Bilinear values of ``raster`` (on ``src``) at the cell centres of ``dst`` (separable, exact)."""
+    xc, _ = dst.cell_to_world(np.zeros(1), np.arange(dst.cols))
+    _, yc = dst.cell_to_world(np.arange(dst.rows), np.zeros(1))
+    c0, c1, tc = _axis_weights(xc / src.cell_size - (src.col0 + 0.5), src.cols)
+    r0, r1, tr = _axis_weights((src.row0 + 0.5) - yc / src.cell_size, src.rows)
+    tmp = raster[:, c0] * (1.0 - tc) + raster[:, c1] * tc
+    return tmp[r0, :] * (1.0 - tr)[:, None] + tmp[r1, :] * tr[:, None]
+
+
+def _slope(dtm: np.ndarray, cell: float) -> np.ndarray:
+    """Gradient magnitude (rise over run) of a raster."""
+    gy, gx = np.gradient(dtm, cell)
+    return np.hypot(gx, gy)
+
+
+def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None) -> Grid:
+    g = Grid.from_bounds(float(x.min()), float(y.min()), float(x.max()), float(y.max()), cell)
+    if extent is not None:
+        g = g.union(Grid.from_bounds(extent.xmin, extent.ymin, extent.xmax - 1e-9 * cell,
+                                     extent.ymax - 1e-9 * cell, cell))
+    return g.with_crs(extent.crs if extent is not None else None)
+
+
+# ---------------------------------------------------------------------------------------------- smrf
+def _low_outliers(idx: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConfig) -> np.ndarray:
+    """Per point: far below the third-lowest cell minimum of its window (empty cells do not count)."""
+    outlier = np.zeros(z.size, dtype=bool)
+    win = 2 * _cells(config.low_outlier_window_m / 2, grid.cell_size) + 1
+    for _ in range(2):
+        keep = ~outlier
+        zmin = cell_minimum(idx[keep], z[keep], grid.size).reshape(grid.shape)
+        occupied = np.isfinite(zmin)
+        # third-lowest value of the window, the cell itself included (so two others must agree)
+        third = third_lowest(zmin, win // 2)
+        bad = occupied & np.isfinite(third) & (zmin < third - config.low_outlier_m)
+        if not bad.any():
+            break
+        ref = np.where(bad, third, -np.inf).ravel()[idx]
+        new = keep & (z < ref - config.low_outlier_m)
+        if not new.any():
+            break
+        outlier |= new
+    return outlier
+
+
+def _object_cells(zfill: np.ndarray, config: GroundConfig, cell: float) -> np.ndarray:
+    """Progressive morphological opening: cells lowered by more than the slope allows are objects."""
+    n_win = _cells(config.max_window_m, cell)
+    slope = config.slope
+    objects = np.zeros(zfill.shape, dtype=bool)
+    last = zfill
+    for r in range(1, n_win + 1):
+        size = 2 * r + 1
+        cur = ndimage.grey_opening(zfill, size=(size, size), mode="nearest")
+        objects |= (last - cur) > slope * (r * cell) + config.opening_offset_m
+        last = cur
+    return objects
+
+
+def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, grid: Grid,
+            config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Classify points against the surface, rebuild the surface from the ground points, repeat.
+
+    A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
+    surface (bilinear at the point). The new surface is the mean elevation of the ground points per cell,
+    gaps interpolated. Stops after ``refine_passes`` rebuilds or when the ground set no longer changes.
+    Returns ``(ground, dtm)``.
+    """
+    origins = _origins(grid)
+    ground = None
+    for _ in range(1 + config.refine_passes):
+        tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
+        new, cnt, tot = near_surface_sums(np.ascontiguousarray(surface), tol, x, y, z, keep, idx, *origins)
+        if not cnt.any():
+            return new, surface
+        if ground is not None and np.array_equal(new, ground):
+            break
+        ground = new
+        known = (cnt > 0).reshape(grid.shape)
+        mean = np.divide(tot, cnt, out=np.zeros(grid.size), where=cnt > 0).reshape(grid.shape)
+        surface = fill_gaps(mean, known, iterations=config.relax_iterations)
+    return ground, surface
+
+
+def _smrf(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
+    c = config.cell_size_m
+    grid = _raster_grid(x, y, c, extent)
+    idx = grid.bin_points(x, y)
+    outlier = _low_outliers(idx, z, grid, config)
+    keep = ~outlier
+    zmin = cell_minimum(idx[keep], z[keep], grid.size).reshape(grid.shape)
+    occupied = np.isfinite(zmin)
+    if not occupied.any():
+        raise InputError("every point was rejected as a low outlier; check the elevations")
+    zfill = fill_gaps(zmin, occupied, iterations=config.relax_iterations)
+    objects = _object_cells(zfill, config, c)
+    ground_cells = occupied & ~objects
+    if not ground_cells.any():
+        ground_cells = occupied
+    surface = fill_gaps(zmin, ground_cells, iterations=config.relax_iterations)
+    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config)
+    return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=outlier)
+
+
+# ---------------------------------------------------------------------------------------------- lowest
+def _disk_minimum(a: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Minimum over the cells whose centres lie within ``radius_cells`` (disk), as 1-D row minima."""
+    rmax = int(math.floor(radius_cells))
+    out = np.full(a.shape, np.inf)
+    cache: dict[int, np.ndarray] = {}
+    pad = np.pad(a, ((rmax, rmax), (0, 0)), mode="constant", constant_values=np.inf)
+    for dy in range(-rmax, rmax + 1):
+        h = int(math.floor(math.sqrt(max(radius_cells * radius_cells - dy * dy, 0.0))))
+        if h not in cache:
+            cache[h] = ndimage.minimum_filter1d(pad, size=2 * h + 1, axis=1, mode="constant", cval=np.inf)
+        shifted = cache[h][rmax + dy: rmax + dy + a.shape[0]]
+        np.minimum(out, shifted, out=out)
+    return out
+
+
+def _lowest_surface(x, y, z, grid: Grid, config: GroundConfig) -> np.ndarray:
+    """The papers' ground: lowest elevation within ``search_radius_m`` of each cell centre of ``grid``."""
+    inside = grid.flat_index(x, y)
+    sel = inside >= 0
+    zmin = np.full(grid.shape, np.inf)
+    if sel.any():
+        zmin = cell_minimum(inside[sel], z[sel], grid.size).reshape(grid.shape)
+    low = _disk_minimum(zmin, config.search_radius_m / grid.cell_size)
+    known = np.isfinite(low)
+    if not known.any():
+        # no point within the search distance of any cell: use the points' minimum around the grid
+        return np.full(grid.shape, float(z.min()))
+    return fill_gaps(np.where(known, low, 0.0), known, iterations=0)
+
+
+def _lowest(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
+    grid = _raster_grid(x, y, config.cell_size_m, extent)
+    dtm = _lowest_surface(x, y, z, grid, config)
+    zp = sample_bilinear(dtm, grid, x, y)
+    ground = (z - zp) <= config.elevation_threshold_m
+    return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=np.zeros(z.size, dtype=bool))
+
+
+# ---------------------------------------------------------------------------------------------- public
+def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | None = None) -> GroundModel:
+    """Run the configured ground filter on points; returns its raster, DTM and per-point ground flags.
+
+    Parameters
+    ----------
+    x, y, z : (n,) arrays
+        Point coordinates (projected CRS, metres).
+    config : GroundConfig, optional
+        Method and options; defaults to ``GroundConfig()``.
+    extent : Grid, optional
+        A grid the filter's raster must also cover (the raster always covers the points).
+
+    Returns
+    -------
+    GroundModel
+    """
+    config = config or GroundConfig()
+    x, y, z = _check_points(x, y, z)
+    if config.method == "lowest":
+        return _lowest(x, y, z, config, extent)
+    return _smrf(x, y, z, config, extent)
+
+
+def classify_ground(x, y, z, config: GroundConfig | None = None) -> np.ndarray:
+    """Per point: is it ground? (``ground_model(...).ground``)."""
+    return ground_model(x, y, z, config).ground
+
+
+def ground_surface(x, y, z, grid: Grid, config: GroundConfig | None = None) -> np.ndarray:
+    """Ground elevation at the cell centres of ``grid``, filled everywhere.
+
+    Parameters
+    ----------
+    x, y, z : (n,) arrays
+        Points (those around ``grid`` too, when the grid is a tile with a halo).
+    grid : Grid
+        Output grid (usually the 0.3 m feature grid).
+    config : GroundConfig, optional
+        Method and options.
+
+    Returns
+    -------
+    (grid.rows, grid.cols) float64
+    """
+    config = config or GroundConfig()
+    x, y, z = _check_points(x, y, z)
+    if grid.size == 0:
+        return np.zeros(grid.shape)
+    if config.method == "lowest":
+        return _lowest_surface(x, y, z, grid, config)
+    model = _smrf(x, y, z, config, grid)
+    return _resample_to(model.dtm, model.grid, grid)
+
+
+def height_above_ground(x, y, z, dtm: np.ndarray, grid: Grid) -> np.ndarray:
+    """Height of each point above the DTM (bilinear at the point), float64.
+
+    Parameters
+    ----------
+    x, y, z : (n,) arrays
+        Points.
+    dtm : (grid.rows, grid.cols) array
+        Ground elevation at the cell centres of ``grid`` (from :func:`ground_surface`).
+    grid : Grid
+        The DTM's grid.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    return z - sample_bilinear(dtm, grid, x, y)
+
+
+def ground_mask(x, y, z, dtm: np.ndarray, grid: Grid, *, threshold: float = 0.5) -> np.ndarray:
+    """Per point: within ``threshold`` metres (above or below) of the bilinearly interpolated DTM."""
+    if not (threshold >= 0):
+        raise InputError(f"ground threshold must be >= 0 metres, got {threshold!r}")
+    return np.abs(height_above_ground(x, y, z, dtm, grid)) <= threshold
