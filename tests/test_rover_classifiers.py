@@ -1,4 +1,4 @@
-"""Rover classifiers (semi-supervised k-means, MoG, SVM, MLP) and fusion on synthetic data with known truth."""
+"""Rover classifiers (semi-supervised k-means, MoG, SVM, MLP) and fusion on synthetic data with truth."""
 
 from __future__ import annotations
 
@@ -66,7 +66,9 @@ def test_semi_supervised_kmeans_uses_unlabelled_windows():
 
 def test_mog_picks_modes_by_bic_and_gives_likelihoods():
     rng = np.random.default_rng(0)
-    X = np.concatenate([rng.normal(-5, 0.5, (200, 1)), rng.normal(5, 0.5, (200, 1)), rng.normal(0, 0.5, (200, 1))])
+    X = np.concatenate(
+        [rng.normal(-5, 0.5, (200, 1)), rng.normal(5, 0.5, (200, 1)), rng.normal(0, 0.5, (200, 1))]
+    )
     y = np.r_[np.zeros(400, int), np.ones(200, int)]  # class 0 bimodal around class 1
     m = MoGClassifier(["out", "mid"], components=(1, 2, 3)).fit(X, y)
     assert m.models_[0].n_components >= 2
@@ -102,10 +104,16 @@ def test_fusions_beat_each_single_sensor():
     singles = []
     for s in sensors:
         m = MoGClassifier(CLASSES, components=(1,)).fit(s.columns(Xtr), ytr)
-        singles.append(np.mean([(np.argmax(m.predict_proba(s.columns(Xte)), 1) == yte)[yte == k].mean()
-                                for k in range(3)]))
-    for fusion in (BayesianFusion(CLASSES, sensors), StackedFusion(CLASSES, sensors),
-                   DataFusion(CLASSES, sensors)):
+        singles.append(
+            np.mean(
+                [(np.argmax(m.predict_proba(s.columns(Xte)), 1) == yte)[yte == k].mean() for k in range(3)]
+            )
+        )
+    for fusion in (
+        BayesianFusion(CLASSES, sensors),
+        StackedFusion(CLASSES, sensors),
+        DataFusion(CLASSES, sensors),
+    ):
         fusion.fit(Xtr, ytr)
         assert isinstance(fusion, Classifier)
         p = fusion.predict_proba(Xte)

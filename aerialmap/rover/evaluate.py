@@ -171,6 +171,10 @@ def evaluate_pairs(
     dict
         The metrics (also written to ``out/metrics.json``).
     """
+    from .model import CLASSIFIERS
+
+    if classifier not in CLASSIFIERS:
+        raise ConfigError(f"unknown classifier '{classifier}'; use one of {', '.join(CLASSIFIERS)}")
     ls = load_label_set(labels) if isinstance(labels, str) else labels
     fc = features or FeatureConfig()
     tgt = make_target(ls, target=target, classes=classes)

@@ -76,7 +76,7 @@ class MoGClassifier:
                 )
             best, best_bic = None, np.inf
             for m in self.components:
-                m_eff = max(1, min(m, len(Zk) // 2))
+                m_eff = max(1, min(m, len(Zk) // max(2, d)))  # at least d rows per mode
                 cov = self.covariance
                 if cov == "full" and len(Zk) < 5 * d * m_eff:
                     cov = "diag"

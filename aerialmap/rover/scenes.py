@@ -111,7 +111,7 @@ def texture_scene(
 
 @cache
 def _relief() -> np.ndarray:
-    """Relief from the real motorcycle stereo pair: its depth minus the large-scale trend, locally normalised."""
+    """Relief from the real motorcycle stereo pair: depth minus its large-scale trend, locally normalised."""
     import skimage.data
 
     _, _, disp = skimage.data.stereo_motorcycle()
