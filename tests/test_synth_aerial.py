@@ -84,7 +84,7 @@ def test_every_class_present_with_sensible_cell_fractions(survey):
     frac = np.array([(truth == k).mean() for k in range(4)])
     assert 0.08 < frac[ROAD] < 0.30
     assert 0.25 < frac[GRASS] < 0.65
-    assert 0.10 < frac[TREE] < 0.40
+    assert 0.07 < frac[TREE] < 0.40
     assert 0.05 < frac[BUILDING] < 0.25
     # patches with no data: whole 1 m cells without a point (which the scan density never leaves by chance)
     _, _, n1 = cell_truth(survey, cell=1.0)

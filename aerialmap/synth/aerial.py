@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from pydantic import Field, model_validator
+from scipy import ndimage
 
 from ..config import StrictModel
 from ..errors import InputError
@@ -76,7 +77,7 @@ class SurveyConfig(StrictModel):
     building_size_m: Range = (8.0, 25.0)
     building_height_m: Range = (3.0, 12.0)
     gabled_fraction: float = Field(0.5, ge=0, le=1)
-    trees_per_ha: float = Field(45.0, ge=0)
+    trees_per_ha: float = Field(35.0, ge=0)
     tree_radius_m: Range = (3.0, 8.0)
     tree_height_m: Range = (5.0, 15.0)
     overhang_fraction: float = Field(0.15, ge=0, le=1, description="share of trees placed over a roof edge")
@@ -241,15 +242,22 @@ def _wall_points(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator)
     return np.column_stack([x, y, z]), idx
 
 
-def _train_box(cfg: SurveyConfig, x, y, cls) -> tuple[float, float, float, float]:
-    """The box of ``train_fraction`` of the area whose worst-represented class is best represented."""
+def _train_box(cfg: SurveyConfig, x, y, cls, roof_h) -> tuple[float, float, float, float]:
+    """The box of ``train_fraction`` of the area that best represents every class.
+
+    The score of a candidate box is the representation (share in the box / share in the survey) of its
+    worst-represented class. Boxes holding one of the lowest roofs (within the lowest quarter of the roof
+    height range) win when their score is at least a quarter of the best: roofs look like roads, so a
+    training region with only tall buildings teaches that low roofs are roads.
+    ``roof_h`` is the height above the terrain of each building point (NaN for other points).
+    """
     (w, h), (ox, oy), step = cfg.size_m, cfg.origin, 2.0
     nbx, nby = max(1, math.ceil(w / step)), max(1, math.ceil(h / step))
     ok = cls >= 0
-    bi = np.minimum(((x[ok] - ox) // step).astype(np.int64), nbx - 1)
-    bj = np.minimum(((y[ok] - oy) // step).astype(np.int64), nby - 1)
+    bins = (np.minimum(((y - oy) // step).astype(np.int64), nby - 1) * nbx
+            + np.minimum(((x - ox) // step).astype(np.int64), nbx - 1))
     k = len(CLASS_NAMES)
-    counts = np.bincount((bj * nbx + bi) * k + cls[ok], minlength=nbx * nby * k).reshape(nby, nbx, k)
+    counts = np.bincount(bins[ok] * k + cls[ok], minlength=nbx * nby * k).reshape(nby, nbx, k)
     integral = np.zeros((nby + 1, nbx + 1, k))
     integral[1:, 1:] = counts.cumsum(0).cumsum(1)
     side = math.sqrt(cfg.train_fraction)
@@ -258,6 +266,17 @@ def _train_box(cfg: SurveyConfig, x, y, cls) -> tuple[float, float, float, float
     share = counts.sum((0, 1)) / max(counts.sum(), 1)
     frac = box / np.maximum(box.sum(-1, keepdims=True), 1)
     score = (frac / np.maximum(share, 1e-9)).min(-1)
+    roof = np.isfinite(roof_h)
+    if roof.any():
+        top = np.full(nbx * nby, -np.inf)
+        np.maximum.at(top, bins[roof], roof_h[roof])  # roof height per bin (walls are lower)
+        top = np.where(np.isfinite(top), top, np.inf).reshape(nby, nbx)
+        low = ndimage.minimum_filter1d(ndimage.minimum_filter1d(top, bh, axis=0), bw, axis=1)
+        low = low[bh // 2: bh // 2 + score.shape[0], bw // 2: bw // 2 + score.shape[1]]
+        lo, hi = top[np.isfinite(top)].min(), top[np.isfinite(top)].max()
+        has_low = (low <= lo + 0.25 * (hi - lo)) & (score >= 0.25 * score.max())
+        if has_low.any():
+            score = np.where(has_low, score, 0.0)
     j, i = np.unravel_index(int(np.argmax(score)), score.shape)
     xmin, ymin = ox + i * step, oy + j * step
     return (xmin, ymin, min(xmin + bw * step, ox + w), min(ymin + bh * step, oy + h))
@@ -362,7 +381,10 @@ def make_survey(config: SurveyConfig | None = None) -> SyntheticSurvey:
     cloud = PointCloud(x=_on_mm_lattice(pts["x"], ox, ox + w), y=_on_mm_lattice(pts["y"], oy, oy + h),
                        z=np.round(pts["z"], 3), intensity=intensity, rgb=rgb, return_number=pts["rn"],
                        number_of_returns=pts["nr"], classification=classification, crs=normalise_crs(cfg.crs))
-    box = _train_box(cfg, cloud.x, cloud.y, cls)
+    roof_h = np.full(n, np.nan)
+    b = np.flatnonzero(cls == sc.BUILDING)
+    roof_h[b] = cloud.z[b] - layout.terrain(cloud.x[b], cloud.y[b])
+    box = _train_box(cfg, cloud.x, cloud.y, cls, roof_h)
     log.info("synthetic survey: %d points (%d roads, %d buildings, %d trees)", n, len(layout.roads),
              len(layout.buildings), len(layout.trees))
     return SyntheticSurvey(cloud=cloud, point_class=cls, class_names=list(CLASS_NAMES), train_box=box,

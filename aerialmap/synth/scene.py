@@ -317,11 +317,14 @@ def _place_buildings(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarra
 
 def _place_trees(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarray, grid: Lattice,
                  buildings: list[Building]) -> Trees:
-    """Trees: a share overhanging buildings, half of the rest in groves, the others scattered."""
+    """Trees: a share overhanging roof edges, 60 % of the rest in groves, the others scattered.
+
+    Crowns stay off no-data patches and overhang roads by less than half their radius.
+    """
     (w, h), (ox, oy) = config.size_m, config.origin
     n = int(rng.poisson(config.trees_per_ha * w * h / 1e4))
     n_over = round(config.overhang_fraction * n) if buildings else 0
-    groves = rng.uniform([ox, oy], [ox + w, oy + h], size=(max(1, n // 8), 2))
+    groves = rng.uniform([ox, oy], [ox + w, oy + h], size=(max(1, n // 10), 2))
     cx, cy, rad = [], [], []
     tries = 0
     while len(cx) < n and tries < n * 30:
@@ -338,15 +341,16 @@ def _place_trees(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarray, g
                 u, v = -u, -v
             c, s = math.cos(b.angle), math.sin(b.angle)
             x, y = b.cx + u * c - v * s, b.cy + u * s + v * c
-        elif rng.random() < 0.5:
-            x, y = groves[rng.integers(len(groves))] + rng.normal(0.0, 7.0, 2)
+        elif rng.random() < 0.6:
+            x, y = groves[rng.integers(len(groves))] + rng.normal(0.0, 6.0, 2)
         else:
             x, y = ox + rng.uniform(0, w), oy + rng.uniform(0, h)
         j, i = int((y - oy) // _PLACEMENT_CELL), int((x - ox) // _PLACEMENT_CELL)
         if not (0 <= j < occ.shape[0] and 0 <= i < occ.shape[1]) or occ[j, i] != _OCC_FREE:
             continue
         win = grid.window(x - r, y - r, x + r, y + r)
-        if (occ[win] == _OCC_PATCH).any():
+        near = grid.window(x - 0.5 * r, y - 0.5 * r, x + 0.5 * r, y + 0.5 * r)
+        if (occ[win] == _OCC_PATCH).any() or (occ[near] == _OCC_ROAD).any():
             continue
         cx.append(x)
         cy.append(y)
