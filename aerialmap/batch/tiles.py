@@ -1,0 +1,348 @@
+"""The tile index of a survey, built from the LAS/LAZ headers only (no point is read).
+
+Each tile has its header bounds (the extent of its points) and a *footprint*: the area whose cells it owns in
+the mosaic. Footprints come from a regular tile lattice when the headers fit one (national surveys are tiled
+on 1 km or 500 m lattices; a tile whose points stop short of its edge still owns its full square), else
+from the header bounds. A tile is processed on its footprint padded by a halo, clipped to the survey extent
+(the union of the header bounds), reading by bounding box the points of every tile the padded box touches.
+Clipping to the survey extent makes the work grid of an edge tile end where a whole-survey run's grid ends,
+so the ground filter sees the same raster edges in both cases.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import AerialmapError, PointCloudError
+from ..grid import Grid
+from ..io.pointcloud import PointCloud, crs_equal, iter_points, normalise_crs, read_info
+
+log = logging.getLogger(__name__)
+
+Bounds = tuple[float, float, float, float]
+
+COMMON_TILE_SIZES = (25.0, 50.0, 100.0, 125.0, 200.0, 250.0, 500.0, 1000.0, 2000.0, 2500.0, 5000.0, 10000.0)
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One usable tile of the index.
+
+    Attributes
+    ----------
+    name : str
+        Unique name (the file stem, made unique with its parent folder when needed).
+    path : Path
+        The LAS/LAZ file.
+    count : int
+        Points in the header.
+    bounds : (xmin, ymin, xmax, ymax)
+        Header bounds of the points.
+    footprint : (xmin, ymin, xmax, ymax)
+        The area the tile owns in the mosaic (contains ``bounds``).
+    fingerprint : str
+        Identifies the file's content (size + mtime, or a content hash) for resuming.
+    """
+
+    name: str
+    path: Path
+    count: int
+    bounds: Bounds
+    footprint: Bounds
+    fingerprint: str
+
+
+@dataclass(frozen=True)
+class BadTile:
+    """A tile left out of the job, with the reason."""
+
+    name: str
+    path: Path
+    error: str
+    count: int = 0
+
+
+@dataclass
+class TileIndex:
+    """The usable tiles of a survey, the ones left out, the survey CRS and extent."""
+
+    tiles: list[Tile]
+    bad: list[BadTile] = field(default_factory=list)
+    crs: str | None = None
+    lattice: tuple[float, float, float] | None = None  # (tile size, origin x, origin y) when used
+
+    @property
+    def extent(self) -> Bounds:
+        """Union of the header bounds of the usable tiles."""
+        if not self.tiles:
+            raise AerialmapError("no usable tile in the index; check the tiles listed in the run report")
+        b = np.array([t.bounds for t in self.tiles])
+        return (float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max()))
+
+    def survey_grid(self, cell_size: float) -> Grid:
+        """The grid a whole-survey run would use (snapped bounds of all points)."""
+        return Grid.from_bounds(*self.extent, cell_size, self.crs)
+
+    def by_name(self, name: str) -> Tile:
+        for t in self.tiles:
+            if t.name == name:
+                return t
+        raise KeyError(name)
+
+    def touching(self, bbox: Bounds) -> list[Tile]:
+        """Tiles whose header bounds intersect ``bbox`` (the candidates for a halo read)."""
+        return [t for t in self.tiles if _intersects(t.bounds, bbox)]
+
+
+def _intersects(a: Bounds, b: Bounds) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+def file_fingerprint(path: Path, *, mode: str = "stat") -> str:
+    """``size:mtime_ns`` of a file, or ``sha256:<hex>`` of its content when ``mode == 'content'``."""
+    st = path.stat()
+    if mode == "content":
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return f"sha256:{h.hexdigest()}"
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def unique_names(paths: list[Path]) -> list[str]:
+    """File stems, prefixed by parent folder names where two tiles share a stem."""
+    stems = [p.stem for p in paths]
+    counts = Counter(stems)
+    out = []
+    for p, s in zip(paths, stems, strict=True):
+        out.append(s if counts[s] == 1 else f"{p.parent.name}_{s}")
+    if len(set(out)) != len(out):  # same stem and same parent name: fall back to a short path hash
+        out = [f"{n}_{hashlib.sha1(str(p).encode()).hexdigest()[:6]}"
+               for n, p in zip(out, paths, strict=True)]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- lattice
+def _lattice_cell(b: Bounds, size: float, ox: float, oy: float) -> tuple[int, int] | None:
+    """The lattice cell holding the bounds, None when they straddle cells."""
+    i0 = math.floor((b[0] - ox) / size + _EPS)
+    i1 = math.floor((b[2] - ox) / size - _EPS)
+    j0 = math.floor((b[1] - oy) / size + _EPS)
+    j1 = math.floor((b[3] - oy) / size - _EPS)
+    if i0 != i1 or j0 != j1:
+        return None
+    return (i0, j0)
+
+
+def fits_lattice(bounds: list[Bounds], size: float, origin: tuple[float, float]) -> bool:
+    """Every bounds inside one lattice cell and no two in the same cell."""
+    cells = [_lattice_cell(b, size, *origin) for b in bounds]
+    return all(c is not None for c in cells) and len(set(cells)) == len(cells)
+
+
+def _spacings(values: np.ndarray) -> list[float]:
+    u = np.unique(np.round(values, 2))
+    d = np.round(np.diff(u), 2)
+    d = d[d > 0]
+    if d.size == 0:
+        return []
+    common = Counter(d.tolist()).most_common(1)[0][0]
+    return [float(common)]
+
+
+def infer_lattice(bounds: list[Bounds], *, size: float | None = None,
+                  origin: tuple[float, float] | None = None) -> tuple[float, float, float] | None:
+    """A regular tile lattice ``(size, origin_x, origin_y)`` the header bounds fit, or None.
+
+    Candidate sizes are ``size`` if given, else the most common spacing of the tiles' west and south edges
+    and the usual survey tile sizes (25 m .. 10 km); candidate origins are ``origin`` if given, else (0, 0)
+    and the south-west corner of the survey. The smallest size at least as large as every tile wins.
+    """
+    if not bounds:
+        return None
+    b = np.array(bounds, dtype=np.float64)
+    extent = max(float((b[:, 2] - b[:, 0]).max()), float((b[:, 3] - b[:, 1]).max()))
+    if size is not None:
+        sizes = [float(size)]
+    else:
+        sizes = sorted({s for s in _spacings(b[:, 0]) + _spacings(b[:, 1]) + list(COMMON_TILE_SIZES)
+                        if s >= extent - 1e-6})
+    origins = [origin] if origin is not None else [(0.0, 0.0), (float(b[:, 0].min()), float(b[:, 1].min()))]
+    for s in sizes:
+        for o in origins:
+            if fits_lattice(bounds, s, o):
+                return (s, float(o[0]), float(o[1]))
+    return None
+
+
+def lattice_footprint(b: Bounds, lattice: tuple[float, float, float]) -> Bounds:
+    s, ox, oy = lattice
+    cell = _lattice_cell(b, s, ox, oy)
+    if cell is None:
+        raise AerialmapError(f"tile bounds {b} do not fit the tile lattice of {s} m; use footprint: header")
+    i, j = cell
+    return (ox + i * s, oy + j * s, ox + (i + 1) * s, oy + (j + 1) * s)
+
+
+# ---------------------------------------------------------------------------------------------- index
+def build_index(paths: list[Path], *, crs=None, footprint: str = "auto", tile_size_m: float | None = None,
+                tile_origin: tuple[float, float] | None = None, fingerprint: str = "stat") -> TileIndex:
+    """Tile index of LAS/LAZ files from their headers.
+
+    Unreadable files, files with no points and files whose CRS differs from the survey's (the most common
+    CRS of the headers, or ``crs`` when given, which then overrides every header) become :class:`BadTile`
+    entries with a one-line reason; the batch reports them and goes on.
+
+    Parameters
+    ----------
+    paths : list of Path
+        Tile files.
+    crs : optional
+        CRS for every tile (overrides the headers).
+    footprint : {"auto", "header", "lattice"}
+        See :class:`aerialmap.batch.config.TilingSpec`.
+    tile_size_m, tile_origin : optional
+        Lattice settings.
+    fingerprint : {"stat", "content"}
+        How files are fingerprinted for resuming.
+    """
+    paths = [Path(p) for p in paths]
+    names = unique_names(paths)
+    override = normalise_crs(crs)
+    good: list[tuple[str, Path, object]] = []
+    bad: list[BadTile] = []
+    for name, p in zip(names, paths, strict=True):
+        try:
+            info = read_info(p)
+        except AerialmapError as err:
+            bad.append(BadTile(name, p, str(err)))
+            continue
+        if info.count == 0:
+            bad.append(BadTile(name, p, f"{p} holds no points; remove it from the tiles"))
+            continue
+        good.append((name, p, info))
+    survey_crs = override or _majority_crs([i.crs for _, _, i in good])
+    usable = []
+    for name, p, info in good:
+        if override is None and not crs_equal(info.crs, survey_crs):
+            what = "no CRS" if info.crs is None else f"CRS '{_crs_name(info.crs)}'"
+            bad.append(BadTile(name, p, f"{p} has {what}, the survey has '{_crs_name(survey_crs)}'; "
+                                        f"reproject it, or set 'crs:' in the job config if the header is "
+                                        f"wrong",
+                               count=info.count))
+            continue
+        usable.append((name, p, info))
+    lattice = None
+    if footprint in ("auto", "lattice") and usable:
+        lattice = infer_lattice([i.bounds for _, _, i in usable], size=tile_size_m, origin=tile_origin)
+        if lattice is None and footprint == "lattice":
+            raise AerialmapError(f"the tiles do not fit a lattice of {tile_size_m} m (each tile inside one "
+                                 f"cell, one tile per cell); fix tile_size_m/tile_origin or use footprint: "
+                                 f"header")
+    tiles = []
+    for name, p, info in usable:
+        fp = lattice_footprint(info.bounds, lattice) if lattice else info.bounds
+        tiles.append(Tile(name=name, path=p, count=info.count, bounds=info.bounds, footprint=fp,
+                          fingerprint=file_fingerprint(p, mode=fingerprint)))
+    if lattice:
+        log.info("tile footprints on a %.6g m lattice (origin %.6g, %.6g)", *lattice)
+    return TileIndex(tiles=tiles, bad=bad, crs=survey_crs, lattice=lattice)
+
+
+def _majority_crs(crss: list[str | None]) -> str | None:
+    groups: list[list[str | None]] = []
+    for c in crss:
+        for g in groups:
+            if crs_equal(g[0], c):
+                g.append(c)
+                break
+        else:
+            groups.append([c])
+    if not groups:
+        return None
+    return max(groups, key=len)[0]
+
+
+def _crs_name(crs: str | None) -> str:
+    if crs is None:
+        return "none"
+    from pyproj import CRS
+
+    try:
+        c = CRS.from_user_input(crs)
+    except Exception:  # noqa: BLE001 - any unparsable CRS is shown as given
+        return crs[:40]
+    epsg = c.to_epsg()
+    return f"EPSG:{epsg}" if epsg else c.name
+
+
+# ---------------------------------------------------------------------------------------------- grids
+def clip_grid(grid: Grid, outer: Grid) -> Grid:
+    """The part of ``grid`` inside ``outer`` (same lattice); an empty grid when they do not overlap."""
+    c0 = max(grid.col0, outer.col0)
+    c1 = min(grid.col0 + grid.cols, outer.col0 + outer.cols)
+    r_top = min(grid.row0, outer.row0)
+    r_bottom = max(grid.row0 - grid.rows, outer.row0 - outer.rows)
+    return Grid(c0, r_top, max(r_top - r_bottom, 0), max(c1 - c0, 0), grid.cell_size, grid.crs)
+
+
+def footprint_grid(tile: Tile, survey: Grid) -> Grid:
+    """The cells a tile owns: its footprint (half-open) on the survey lattice, clipped to the survey grid."""
+    s = survey.cell_size
+    xmin, ymin, xmax, ymax = tile.footprint
+    # half-open footprint: the cell starting exactly at xmax / ymax belongs to the next tile
+    g = Grid.from_bounds(xmin, ymin, max(xmin, xmax - 1e-7 * s), max(ymin, ymax - 1e-7 * s), s, survey.crs)
+    return clip_grid(g, survey)
+
+
+def work_grid(tile_grid: Grid, survey: Grid, pad_cells: int) -> Grid:
+    """The grid a tile is computed on: its own grid padded by ``pad_cells``, clipped to the survey grid."""
+    return clip_grid(tile_grid.pad(pad_cells), survey)
+
+
+def halo_bbox(grid: Grid) -> Bounds:
+    """Bounding box of a (work) grid's cells, for reading the points of it from every tile."""
+    return grid.bounds
+
+
+def read_halo(index: TileIndex, bbox: Bounds, *, crs=None, chunk_size: int | None = None,
+              skip: set[str] | None = None) -> tuple[PointCloud, list[str], dict[str, str]]:
+    """The points of every tile inside ``bbox``; unreadable neighbours are reported, not fatal.
+
+    Returns
+    -------
+    cloud : PointCloud
+        Points with ``bbox[0] <= x < bbox[2]``, ``bbox[1] <= y < bbox[3]`` from all tiles touching it.
+    used : list of str
+        Names of the tiles that contributed.
+    problems : dict
+        Tile name -> one-line error, for each tile that could not be read (its points are missing).
+    """
+    kw = {} if chunk_size is None else {"chunk_size": chunk_size}
+    parts: list[PointCloud] = []
+    used: list[str] = []
+    problems: dict[str, str] = {}
+    for t in index.touching(bbox):
+        if skip and t.name in skip:
+            continue
+        try:
+            got = [c for c in iter_points(t.path, bbox=bbox, crs=crs or index.crs, **kw) if len(c)]
+        except PointCloudError as err:
+            problems[t.name] = str(err)
+            continue
+        if got:
+            parts += got
+            used.append(t.name)
+    if not parts:
+        return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=crs or index.crs), used, problems
+    cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+    return cloud, used, problems
