@@ -79,6 +79,7 @@ class GroundConfig(StrictModel):
 
     method: GroundMethod = "smrf"
     search_radius_m: float = Field(10.0, gt=0)
+    lowest_threshold_m: float = Field(1.0, ge=0)
     cell_size_m: float = Field(1.5, gt=0)
     max_window_m: float = Field(18.0, gt=0)
     slope: float = Field(0.15, ge=0)
@@ -366,7 +367,7 @@ def _lowest(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
     grid = _raster_grid(x, y, config.cell_size_m, extent)
     dtm = _lowest_surface(x, y, z, grid, config)
     zp = sample_bilinear(dtm, grid, x, y)
-    ground = (z - zp) <= config.elevation_threshold_m
+    ground = (z - zp) <= config.lowest_threshold_m
     return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=np.zeros(z.size, dtype=bool))
 
 
@@ -446,3 +447,42 @@ def ground_mask(x, y, z, dtm: np.ndarray, grid: Grid, *, threshold: float = 0.5)
     if not (threshold >= 0):
         raise InputError(f"ground threshold must be >= 0 metres, got {threshold!r}")
     return np.abs(height_above_ground(x, y, z, dtm, grid)) <= threshold
+
+
+def filter_scores(truth_ground: np.ndarray, pred_ground: np.ndarray) -> dict:
+    """ISPRS filter-test figures (Sithole & Vosselman 2004) of a ground classification.
+
+    Parameters
+    ----------
+    truth_ground, pred_ground : (n,) bool
+        Reference and predicted ground flags per point.
+
+    Returns
+    -------
+    dict
+        ``type1_percent`` (reference ground rejected, % of reference ground), ``type2_percent`` (objects
+        accepted as ground, % of reference objects; None without objects), ``total_error_percent`` (% of
+        all points), ``kappa`` (Cohen's, in [-1, 1]), and the counts ``points``, ``ground_points``,
+        ``object_points``.
+    """
+    t = np.asarray(truth_ground, dtype=bool).ravel()
+    p = np.asarray(pred_ground, dtype=bool).ravel()
+    if t.shape != p.shape:
+        raise InputError(f"truth and prediction differ in size ({t.size} vs {p.size})")
+    n = t.size
+    if n == 0:
+        raise InputError("no points to score")
+    a = int(np.sum(t & p))  # ground kept
+    b = int(np.sum(t & ~p))  # type I
+    c = int(np.sum(~t & p))  # type II
+    d = n - a - b - c
+    po = (a + d) / n
+    pe = ((a + b) * (a + c) + (c + d) * (b + d)) / (n * n)
+    kappa = (po - pe) / (1 - pe) if pe < 1 else 1.0
+
+    def pct(num: int, den: int) -> float | None:
+        return round(100.0 * num / den, 3) if den else None
+
+    return {"type1_percent": pct(b, a + b), "type2_percent": pct(c, c + d),
+            "total_error_percent": pct(b + c, n), "kappa": round(float(kappa), 4),
+            "points": n, "ground_points": a + b, "object_points": c + d}

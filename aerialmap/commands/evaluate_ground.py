@@ -1,0 +1,174 @@
+"""``aerialmap evaluate-ground``: the ISPRS filter test of a ground model on files with ground truth.
+
+Each point is classified as ground or not by the selected ground method and scored against the file's own
+class 2 (ground) versus every other class (Sithole & Vosselman 2004): type I error (reference ground
+rejected), type II error (objects accepted as ground), total error and Cohen's kappa, per file and
+averaged over the files. Writes ``DIR/metrics.json`` and a PNG per file (DTM hillshade and error map).
+Everything is computed before anything is written, so a bad input leaves the folder untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from ..config import load_yaml
+from ..errors import InputError
+from ..features.ground import GroundConfig, GroundModel, filter_scores, ground_model
+from ..io.pointcloud import read_points
+from ..util import write_json_atomic
+from ._common import check_output, progress_printer
+
+log = logging.getLogger(__name__)
+
+SCORE_KEYS = ("type1_percent", "type2_percent", "total_error_percent", "kappa")
+GROUND_CLASS = 2
+
+
+def _error_preview(path: Path, name: str, model: GroundModel, x: np.ndarray, y: np.ndarray,
+                   truth: np.ndarray, scores: dict) -> None:
+    """PNG: hillshade of the DTM beside a map of the points coloured by outcome (type I red, type II blue)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LightSource
+    from matplotlib.lines import Line2D
+
+    from ..io.preview import save_figure
+
+    g = model.grid
+    extent = (g.xmin, g.xmax, g.ymin, g.ymax)
+    shade = LightSource(azdeg=315, altdeg=45).hillshade(model.dtm, dx=g.cell_size, dy=g.cell_size)
+    pred = model.ground
+    kinds = [(truth & pred, "#b0b0b0", "ground"), (~truth & ~pred, "#9ad19a", "object"),
+             (truth & ~pred, "#e41a1c", "type I (ground rejected)"),
+             (~truth & pred, "#377eb8", "type II (object accepted)")]
+    fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+    axes[0].imshow(shade, cmap="gray", extent=extent, interpolation="bilinear")
+    axes[0].set_title(f"{name}: ground surface (hillshade)")
+    ax = axes[1]
+    size = float(np.clip(20000.0 / max(len(x), 1), 0.05, 4.0))
+    for i, (sel, colour, _) in enumerate(kinds):
+        ax.scatter(x[sel], y[sel], s=size if i < 2 else 3 * size, c=colour, marker=".", linewidths=0,
+                   rasterized=True)
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_aspect("equal")
+    ax.set_title(f"type I {scores['type1_percent']:.2f} %, type II {scores['type2_percent'] or 0:.2f} %, "
+                 f"total {scores['total_error_percent']:.2f} %, kappa {scores['kappa']:.3f}")
+    ax.legend(handles=[Line2D([], [], marker="o", ls="", color=c, label=lab) for _, c, lab in kinds],
+              loc="lower right", fontsize=8)
+    for a in axes:
+        a.tick_params(labelsize=7)
+    save_figure(fig, path)
+
+
+def _mean(rows: list[dict]) -> dict:
+    out = {}
+    for k in SCORE_KEYS:
+        vals = [r[k] for r in rows if r.get(k) is not None]
+        out[k] = round(float(np.mean(vals)), 4 if k == "kappa" else 3) if vals else None
+    return out
+
+
+def evaluate_ground_tool(las_paths: list, out_dir, *, config: GroundConfig | None = None, crs=None,
+                         overwrite: bool = False, previews: bool = True, progress=None) -> dict:
+    """Score the ground model on each file's class 2 and write ``out_dir/metrics.json`` (+ PNGs).
+
+    Parameters
+    ----------
+    las_paths : list of path-like
+        LAS/LAZ files whose classification holds class 2 (ground).
+    out_dir : path-like
+        Output folder.
+    config : GroundConfig, optional
+        Ground method and options (defaults: ``GroundConfig()``).
+    crs : optional
+        CRS of the files if their headers have none (only for the record).
+    overwrite : bool
+        Replace an existing ``metrics.json``.
+    previews : bool
+        Write the PNG per file.
+    progress : callable, optional
+        Called with a message per stage.
+
+    Returns
+    -------
+    dict
+        The content of metrics.json: ``method``, ``config``, ``files`` (name -> scores, seconds), ``mean``
+        (the scores averaged over the files) and the averaged scores at the top level.
+    """
+    config = config or GroundConfig()
+    out_dir = Path(out_dir)
+    show = progress or (lambda msg: None)
+    if not las_paths:
+        raise InputError("no input files; give one or more LAS/LAZ files")
+    metrics_path = check_output(out_dir / "metrics.json", overwrite)
+    results: dict[str, dict] = {}
+    pending: list[tuple[Path, str, GroundModel, np.ndarray, np.ndarray, np.ndarray, dict]] = []
+    for path in las_paths:
+        path = Path(path)
+        show(f"reading {path.name}")
+        cloud = read_points(path, crs=crs, warn_missing_crs=False)
+        if cloud.classification is None or not np.any(cloud.classification == GROUND_CLASS):
+            raise InputError(f"{path} has no points of class 2 (ground); give files with a ground "
+                             f"classification to score against")
+        show(f"ground filter ({config.method}) on {len(cloud):,} points of {path.name}")
+        t0 = time.perf_counter()
+        model = ground_model(cloud.x, cloud.y, cloud.z, config)
+        seconds = time.perf_counter() - t0
+        truth = cloud.classification == GROUND_CLASS
+        scores = filter_scores(truth, model.ground)
+        scores["low_outliers"] = int(model.low_outlier.sum())
+        scores["seconds"] = round(seconds, 3)
+        name = path.stem
+        i = 2
+        while name in results:
+            name, i = f"{path.stem}_{i}", i + 1
+        results[name] = scores
+        log.info("%s: type I %s %%, type II %s %%, total %s %%, kappa %s", name,
+                 *(scores[k] for k in SCORE_KEYS))
+        if previews:
+            pending.append((out_dir / f"{name}.png", name, model, cloud.x, cloud.y, truth, scores))
+    mean = _mean(list(results.values()))
+    report = {"method": config.method, "config": config.model_dump(), "files": results, "mean": mean, **mean}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for png, name, model, x, y, truth, scores in pending:
+        show(f"writing {png.name}")
+        _error_preview(png, name, model, x, y, truth, scores)
+    write_json_atomic(metrics_path, report)
+    return report
+
+
+def evaluate_ground(
+    las: list[Path] = typer.Argument(..., help="LAS/LAZ files whose class 2 is the reference ground."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for metrics.json and PNGs."),
+    method: str = typer.Option(None, "--method", help="Ground method: 'smrf' (default) or 'lowest'."),
+    config: Path = typer.Option(None, "--config", help="YAML of ground options (keys of GroundConfig)."),
+    crs: str = typer.Option(None, "--crs", help="CRS of the files if their headers have none."),
+    no_png: bool = typer.Option(False, "--no-png", help="Skip the PNG per file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing metrics.json."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """ISPRS filter test: type I / type II / total error and kappa of the ground model against class 2."""
+    cfg = load_yaml(config, GroundConfig) if config is not None else GroundConfig()
+    if method is not None:
+        if method not in ("smrf", "lowest"):
+            raise InputError(f"unknown ground method '{method}'; choose 'smrf' or 'lowest'")
+        cfg = cfg.model_copy(update={"method": method})
+    with progress_printer(quiet) as show:
+        r = evaluate_ground_tool(list(las), out, config=cfg, crs=crs, overwrite=overwrite,
+                                 previews=not no_png, progress=show)
+    t2 = r["type2_percent"] or 0.0
+    typer.echo(f"{cfg.method}: mean type I {r['type1_percent']:.2f} %, type II {t2:.2f} %,"
+               f" total error {r['total_error_percent']:.2f} %, kappa {r['kappa']:.3f} over "
+               f"{len(r['files'])} file(s); wrote {out / 'metrics.json'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate-ground")(evaluate_ground)
