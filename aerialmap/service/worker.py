@@ -245,7 +245,11 @@ class WorkerPool:
         if not w.conn.poll(timeout):
             raise WorkerUnavailable(f"planner worker {w.index} did not start within {timeout:.0f} s",
                                     "worker_start")
-        w.conn.recv()
+        try:
+            w.conn.recv()
+        except (EOFError, OSError):
+            raise WorkerUnavailable(f"planner worker {w.index} exited while starting (exit code "
+                                    f"{w.proc.exitcode}); see the log above", "worker_start") from None
         w.starting = False
 
     async def start(self, *, timeout: float = 180.0) -> None:

@@ -1,0 +1,310 @@
+"""The operator page: PNG renderings checked pixel by pixel, and the page itself driven in real headless
+Chromium (Debian's chromium + chromedriver, over the W3C WebDriver HTTP protocol): two clicks place
+waypoints, the route is drawn and its figures shown, a dragged rectangle makes the session replan."""
+
+from __future__ import annotations
+
+import base64
+import io
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+from test_service import LiveServer
+
+from aerialmap.grid import Grid
+from aerialmap.io.raster import write_class_raster, write_cost_raster
+from aerialmap.service import ServiceSettings, create_app
+
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "page-token"
+GRID = Grid(1_000_000, 10_000_000, 200, 300, 0.5, "EPSG:32631")
+NAMES = ["road", "grass", "tree", "building"]
+COLORS = ["#8c8c8c", "#9be36b", "#1f7a2e", "#d4472f"]
+ROUTE_RGB = (0xFF, 0x2D, 0x95)
+
+
+def site_cost() -> np.ndarray:
+    rng = np.random.default_rng(21)
+    cost = rng.uniform(40, 180, GRID.shape)
+    cost[:160, 150] = np.inf          # a wall with a gap in rows 160..199
+    cost[20:30, 20:30] = np.nan       # no data
+    return cost
+
+
+@pytest.fixture(scope="module")
+def page_server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("site")
+    write_cost_raster(d / "site.tif", site_cost(), GRID,
+                      tags={"vehicle": "ugv", "classes_file": "site_classes.tif"})
+    classes = np.zeros(GRID.shape, int)
+    classes[:, 100:] = 1
+    classes[:50, :50] = 2
+    classes[150:, 250:] = -1
+    write_class_raster(d / "site_classes.tif", classes, GRID, NAMES, COLORS)
+    settings = ServiceSettings(token=TOKEN, workers=1)
+    with LiveServer(create_app(d, settings=settings)) as srv:
+        yield srv
+
+
+def auth() -> dict:
+    return {"Authorization": f"Bearer {TOKEN}"}
+
+
+# ------------------------------------------------------------------------------------------ renderings
+def test_page_and_assets_are_served_without_token_and_without_external_urls(page_server):
+    url = page_server.url
+    html = httpx.get(url + "/").text
+    assert "<canvas" in html and "/static/app.js" in html
+    for asset in ("/static/app.js", "/static/style.css"):
+        r = httpx.get(url + asset)
+        assert r.status_code == 200
+        assert "http://" not in r.text and "https://" not in r.text  # nothing fetched from outside
+    assert "http" not in html.replace("http-equiv", "")
+    assert httpx.get(url + "/v1/maps/site/render.png").status_code == 401
+
+
+def test_cost_rendering(page_server):
+    r = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"layer": "cost", "max_px": 300},
+                  headers=auth())
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGBA"))
+    assert img.shape == (200, 300, 4)
+    assert (img[:160, 150] == (0, 0, 0, 255)).all()          # impassable: black
+    assert (img[20:30, 20:30, 3] == 0).all()                  # no data: transparent
+    assert (img[100:, :140, 3] == 255).all()
+    cost = site_cost()
+    # the ramp is monotone: the brightest (yellow) pixel is the most expensive cell
+    lum = img[..., :3].astype(float) @ (0.299, 0.587, 0.114)
+    passable = np.isfinite(cost)
+    assert np.unravel_index(np.argmax(np.where(passable, lum, -1)), lum.shape) == \
+        np.unravel_index(np.argmax(np.where(passable, cost, -1)), cost.shape)
+    small = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"max_px": 150}, headers=auth())
+    assert Image.open(io.BytesIO(small.content)).size == (150, 100)
+
+
+def test_class_rendering_and_legend(page_server):
+    r = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"layer": "classes", "max_px": 300},
+                  headers=auth())
+    img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGBA"))
+    assert tuple(img[100, 60]) == (0x8C, 0x8C, 0x8C, 255)     # road
+    assert tuple(img[100, 200]) == (0x9B, 0xE3, 0x6B, 255)    # grass
+    assert tuple(img[10, 10]) == (0x1F, 0x7A, 0x2E, 255)      # tree
+    assert img[180, 280, 3] == 0                              # unknown: transparent
+    legend = httpx.get(page_server.url + "/v1/maps/site/legend", headers=auth()).json()
+    assert legend["classes"] == [{"name": n, "color": c} for n, c in zip(NAMES, COLORS, strict=True)]
+    cost = site_cost()
+    assert legend["cost"]["vmin"] == pytest.approx(np.nanmin(cost[np.isfinite(cost)]), rel=1e-6)
+    assert legend["cost"]["vmax"] == pytest.approx(np.nanmax(cost[np.isfinite(cost)]), rel=1e-6)
+
+
+def test_rendering_errors(page_server):
+    url = page_server.url + "/v1/maps/site/render.png"
+    r = httpx.get(url, params={"layer": "height"}, headers=auth())
+    assert r.status_code == 422 and r.json()["field"] == "layer"
+    r = httpx.get(url, params={"max_px": 100000}, headers=auth())
+    assert r.status_code == 422 and r.json()["field"] == "max_px"
+    r = httpx.get(page_server.url + "/v1/maps/nope/render.png", headers=auth())
+    assert r.status_code == 404 and r.json()["field"] == "map"
+
+
+# ---------------------------------------------------------------------------------------- the browser
+class WebDriver:
+    """The few W3C WebDriver commands the test needs, over plain HTTP to chromedriver."""
+
+    ELEMENT = "element-6066-11e4-a52e-4f735466cecf"
+
+    def __init__(self, port: int) -> None:
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120)
+        caps = {"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
+            "binary": shutil.which("chromium"),
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                     "--window-size=1280,900", "--force-device-scale-factor=1"]}}}}
+        r = self.http.post("/session", json=caps).json()["value"]
+        if "sessionId" not in r:
+            raise RuntimeError(f"chromedriver could not start chromium: {r}")
+        self.sid = r["sessionId"]
+
+    def cmd(self, method: str, path: str, body: dict | None = None):
+        r = self.http.request(method, f"/session/{self.sid}{path}", json=body)
+        value = r.json().get("value")
+        if isinstance(value, dict) and "error" in value:
+            raise RuntimeError(f"webdriver {path}: {value['error']}: {value.get('message', '')[:300]}")
+        return value
+
+    def get(self, url: str) -> None:
+        self.cmd("POST", "/url", {"url": url})
+
+    def js(self, script: str, *args):
+        return self.cmd("POST", "/execute/sync", {"script": script, "args": list(args)})
+
+    def click_css(self, css: str) -> None:
+        el = self.cmd("POST", "/element", {"using": "css selector", "value": css})[self.ELEMENT]
+        self.cmd("POST", f"/element/{el}/click", {})
+
+    def pointer(self, *steps: dict) -> None:
+        self.cmd("POST", "/actions", {"actions": [{"type": "pointer", "id": "mouse",
+                                                   "parameters": {"pointerType": "mouse"},
+                                                   "actions": list(steps)}]})
+        self.cmd("DELETE", "/actions")
+
+    def wait(self, script: str, *args, timeout: float = 60.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            v = self.js(script, *args)
+            if v:
+                return v
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for: {script}")
+            time.sleep(0.05)
+
+    def screenshot(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(base64.b64decode(self.cmd("GET", "/screenshot")))
+
+    def quit(self) -> None:
+        try:
+            self.http.delete(f"/session/{self.sid}")
+        finally:
+            self.http.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (shutil.which("chromium") and shutil.which("chromedriver")):
+        pytest.skip("Debian chromium and chromedriver are not installed (apt-get install chromium "
+                    "chromium-driver)")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([shutil.which("chromedriver"), f"--port={port}"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/status", timeout=2).json()["value"]["ready"]:
+                    break
+            except (httpx.TransportError, ValueError, KeyError):
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("chromedriver did not start")
+            time.sleep(0.1)
+        driver = WebDriver(port)
+        try:
+            yield driver
+        finally:
+            driver.quit()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def world(row: float, col: float) -> list[float]:
+    x, y = GRID.cell_to_world(row, col)
+    return [float(x), float(y)]
+
+
+def viewport_xy(d: WebDriver, x: float, y: float) -> tuple[int, int]:
+    """Viewport pixel of map coordinates (x, y) on the page's canvas."""
+    return tuple(d.js("""
+        const [px, py] = window.aerialmap.worldToCanvas(arguments[0], arguments[1]);
+        const c = document.getElementById('map'), r = c.getBoundingClientRect();
+        return [Math.round(r.left + px * r.width / c.width), Math.round(r.top + py * r.height / c.height)];
+    """, x, y))
+
+
+def click(d: WebDriver, x: float, y: float) -> None:
+    vx, vy = viewport_xy(d, x, y)
+    d.pointer({"type": "pointerMove", "duration": 0, "x": vx, "y": vy, "origin": "viewport"},
+              {"type": "pointerDown", "button": 0}, {"type": "pointerUp", "button": 0})
+
+
+def drag(d: WebDriver, a: list[float], b: list[float]) -> None:
+    (ax, ay), (bx, by) = viewport_xy(d, *a), viewport_xy(d, *b)
+    d.pointer({"type": "pointerMove", "duration": 0, "x": ax, "y": ay, "origin": "viewport"},
+              {"type": "pointerDown", "button": 0},
+              {"type": "pointerMove", "duration": 150, "x": bx, "y": by, "origin": "viewport"},
+              {"type": "pointerUp", "button": 0})
+
+
+def route_pixels_match(d: WebDriver, route: dict) -> float:
+    """Share of route vertices whose canvas pixel has the route colour."""
+    pts = route["geometry"]["coordinates"][2:-2:5]
+    rgb = d.js("""
+        const c = document.getElementById('map'), g = c.getContext('2d');
+        return arguments[0].map(([x, y]) => {
+            const [px, py] = window.aerialmap.worldToCanvas(x, y);
+            return Array.from(g.getImageData(Math.floor(px), Math.floor(py), 1, 1).data.slice(0, 3));
+        });
+    """, pts)
+    ok = [max(abs(a - b) for a, b in zip(p, ROUTE_RGB, strict=True)) <= 40 for p in rgb]
+    return sum(ok) / len(ok)
+
+
+def inside(route: dict, rect: tuple[float, float, float, float]) -> bool:
+    x0, y0, x1, y1 = rect
+    return any(x0 <= x <= x1 and y0 <= y <= y1 for x, y in route["geometry"]["coordinates"])
+
+
+def test_operator_page_in_headless_chromium(page_server, browser):
+    d = browser
+    d.get(f"{page_server.url}/#token={TOKEN}")
+    d.wait("return document.body.dataset.ready === '1'")
+    assert d.js("return location.hash") == ""  # the token left the address bar
+    assert "road" not in d.js("return document.getElementById('legend').textContent")  # cost legend first
+    assert "impassable" in d.js("return document.getElementById('legend').textContent")
+
+    a, b = world(100, 20), world(100, 280)
+    click(d, *a)
+    d.wait("return document.body.dataset.plans === '1'")
+    click(d, *b)
+    d.wait("return document.body.dataset.plans === '2'")
+    st = d.js("const s = window.aerialmap.state; return {w: s.waypoints, route: s.route};")
+    assert len(st["w"]) == 2 and st["route"] is not None
+    # the clicks landed where intended (within one canvas pixel of the map)
+    cell = GRID.cell_size * 300 / d.js("return document.getElementById('map').width")
+    np.testing.assert_allclose(st["w"], [a, b], atol=1.5 * cell)
+    direct = httpx.post(page_server.url + "/v1/plan", json={"map": "site", "waypoints": st["w"]},
+                        headers=auth()).json()
+    shown = d.js("return [document.getElementById('route-cost').textContent, "
+                 "document.getElementById('route-length').textContent]")
+    assert shown == [f"{direct['properties']['cost']:.1f}", f"{direct['properties']['length_m']:.1f} m"]
+    assert st["route"]["geometry"] == direct["geometry"]
+    assert route_pixels_match(d, st["route"]) > 0.9
+    first_cost = direct["properties"]["cost"]
+
+    # draw an obstacle across the gap in the wall: the route replans around it through a session
+    d.click_css("#mode-obstacle")
+    o0, o1 = world(185, 140), world(158, 160)  # leaves rows 186..199 of the gap open
+    drag(d, o0, o1)
+    d.wait("return document.body.dataset.plans === '3'")
+    st = d.js("return window.aerialmap.state.route")
+    rect = (min(o0[0], o1[0]), min(o0[1], o1[1]), max(o0[0], o1[0]), max(o0[1], o1[1]))
+    assert st["properties"]["session"] and st["properties"]["replans"] == 1
+    assert not inside(st, rect)
+    assert st["properties"]["cost"] > first_cost
+    assert "replanned" in d.js("return document.getElementById('route-status').textContent")
+    shown_cost = d.js("return document.getElementById('route-cost').textContent")
+    assert shown_cost == f"{st['properties']['cost']:.1f}"
+
+    # a second obstacle goes to the same session as an observation (incremental D* Lite replan)
+    drag(d, world(5, 280), world(15, 295))
+    d.wait("return document.body.dataset.plans === '4'")
+    st2 = d.js("return window.aerialmap.state.route")
+    assert st2["properties"]["session"] == st["properties"]["session"] and st2["properties"]["replans"] == 2
+    assert "incrementally" in d.js("return document.getElementById('route-status').textContent")
+    assert route_pixels_match(d, st2) > 0.9
+
+    # the class layer and its legend
+    d.click_css("#layer-classes")
+    d.wait("return document.getElementById('legend').textContent.includes('road')")
+    d.screenshot(ROOT / "out" / "test-artifacts" / "operator_page.png")
+    img = Image.open(ROOT / "out" / "test-artifacts" / "operator_page.png")
+    assert img.size[0] >= 1000
