@@ -52,7 +52,7 @@ def _error_preview(path: Path, name: str, model: GroundModel, x: np.ndarray, y: 
     axes[0].imshow(shade, cmap="gray", extent=extent, interpolation="bilinear")
     axes[0].set_title(f"{name}: ground surface (hillshade)")
     ax = axes[1]
-    size = float(np.clip(20000.0 / max(len(x), 1), 0.05, 4.0))
+    size = float(np.clip(60000.0 / max(len(x), 1), 0.3, 6.0))
     for i, (sel, colour, _) in enumerate(kinds):
         ax.scatter(x[sel], y[sel], s=size if i < 2 else 3 * size, c=colour, marker=".", linewidths=0,
                    rasterized=True)

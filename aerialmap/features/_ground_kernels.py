@@ -102,20 +102,28 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
 @numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface: np.ndarray, tolerance: np.ndarray, x: np.ndarray, y: np.ndarray,
                       z: np.ndarray, keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
-                      inv_cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`near_surface`, plus the count and the sum of ``z`` of the selected points per flat cell."""
+                      inv_cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points kept and within ``tolerance`` of ``surface`` (both bilinear at the point), and per flat cell
+    of ``idx`` their count and the sums of ``z`` and of their row and column offsets from the cell centre
+    (in cells)."""
     n = x.shape[0]
     size = surface.size
+    cols = surface.shape[1]
     out = np.zeros(n, dtype=np.bool_)
     cnt = np.zeros(size, dtype=np.int64)
     tot = np.zeros(size)
+    sdr = np.zeros(size)
+    sdc = np.zeros(size)
     for i in range(n):
         if not keep[i]:
             continue
         fr = row_origin - y[i] * inv_cell
         fc = x[i] * inv_cell - col_origin
         if abs(z[i] - _bilinear_at(surface, fr, fc)) <= _bilinear_at(tolerance, fr, fc):
+            j = idx[i]
             out[i] = True
-            cnt[idx[i]] += 1
-            tot[idx[i]] += z[i]
-    return out, cnt, tot
+            cnt[j] += 1
+            tot[j] += z[i]
+            sdr[j] += fr - j // cols
+            sdc[j] += fc - j % cols
+    return out, cnt, tot, sdr, sdc

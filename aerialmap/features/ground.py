@@ -292,23 +292,28 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     """Classify points against the surface, rebuild the surface from the ground points, repeat.
 
     A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
-    surface (bilinear at the point). The new surface is the mean elevation of the ground points per cell,
-    gaps interpolated. Stops after ``refine_passes`` rebuilds or when the ground set no longer changes.
+    surface (bilinear at the point). The new surface is the mean elevation of the ground points per cell
+    (moved from their mean position to the cell centre along the current surface's gradient), gaps
+    interpolated. Stops after ``refine_passes`` rebuilds or when the ground set no longer changes.
     Returns ``(ground, dtm)``.
     """
     origins = _origins(grid)
     ground = None
     for _ in range(1 + config.refine_passes):
         tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
-        new, cnt, tot = near_surface_sums(np.ascontiguousarray(surface), tol, x, y, z, keep, idx, *origins)
+        new, cnt, tot, sdr, sdc = near_surface_sums(np.ascontiguousarray(surface), tol, x, y, z, keep, idx,
+                                                    *origins)
         if not cnt.any():
             return new, surface
         if ground is not None and np.array_equal(new, ground):
             break
         ground = new
-        known = (cnt > 0).reshape(grid.shape)
-        mean = np.divide(tot, cnt, out=np.zeros(grid.size), where=cnt > 0).reshape(grid.shape)
-        surface = fill_gaps(mean, known, iterations=config.relax_iterations)
+        has = cnt > 0
+        n = np.where(has, cnt, 1)
+        # the mean of a cell's points sits at their mean position: move it to the centre along the slope
+        g_r, g_c = np.gradient(surface)
+        mean = (tot / n - g_r.ravel() * (sdr / n) - g_c.ravel() * (sdc / n)).reshape(grid.shape)
+        surface = fill_gaps(mean, has.reshape(grid.shape), iterations=config.relax_iterations)
     return ground, surface
 
 

@@ -1,0 +1,209 @@
+"""Ground models on hand-made scenes with known truth, invariants, and the ISPRS filter test."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aerialmap.config import validate
+from aerialmap.errors import ConfigError, InputError
+from aerialmap.features.ground import (
+    GroundConfig,
+    classify_ground,
+    fill_gaps,
+    filter_scores,
+    ground_mask,
+    ground_model,
+    ground_surface,
+    height_above_ground,
+    required_halo_m,
+    sample_bilinear,
+)
+from aerialmap.grid import Grid
+
+
+def plane(n: int, size: float, rng: np.random.Generator, *, x0: float = 500.0, y0: float = 2000.0,
+          slope_x: float = 0.0, slope_y: float = 0.0, z0: float = 10.0):
+    x = rng.uniform(x0, x0 + size, n)
+    y = rng.uniform(y0, y0 + size, n)
+    z = z0 + slope_x * (x - x0) + slope_y * (y - y0) + rng.normal(0.0, 0.02, n)
+    return x, y, z
+
+
+def box_and_tree_scene(seed: int = 0):
+    """60 m x 60 m flat ground at z=10 with a 12 m x 12 m, 6 m tall box and a 5 m radius tree crown."""
+    rng = np.random.default_rng(seed)
+    x, y, z = plane(14_400, 60.0, rng)  # 4 points / m^2
+    kind = np.zeros(x.size, dtype=np.int8)  # 0 ground, 1 roof, 2 crown
+    roof = (x >= 520) & (x < 532) & (y >= 2020) & (y < 2032)
+    z[roof] = 16.0 + rng.normal(0.0, 0.02, int(roof.sum()))
+    kind[roof] = 1
+    r = np.hypot(x - 545.0, y - 2045.0)
+    crown = (r < 5.0) & (rng.random(x.size) < 0.7)  # 30 % of the pulses reach the ground under the tree
+    z[crown] = 10.0 + 4.0 + 5.0 * np.sqrt(1 - (r[crown] / 5.0) ** 2) * rng.uniform(0.7, 1.0, int(crown.sum()))
+    kind[crown] = 2
+    return x, y, z, kind
+
+
+# ---------------------------------------------------------------------------------------------- scenes
+def test_box_and_tree_are_objects_plane_is_ground():
+    x, y, z, kind = box_and_tree_scene()
+    ground = classify_ground(x, y, z)
+    assert ground[kind == 0].mean() > 0.995
+    assert not ground[kind == 1].any()
+    assert ground[kind == 2].mean() < 0.01
+
+
+def test_box_and_tree_dtm_is_the_plane_under_objects():
+    x, y, z, _ = box_and_tree_scene()
+    grid = Grid.from_bounds(500.0, 2000.0, 559.9, 2059.9, 0.3)
+    dtm = ground_surface(x, y, z, grid)
+    assert dtm.shape == grid.shape and dtm.dtype == np.float64
+    assert np.isfinite(dtm).all()
+    assert np.abs(dtm - 10.0).max() < 0.15  # under the box and the crown too
+
+
+@pytest.mark.parametrize("slope", [0.2, 0.5])
+def test_sloped_plane_is_all_ground(slope):
+    rng = np.random.default_rng(1)
+    x, y, z = plane(10_000, 50.0, rng, slope_x=slope, slope_y=0.3 * slope)
+    ground = classify_ground(x, y, z)
+    assert ground.mean() > 0.995
+    grid = Grid.from_points(x, y, 0.3)
+    hag = height_above_ground(x, y, z, ground_surface(x, y, z, grid), grid)
+    assert np.percentile(np.abs(hag), 95) < 0.1
+
+
+def test_low_outlier_is_not_ground_and_does_not_pull_the_dtm():
+    rng = np.random.default_rng(2)
+    x, y, z = plane(8_000, 40.0, rng)
+    x = np.r_[x, 520.2]
+    y = np.r_[y, 2020.2]
+    z = np.r_[z, 4.0]  # 6 m below the ground
+    model = ground_model(x, y, z)
+    assert model.low_outlier[-1] and not model.ground[-1]
+    assert model.ground[:-1].mean() > 0.995
+    grid = Grid.from_bounds(515.0, 2015.0, 525.0, 2025.0, 0.3)
+    assert np.abs(ground_surface(x, y, z, grid) - 10.0).max() < 0.1
+
+
+def test_dtm_filled_everywhere_over_gaps_and_beyond_the_data():
+    rng = np.random.default_rng(3)
+    x, y, z = plane(6_000, 40.0, rng, slope_x=0.1)
+    hole = (x > 510) & (x < 525) & (y > 2010) & (y < 2025)
+    x, y, z = x[~hole], y[~hole], z[~hole]
+    grid = Grid.from_bounds(490.0, 1990.0, 550.0, 2050.0, 0.3)  # 10 m beyond the points on every side
+    for method in ("smrf", "lowest"):
+        dtm = ground_surface(x, y, z, grid, GroundConfig(method=method))
+        assert np.isfinite(dtm).all()
+    dtm = ground_surface(x, y, z, grid)
+    xc, yc = grid.cell_to_world(*np.meshgrid(np.arange(grid.rows), np.arange(grid.cols), indexing="ij"))
+    in_hole = (xc > 512) & (xc < 523) & (yc > 2012) & (yc < 2023)
+    assert np.abs(dtm[in_hole] - (10.0 + 0.1 * (xc[in_hole] - 500.0))).max() < 0.25
+
+
+@settings(max_examples=6, deadline=None)
+@given(kx=st.integers(-40, 40), ky=st.integers(-40, 40))
+def test_translation_by_lattice_multiples_changes_nothing(kx, ky):
+    x, y, z, _ = box_and_tree_scene(seed=4)
+    cfg = GroundConfig()
+    step = 1.5 * 2  # a multiple of both the filter cell (1.5 m) and the feature cell (0.3 m)
+    dx, dy = kx * step, ky * step
+    grid = Grid.from_bounds(510.0, 2010.0, 540.0, 2040.0, 0.3)
+    moved = Grid(grid.col0 + round(dx / 0.3), grid.row0 + round(dy / 0.3), grid.rows, grid.cols, 0.3)
+    a = ground_model(x, y, z, cfg)
+    b = ground_model(x + dx, y + dy, z, cfg)
+    assert np.array_equal(a.ground, b.ground)
+    np.testing.assert_allclose(ground_surface(x, y, z, grid, cfg),
+                               ground_surface(x + dx, y + dy, z, moved, cfg), atol=1e-9)
+
+
+def test_tile_with_halo_equals_whole_run():
+    rng = np.random.default_rng(5)
+    x, y, z = plane(40_000, 100.0, rng, slope_x=0.05)
+    # a building across the tile edge at x = 550 and trees near it
+    for bx0, bx1, by0, by1, h in ((543, 557, 2030, 2050, 7.0), (520, 530, 2070, 2085, 5.0),
+                                  (560, 575, 2010, 2022, 9.0)):
+        sel = (x >= bx0) & (x < bx1) & (y >= by0) & (y < by1)
+        z[sel] += h
+    cfg = GroundConfig()
+    whole = Grid.from_points(x, y, 0.3)
+    dtm_whole = ground_surface(x, y, z, whole, cfg)
+    tile = Grid.from_bounds(500.0, 2000.0, 549.9, 2099.9, 0.3)
+    halo = required_halo_m(cfg)
+    sel = (x >= tile.xmin - halo) & (x < tile.xmax + halo) & (y >= tile.ymin - halo) & (y < tile.ymax + halo)
+    dtm_tile = ground_surface(x[sel], y[sel], z[sel], tile, cfg)
+    rs, cs = tile.window_in(whole)
+    np.testing.assert_allclose(dtm_tile, dtm_whole[rs, cs], atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------- pieces
+def test_bilinear_height_and_mask_hand_checked():
+    grid = Grid(col0=0, row0=2, rows=3, cols=3, cell_size=1.0)  # centres x 0.5..2.5, y 2.5..0.5
+    xc, yc = grid.cell_to_world(*np.meshgrid(np.arange(3), np.arange(3), indexing="ij"))
+    dtm = 2.0 * xc + yc  # a plane: bilinear interpolation is exact inside the centres
+    x = np.array([1.0, 2.25, 0.5, 5.0])
+    y = np.array([1.0, 0.75, 2.5, 1.0])
+    z = np.array([3.5, 6.0, 3.0, 0.0])
+    expected_ground = np.array([3.0, 5.25, 3.5, 2 * 2.5 + 1.0])  # the last is clamped to the edge centre
+    np.testing.assert_allclose(sample_bilinear(dtm, grid, x, y), expected_ground)
+    np.testing.assert_allclose(height_above_ground(x, y, z, dtm, grid), z - expected_ground)
+    assert ground_mask(x, y, z, dtm, grid, threshold=0.5).tolist() == [True, False, True, False]
+    with pytest.raises(InputError):
+        ground_mask(x, y, z, dtm, grid, threshold=-1.0)
+
+
+def test_lowest_is_the_minimum_within_the_search_radius():
+    grid = Grid(col0=0, row0=9, rows=10, cols=10, cell_size=1.0)
+    x = np.array([0.5, 5.5, 9.5])
+    y = np.array([9.5, 5.5, 0.5])
+    z = np.array([3.0, 1.0, 2.0])
+    dtm = ground_surface(x, y, z, grid, GroundConfig(method="lowest", search_radius_m=2.0))
+    assert dtm[4, 5] == 1.0  # the (5.5, 5.5) point's own cell
+    assert dtm[4, 7] == 1.0  # 2 m east: within the radius
+    assert dtm[2, 7] == 1.0 and dtm[0, 1] == 3.0
+    assert dtm[6, 7] == 1.0  # sqrt(2^2 + 2^2) > 2: outside the disk, filled by the nearest known cell
+    assert np.isfinite(dtm).all()
+
+
+def test_fill_gaps_keeps_known_cells_and_interpolates_a_plane():
+    rr, cc = np.meshgrid(np.arange(30), np.arange(40), indexing="ij")
+    truth = 0.5 * rr - 0.25 * cc
+    known = np.ones(truth.shape, dtype=bool)
+    known[10:14, 10:16] = False
+    known[3:-3:7, 3:-3:5] = False  # interior gaps: a harmonic fill reproduces a plane there
+    filled = fill_gaps(np.where(known, truth, 0.0), known, iterations=200)
+    assert np.array_equal(filled[known], truth[known])
+    assert np.abs(filled - truth).max() < 0.02
+    with pytest.raises(InputError):
+        fill_gaps(truth, np.zeros(truth.shape, dtype=bool))
+
+
+def test_filter_scores_hand_checked():
+    truth = np.array([1, 1, 1, 1, 0, 0, 0, 0, 0, 0], dtype=bool)
+    pred = np.array([1, 1, 1, 0, 1, 0, 0, 0, 0, 0], dtype=bool)
+    s = filter_scores(truth, pred)
+    assert s["type1_percent"] == 25.0 and s["type2_percent"] == pytest.approx(100 / 6, abs=1e-3)
+    assert s["total_error_percent"] == 20.0
+    # po = 0.8, pe = (4*4 + 6*6) / 100 = 0.52, kappa = 0.28 / 0.48
+    assert s["kappa"] == pytest.approx(0.28 / 0.48, abs=1e-4)
+
+
+def test_config_is_strict_and_inputs_are_checked():
+    with pytest.raises(ConfigError, match="unknown key"):
+        validate(GroundConfig, {"method": "smrf", "windw": 3})
+    with pytest.raises(ConfigError):
+        validate(GroundConfig, {"method": "csf"})
+    assert required_halo_m(GroundConfig()) >= 2 * GroundConfig().max_window_m
+    with pytest.raises(InputError):
+        classify_ground(np.zeros(0), np.zeros(0), np.zeros(0))
+    with pytest.raises(InputError):
+        classify_ground(np.zeros(3), np.zeros(3), np.array([0.0, np.nan, 1.0]))
+
+
+def test_deterministic():
+    x, y, z, _ = box_and_tree_scene(seed=6)
+    grid = Grid.from_points(x, y, 0.3)
+    assert np.array_equal(ground_surface(x, y, z, grid), ground_surface(x, y, z, grid))
