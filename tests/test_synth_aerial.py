@@ -99,6 +99,17 @@ def test_train_box_holds_a_tenth_of_the_area_and_every_class(survey):
     inside = (c.x >= x0) & (c.x < x1) & (c.y >= y0) & (c.y < y1)
     share = np.bincount(survey.point_class[inside & (survey.point_class >= 0)], minlength=4) / inside.sum()
     assert (share > 0.03).all(), share
+    # it holds one of the lowest roofs, so low roofs are not learnt as roads (they share the roads' colour)
+    roof = (survey.point_class == BUILDING) & (c.number_of_returns == 1)
+    g = Grid.from_bounds(*survey.bounds, cell_size=2.0)
+
+    def roof_tops(m):
+        top = np.full(g.size, -np.inf)
+        np.maximum.at(top, g.flat_index(c.x[m], c.y[m]), c.z[m] - survey.dtm(c.x[m], c.y[m]))
+        return top[np.isfinite(top)]
+
+    every, in_box = roof_tops(roof), roof_tops(roof & inside)
+    assert in_box.min() <= every.min() + 0.3 * (every.max() - every.min())
 
 
 def test_ground_returns_follow_the_true_terrain(survey):

@@ -18,9 +18,9 @@ material the return hit and drops for later returns of a pulse.
 
 Size
 ----
-The number of points is about ``POINTS_PER_PULSE * density_per_m2 * area`` (about 1.29 points per pulse
+The number of points is about ``POINTS_PER_PULSE * density_per_m2 * area`` (about 1.18 points per pulse
 with the default scene: extra crown returns, minus no-data patches and lost pulses): the default
-120 m x 120 m survey holds about 0.32 M points, ``size_m=(208, 208)`` about 1 M and ``size_m=(656, 656)``
+120 m x 120 m survey holds about 0.3 M points, ``size_m=(217, 217)`` about 1 M and ``size_m=(686, 686)``
 about 10 M; :func:`config_for_points` picks the size for a count. Generation is vectorised (one numpy pass
 per object over the scan lines beneath it) and runs at roughly 0.5 M points per second on one core.
 """
@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 CLASS_NAMES = ["road", "grass", "tree", "building"]
 ASPRS_CODES = np.array([11, 3, 5, 6], dtype=np.uint8)  # per class index
 ASPRS_NOISE = 7
-POINTS_PER_PULSE = 1.29  # measured on default scenes of 120 m to 660 m
+POINTS_PER_PULSE = 1.18  # measured on default scenes of 120 m to 660 m
 _MAX_RETURNS = 5
 _GRASS_GREEN = np.array([0.33, 0.47, 0.20])
 _GRASS_DRY = np.array([0.52, 0.49, 0.33])
@@ -354,7 +354,7 @@ def make_survey(config: SurveyConfig | None = None) -> SyntheticSurvey:
     Parameters
     ----------
     config : SurveyConfig, optional
-        Scene and scan settings; the defaults give a 120 m x 120 m survey of about 0.32 M points.
+        Scene and scan settings; the defaults give a 120 m x 120 m survey of about 0.3 M points.
 
     Returns
     -------
