@@ -20,6 +20,7 @@ Times are the best of ``--repeat`` runs (the machine is shared). The last line p
 with ``first_plan_ratio`` and ``replan_ratio`` for the largest grid.
 
     .venv/bin/python scripts/bench_plan.py [--sizes 1000 4000] [--repeat 3] [--map uniform|classes]
+        [--compare N [--compare-size 150] [--ompl-time 2]]   (also: planner costs relative to D* Lite)
 """
 
 from __future__ import annotations
@@ -137,6 +138,46 @@ def bench(n: int, kind: str, repeat: int, ahead: int) -> dict:
     return row
 
 
+def compare_planners(n: int, maps: int, time_limit: float) -> list[dict]:
+    """Costs of the wavefront and of each working OMPL planner relative to D* Lite (the grid optimum)."""
+    from aerialmap.plan.ompl_planner import ALGORITHMS, ompl_solve
+    from aerialmap.plan.wavefront import wavefront_plan
+
+    out = []
+    for seed in range(maps):
+        cost = make_map(n, "classes", seed=100 + seed)
+        start, goal = ends(cost)
+        _, opt = DStarLite(cost, start, goal, cell_size=CELL).plan()
+        for weighted in (True, False):
+            _, w = wavefront_plan(cost, start, goal, cell_size=CELL, weighted=weighted)
+            out.append({"map": seed, "planner": "wavefront" + ("" if weighted else " (binary)"),
+                        "grid_ratio": w / opt, "continuous_ratio": float("nan"), "s": float("nan")})
+        for algo in ALGORITHMS:
+            try:
+                r = ompl_solve(cost, start, goal, cell_size=CELL, time_limit=time_limit, algorithm=algo)
+                out.append({"map": seed, "planner": f"ompl {algo}", "grid_ratio": r.cost / opt,
+                            "continuous_ratio": r.continuous_cost / opt, "s": r.solve_time})
+            except Exception as err:  # noqa: BLE001 - a failed planner is a result of the comparison
+                out.append({"map": seed, "planner": f"ompl {algo}", "grid_ratio": float("nan"),
+                            "continuous_ratio": float("nan"), "s": time_limit, "error": str(err)})
+    return out
+
+
+def print_comparison(rows: list[dict], n: int, time_limit: float) -> None:
+    names = list(dict.fromkeys(r["planner"] for r in rows))
+    print(f"planner costs / D* Lite cost on {n}x{n} class maps ({len({r['map'] for r in rows})} maps, "
+          f"OMPL {time_limit:g} s each; median, and failures)")
+    print(f"{'planner':>24} {'grid cost':>10} {'continuous':>10} {'failed':>7}")
+    for name in names:
+        rs = [r for r in rows if r["planner"] == name]
+        g = np.array([r["grid_ratio"] for r in rs])
+        c = np.array([r["continuous_ratio"] for r in rs])
+        ok = np.isfinite(g)
+        gm = f"{np.median(g[ok]):10.3f}" if ok.any() else f"{'-':>10}"
+        cm = f"{np.median(c[ok]):10.3f}" if np.isfinite(c).any() else f"{'-':>10}"
+        print(f"{name:>24} {gm} {cm} {int((~ok).sum()):>7}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 4000])
@@ -144,11 +185,18 @@ def main() -> None:
     ap.add_argument("--map", choices=["uniform", "classes"], default="uniform")
     ap.add_argument("--ahead", type=int, default=60,
                     help="cells along the path from the vehicle to the obstacle")
+    ap.add_argument("--compare", type=int, default=0, metavar="N",
+                    help="first compare wavefront and OMPL planner costs with D* Lite on N small maps")
+    ap.add_argument("--compare-size", type=int, default=150)
+    ap.add_argument("--ompl-time", type=float, default=2.0, help="OMPL time limit in the comparison")
     args = ap.parse_args()
 
     warm = np.ones((8, 8))
     DStarLite(warm, (0, 0), (7, 7), cell_size=1.0).plan()  # compile (or load) the numba kernels first
 
+    if args.compare:
+        print_comparison(compare_planners(args.compare_size, args.compare, args.ompl_time), args.compare_size,
+                         args.ompl_time)
     rows = []
     for n in args.sizes:
         rows.append(bench(n, args.map, args.repeat if n <= 2000 else 1, args.ahead))

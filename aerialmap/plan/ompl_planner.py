@@ -11,18 +11,21 @@ The continuous solution is resampled to the grid cells it crosses (corner cells 
 diagonal move when that is not more expensive) and its cost re-evaluated with the exact 8-connected grid cost,
 so it compares directly with D* Lite.
 
-What works with ompl 2.0.1's bindings (tested in tests/test_plan_ompl.py and docs/planning.md): a Python
-subclass of ``ompl.base.OptimizationObjective`` overriding ``motionCost`` and ``motionCostHeuristic``, and of
-``ompl.base.MotionValidator`` overriding ``checkMotion``, with the single-threaded asymptotically optimal
-planners ``RRTstar``, ``InformedRRTstar``, ``SORRTstar``, ``BITstar``, ``AORRTC``, ``FMT`` and ``BFMT``.
-``FMT`` and ``BFMT`` are not anytime planners: they fail when the time limit ends before their fixed sample
-set (about one sample per two cells here) is processed. ``PRMstar`` (and ``PRM``) deadlock with a Python objective (they grow the roadmap in a second thread that
-needs the GIL), and overriding ``stateCost`` of ``StateCostIntegralObjective`` has no effect (the C++ side
-never calls the Python override), so neither is offered.
+What works with ompl 2.0.1's bindings (tested in tests/test_plan_ompl.py, compared in docs/planning.md): a
+Python subclass of ``ompl.base.OptimizationObjective`` overriding ``motionCost`` and ``motionCostHeuristic``,
+and of ``ompl.base.MotionValidator`` overriding ``checkMotion``, with the single-threaded asymptotically
+optimal planners ``RRTstar``, ``InformedRRTstar``, ``SORRTstar``, ``BITstar``, ``FMT`` and ``BFMT``. ``FMT``
+and ``BFMT`` are not anytime planners: they fail when the time limit ends before their fixed sample set
+(about one sample per two cells here) is processed. Not offered: ``PRMstar`` and ``PRM`` deadlock with a
+Python objective (they grow the roadmap in a second thread that needs the GIL); ``AORRTC`` crashes the
+process (segmentation fault) when it runs after other planners in the same process; overriding
+``stateCost`` of ``StateCostIntegralObjective`` has no effect (the C++ side never calls the Python
+override, so costs come out as the plain path length).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -39,10 +42,11 @@ log = logging.getLogger(__name__)
 __all__ = ["ALGORITHMS", "OmplResult", "ompl_plan", "ompl_solve", "segment_cost", "segment_cells"]
 
 #: Planners of ``ompl.geometric`` that work with the Python objective and motion validator.
-ALGORITHMS = ("RRTstar", "InformedRRTstar", "SORRTstar", "BITstar", "AORRTC", "FMT", "BFMT")
+ALGORITHMS = ("RRTstar", "InformedRRTstar", "SORRTstar", "BITstar", "FMT", "BFMT")
 #: Planners that do not, and why.
 UNSUPPORTED = {"PRMstar": "deadlocks with a Python objective (roadmap grown in a second thread)",
-               "PRM": "deadlocks with a Python objective (roadmap grown in a second thread)"}
+               "PRM": "deadlocks with a Python objective (roadmap grown in a second thread)",
+               "AORRTC": "crashes the process when run after other planners with these bindings"}
 
 
 @njit(cache=True)
@@ -148,6 +152,44 @@ def _to_cells(cost: np.ndarray, pts: np.ndarray, cell_size: float) -> np.ndarray
     return np.asarray(chain, dtype=np.int64).reshape(-1, 2)
 
 
+@functools.cache
+def _ompl_classes():
+    """The Python subclasses of OMPL's motion validator and objective (defined once per process)."""
+    from ompl import base as ob
+
+    class CellMotionValidator(ob.MotionValidator):
+        """A segment is valid when every cell it crosses is passable (exact traversal)."""
+
+        def __init__(self, si, cost: np.ndarray) -> None:
+            super().__init__(si)
+            self.cost = cost
+
+        def checkMotion(self, s1, s2, *_):  # noqa: N802 - OMPL's name
+            total, _n = _traverse(self.cost, s1[0], s1[1], s2[0], s2[1], _NO_CELLS)
+            return total < np.inf
+
+    class CostIntegralObjective(ob.OptimizationObjective):
+        """Line integral of the raster cost along a motion, in cost-per-metre x metres."""
+
+        def __init__(self, si, cost: np.ndarray, cell_size: float, cmin: float) -> None:
+            super().__init__(si)
+            self.cost = cost
+            self.cell_size = cell_size
+            self.hscale = cmin * cell_size
+
+        def stateCost(self, state):  # noqa: N802
+            return ob.Cost(0.0)
+
+        def motionCost(self, s1, s2):  # noqa: N802
+            total, _n = _traverse(self.cost, s1[0], s1[1], s2[0], s2[1], _NO_CELLS)
+            return ob.Cost(total * self.cell_size)
+
+        def motionCostHeuristic(self, s1, s2):  # noqa: N802
+            return ob.Cost(self.hscale * math.hypot(s1[0] - s2[0], s1[1] - s2[1]))
+
+    return CellMotionValidator, CostIntegralObjective
+
+
 @dataclass(frozen=True, eq=False)
 class OmplResult:
     """Outcome of :func:`ompl_solve`.
@@ -249,24 +291,9 @@ def ompl_solve(cost: np.ndarray, start, goal, *, cell_size: float, time_limit: f
             return False
         return bool(np.isfinite(c[int(y), int(x)]))
 
-    class _Motion(ob.MotionValidator):
-        def checkMotion(self, s1, s2, *_):  # noqa: N802 - OMPL's name
-            total, _n = _traverse(c, s1[0], s1[1], s2[0], s2[1], _NO_CELLS)
-            return total < np.inf
-
-    class _CostIntegral(ob.OptimizationObjective):
-        def stateCost(self, state):  # noqa: N802
-            return ob.Cost(0.0)
-
-        def motionCost(self, s1, s2):  # noqa: N802
-            total, _n = _traverse(c, s1[0], s1[1], s2[0], s2[1], _NO_CELLS)
-            return ob.Cost(total * s)
-
-        def motionCostHeuristic(self, s1, s2):  # noqa: N802
-            return ob.Cost(cmin * s * math.hypot(s1[0] - s2[0], s1[1] - s2[1]))
-
     si.setStateValidityChecker(valid)
-    motion = _Motion(si)
+    motion_cls, objective_cls = _ompl_classes()
+    motion = motion_cls(si, c)
     si.setMotionValidator(motion)
     si.setup()
     st = space.allocState()
@@ -275,7 +302,7 @@ def ompl_solve(cost: np.ndarray, start, goal, *, cell_size: float, time_limit: f
     gl[0], gl[1] = gc + 0.5, gr + 0.5
     pdef = ob.ProblemDefinition(si)
     pdef.setStartAndGoalStates(st, gl, 0.25)
-    objective = _CostIntegral(si)
+    objective = objective_cls(si, c, s, cmin)
     pdef.setOptimizationObjective(objective)
     planner = getattr(og, algorithm)(si)
     if algorithm in ("FMT", "BFMT"):
