@@ -9,19 +9,22 @@ Two methods, selected by :class:`GroundConfig` ``method``:
 
 ``smrf`` (default)
     A simple morphological filter after Pingel et al. (2013), on a raster of its own (``cell_size_m``,
-    snapped to the global lattice so that tiles agree):
+    snapped to the global lattice so that tiles agree), with low-outlier rejection and a refinement of
+    the surface from the ground points:
 
     1. per-cell minimum elevation ``zmin``; *low outliers* (points more than ``low_outlier_m`` below the
-       third-lowest cell minimum within ``low_outlier_window_m``) are rejected first, twice;
+       third-lowest cell minimum within ``low_outlier_window_m``: multipath, noise) are rejected, twice;
     2. empty cells are filled (nearest cell, then harmonic relaxation);
-    3. progressive opening with square windows of half-width 1 .. ``max_window_m / cell_size_m`` cells;
-       a cell is an object when an opening lowers the surface by more than ``slope`` times the window
-       half-width (the slope is raised where the large-scale terrain itself is steep, so hillsides survive);
-    4. the ground cells form a provisional surface; object and empty cells are interpolated;
-    5. a point is ground when it lies within ``elevation_threshold_m + elevation_scaler * local slope`` of
-       the provisional surface (bilinear);
-    6. the final DTM is the mean elevation of the ground points per cell, gaps interpolated, and is
-       sampled bilinearly at the cell centres of the requested grid.
+    3. progressive opening with square windows of half-width r = 1 .. ``max_window_m / cell_size_m``
+       cells; a cell is an object when the opening at r lowers the surface of the opening at r - 1 by more
+       than ``slope * r * cell_size_m + opening_offset_m``;
+    4. the ground cells' ``zmin`` form a provisional surface; object and empty cells are interpolated;
+    5. refinement: a point is ground when within ``elevation_threshold_m + elevation_scaler * slope`` of the
+       surface (bilinear, slope = local gradient of the surface); the surface is rebuilt as the mean of
+       the ground points per cell (moved to the cell centre along the gradient), gaps interpolated; this
+       repeats up to ``refine_passes`` times or until the ground set stops changing. The surface grows
+       back over terrain the openings cut off (hill tops, embankments) but not up walls;
+    6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
 Everything runs on rasters (scipy.ndimage); per-point work is vectorised binning and bilinear sampling.
 A cell's result depends only on points within :func:`required_halo_m` of it (up to the interpolation of
@@ -63,18 +66,23 @@ class GroundConfig(StrictModel):
     max_window_m : float
         ``smrf``: largest half-width of the opening window; objects up to about twice this wide are removed.
     slope : float
-        ``smrf``: terrain slope (rise over run) tolerated by the openings on flat ground.
+        ``smrf``: terrain slope (rise over run) tolerated by the openings.
+    opening_offset_m : float
+        ``smrf``: constant added to the openings' slope threshold (tolerates small roughness).
     elevation_threshold_m, elevation_scaler : float
         ``smrf``: a point is ground when within ``elevation_threshold_m + elevation_scaler * slope`` of the
-        provisional surface, the slope being the local gradient of that surface. ``lowest`` uses
-        ``elevation_threshold_m`` alone.
+        surface, the slope being the local gradient of that surface.
+    lowest_threshold_m : float
+        ``lowest``: a point is ground when at most this far above the lowest surface (evaluate-ground).
     low_outlier_m, low_outlier_window_m : float
         ``smrf``: a cell whose lowest point is this far below the third-lowest cell minimum of its window
         is a low outlier (multipath, noise); its low points are rejected.
-    terrain_window_m : float
-        ``smrf``: scale of the large-scale terrain slope added to ``slope``.
     relax_iterations : int
         ``smrf``: harmonic relaxation sweeps when interpolating gaps.
+    refine_passes : int
+        ``smrf``: at most this many rebuilds of the surface from the ground points.
+
+    The defaults are one set for every site (no per-site tuning), chosen on the ISPRS filter test.
     """
 
     method: GroundMethod = "smrf"
@@ -342,14 +350,15 @@ def _disk_minimum(a: np.ndarray, radius_cells: float) -> np.ndarray:
     """Minimum over the cells whose centres lie within ``radius_cells`` (disk), as 1-D row minima."""
     rmax = int(math.floor(radius_cells))
     out = np.full(a.shape, np.inf)
-    cache: dict[int, np.ndarray] = {}
     pad = np.pad(a, ((rmax, rmax), (0, 0)), mode="constant", constant_values=np.inf)
+    by_half: dict[int, list[int]] = {}
     for dy in range(-rmax, rmax + 1):
-        h = int(math.floor(math.sqrt(max(radius_cells * radius_cells - dy * dy, 0.0))))
-        if h not in cache:
-            cache[h] = ndimage.minimum_filter1d(pad, size=2 * h + 1, axis=1, mode="constant", cval=np.inf)
-        shifted = cache[h][rmax + dy: rmax + dy + a.shape[0]]
-        np.minimum(out, shifted, out=out)
+        h = int(math.floor(math.sqrt(max(radius_cells * radius_cells - dy * dy, 0.0)) + 1e-9))
+        by_half.setdefault(h, []).append(dy)
+    for h, dys in by_half.items():
+        rowmin = ndimage.minimum_filter1d(pad, size=2 * h + 1, axis=1, mode="constant", cval=np.inf)
+        for dy in dys:
+            np.minimum(out, rowmin[rmax + dy: rmax + dy + a.shape[0]], out=out)
     return out
 
 
