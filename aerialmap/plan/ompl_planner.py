@@ -16,9 +16,9 @@ Python subclass of ``ompl.base.OptimizationObjective`` overriding ``motionCost``
 and of ``ompl.base.MotionValidator`` overriding ``checkMotion``, with the single-threaded asymptotically
 optimal planners ``RRTstar``, ``InformedRRTstar``, ``SORRTstar``, ``BITstar``, ``FMT`` and ``BFMT``. ``FMT``
 and ``BFMT`` are not anytime planners: they fail when the time limit ends before their fixed sample set
-(about one sample per two cells here) is processed. Not offered: ``PRMstar`` and ``PRM`` deadlock with a
-Python objective (they grow the roadmap in a second thread that needs the GIL); ``AORRTC`` crashes the
-process (segmentation fault) when it runs after other planners in the same process; overriding
+(one sample per 8 cells here, at least 1000) is processed. Not offered: ``PRMstar`` and ``PRM`` deadlock
+with a Python objective (they grow the roadmap in a second thread that needs the GIL); ``AORRTC`` crashes
+the process (segmentation fault) when it runs after other planners in the same process; overriding
 ``stateCost`` of ``StateCostIntegralObjective`` has no effect (the C++ side never calls the Python
 override, so costs come out as the plain path length).
 """
@@ -106,7 +106,7 @@ def _traverse(cost, x0, y0, x1, y1, cells_out):
 
 
 _NO_CELLS = np.empty((0, 2), dtype=np.int64)
-_FMT_MAX_SAMPLES = 50_000
+_FMT_MAX_SAMPLES = 20_000
 
 
 def segment_cost(cost: np.ndarray, p0, p1) -> float:
@@ -306,8 +306,8 @@ def ompl_solve(cost: np.ndarray, start, goal, *, cell_size: float, time_limit: f
     pdef.setOptimizationObjective(objective)
     planner = getattr(og, algorithm)(si)
     if algorithm in ("FMT", "BFMT"):
-        # FMT* draws a fixed sample set up front; narrow gaps need it dense enough: ~1 sample per 2 cells.
-        planner.setNumSamples(int(min(max(rows * cols // 2, 1000), _FMT_MAX_SAMPLES)))
+        # FMT* draws a fixed sample set up front; narrow gaps need it dense enough: ~1 sample per 8 cells.
+        planner.setNumSamples(int(min(max(rows * cols // 8, 1000), _FMT_MAX_SAMPLES)))
     planner.setProblemDefinition(pdef)
     planner.setup()
     t0 = time.perf_counter()
