@@ -45,6 +45,16 @@ log = logging.getLogger(__name__)
 
 TileFunction = Callable[[TileTask], dict]
 
+SCHEDULER_ENV = "AERIALMAP_SCHEDULER"
+
+
+def default_scheduler(configured: str | None = None) -> str:
+    """The scheduler when none is given on the command line.
+
+    ``$AERIALMAP_SCHEDULER`` (e.g. a cluster address), else ``configured`` (the job config's), else ``local``.
+    """
+    return os.environ.get(SCHEDULER_ENV) or configured or "local"
+
 
 class JobProgress(Protocol):
     """What the runner reports while it works (the CLI draws rich progress bars from it)."""
@@ -403,7 +413,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     cfg : JobConfig
         The validated job.
     scheduler : str, optional
-        ``local``, ``sync`` or a Dask scheduler address (default: ``cfg.run.scheduler``).
+        ``local``, ``sync`` or a Dask scheduler address (default: ``$AERIALMAP_SCHEDULER``, else
+        ``cfg.run.scheduler``).
     workers : int, optional
         Local workers (default: ``cfg.run.workers``, else all cores).
     force : bool
@@ -426,7 +437,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     prog = as_progress(progress)
     t_start = time.perf_counter()
     out_dir = Path(cfg.output.dir)
-    scheduler = scheduler or cfg.run.scheduler
+    scheduler = scheduler or default_scheduler(cfg.run.scheduler)
     workers = workers or cfg.run.workers
     write_las = cfg.output.write_las if write_las is None else write_las
     report = RunReport(scheduler=scheduler)
@@ -490,7 +501,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
 
 
 def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progress=None,
-                        scheduler: str = "local", workers: int | None = None, force: bool = False,
+                        scheduler: str | None = None, workers: int | None = None, force: bool = False,
                         raise_on_failure: bool = True) -> dict:
     """Apply a trained model to many tiles with halos: ``DIR/<tile>/classes.tif`` and the mosaic.
 
@@ -508,7 +519,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progr
     progress : callable(str) or JobProgress, optional
         Progress messages.
     scheduler, workers : optional
-        As for :func:`run_job`.
+        As for :func:`run_job` (default: ``$AERIALMAP_SCHEDULER``, else ``local``).
     force : bool
         Recompute tiles whose outputs are up to date.
     raise_on_failure : bool
@@ -523,6 +534,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progr
     from ..classify.context import CellModel
 
     prog = as_progress(progress)
+    scheduler = scheduler or default_scheduler()
     out = Path(out_dir)
     t_start = time.perf_counter()
     report = RunReport(scheduler=scheduler)

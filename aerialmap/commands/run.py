@@ -87,7 +87,8 @@ def run(
 ) -> None:
     """Run a batch job: train once, classify every tile with a halo, cost rasters, mosaics and routes.
 
-    Exits 1 when some tiles (or routes) failed, after finishing the others; the run report lists why.
+    When tiles (or routes) failed, the others are finished first, then the command fails with a one-line
+    error naming them (exit status 2); the run report lists every tile with its error.
     """
     from ..batch.config import load_job
     from ..batch.runner import run_job
@@ -104,10 +105,7 @@ def run(
         if r.get("status") == "ok":
             typer.echo(f"route {r['name']}: {r['path']} (cost {r['cost']:.1f}, {r['length_m']:.1f} m)")
     typer.echo(f"report: {Path(cfg.output.dir) / 'report.json'}")
-    if not report.ok:
-        for e in report.errors:
-            typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1)
+    report.raise_for_failures(Path(cfg.output.dir) / "report.json")
 
 
 def register(app: typer.Typer) -> None:

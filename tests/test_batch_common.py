@@ -1,0 +1,74 @@
+"""Shared data of the batch tests: small synthetic tiles, a tiny model and job configs (no tests here)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from aerialmap.classify.context import ModelConfig
+from aerialmap.classify.mlp import MLPConfig
+from aerialmap.features.ground import GroundConfig
+from aerialmap.features.stack import FeatureConfig
+from aerialmap.io.pointcloud import PointCloud, read_points
+from aerialmap.pipeline import PipelineConfig, train_tool
+from aerialmap.synth.aerial import SurveyConfig, make_tiles, write_survey
+
+# 4 x 1 tiles of 30 m x 40 m: the halo (about 27 m with this ground window) is smaller than the survey,
+# so interior tiles really depend on reading their neighbours' points by bounding box
+SURVEY = SurveyConfig(size_m=(120.0, 40.0), origin=(500000.0, 4100000.0), density_per_m2=6.0, seed=3)
+N_X, N_Y = 4, 1
+
+PIPELINE = PipelineConfig(
+    classes="default",
+    # one refinement pass: with more, the ground filter is not tile-invariant (see test_batch_ground_halo)
+    features=FeatureConfig(ground=GroundConfig(max_window_m=6.0, refine_passes=1)),
+    model=ModelConfig(mlp=MLPConfig(hidden=(16,), steps=300, batch_per_class=32, lr=0.03),
+                      context_iterations=1),
+)
+
+VEHICLE_YAML = """
+name: test_ugv
+classes: {road: 40, grass: 100, tree: 180, building: impassable}
+unknown: 150
+radius_m: 0.6
+"""
+
+
+def write_tiles(folder: Path, survey: SurveyConfig = SURVEY, n_x: int = N_X, n_y: int = N_Y) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    tiles = make_tiles(survey, n_x, n_y)
+    return [write_survey(t, folder / f"tile_{i}.laz") for i, t in enumerate(tiles)]
+
+
+def train_model(paths: list[Path], out: Path) -> Path:
+    train_tool(paths, out, config=PIPELINE, truth="asprs")
+    return out
+
+
+def merged_cloud(paths: list[Path]) -> PointCloud:
+    return PointCloud.concat([read_points(p) for p in paths])
+
+
+def job_yaml(path: Path, *, tiles, out: Path, model: Path | None = None, vehicle: Path | str = "ugv",
+             extra: dict | None = None) -> Path:
+    doc: dict = {"tiles": str(tiles), "vehicle": str(vehicle), "output": {"dir": str(out)},
+                 "pipeline": PIPELINE.model_dump(mode="json"), "run": {"scheduler": "sync"}}
+    doc["train"] = {"model": str(model)} if model is not None else {"truth": "asprs", "tiles": ["tile_0*"]}
+    for k, v in (extra or {}).items():
+        doc[k] = {**doc[k], **v} if isinstance(v, dict) and isinstance(doc.get(k), dict) else v
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def tree_bytes(root: Path, pattern: str = "**/*.tif") -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.glob(pattern))}
+
+
+def partial_files(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if ".part" in p.name]
+
+
+def assert_same_rasters(a: np.ndarray, b: np.ndarray) -> None:
+    np.testing.assert_array_equal(a, b)

@@ -1,0 +1,206 @@
+"""Batch jobs on synthetic tiles: seamless mosaics, resume, bad tiles, LAZ write-back, routes, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+
+import laspy
+import numpy as np
+import pytest
+from test_batch_common import (
+    VEHICLE_YAML,
+    job_yaml,
+    merged_cloud,
+    partial_files,
+    train_model,
+    tree_bytes,
+    write_tiles,
+)
+
+from aerialmap.batch.config import load_job
+from aerialmap.batch.runner import make_tasks, run_job
+from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
+from aerialmap.batch.tilework import classify_on_grid
+from aerialmap.classify.context import CellModel
+from aerialmap.cli import main
+from aerialmap.cost import cost_from_classes, load_vehicle
+from aerialmap.io.pointcloud import normalise_crs, write_las
+from aerialmap.io.raster import read_class_raster, read_cost_raster, read_raster
+from aerialmap.pipeline import classify_cloud, grid_for, model_halo_m
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("batch")
+    paths = write_tiles(d / "tiles")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = train_model(paths, d / "model.pt")
+    vehicle = d / "vehicle.yaml"
+    vehicle.write_text(VEHICLE_YAML)
+    return d, paths, model, vehicle
+
+
+@pytest.fixture(scope="module")
+def merged(data):
+    """The whole-survey run: classes, probabilities and features of the merged cloud."""
+    d, paths, model_path, vehicle = data
+    cloud = merged_cloud(paths)
+    model = CellModel.load(model_path)
+    grid = grid_for(cloud, model.feature_config.cell_size)
+    classes, probs, cube = classify_cloud(cloud, model, grid=grid)
+    return cloud, model, grid, classes, probs, cube
+
+
+@pytest.fixture(scope="module")
+def reference_run(data):
+    d, paths, model, vehicle = data
+    cfg = job_yaml(d / "job.yaml", tiles=d / "tiles", out=d / "out", model=model, vehicle=vehicle,
+                   extra={"output": {"dtm": True, "write_las": True}})
+    report = run_job(load_job(cfg))
+    return cfg, report
+
+
+def test_mosaic_equals_whole_survey_run(data, merged, reference_run):
+    d, paths, model_path, vehicle = data
+    cloud, model, grid, classes, probs, cube = merged
+    cfg, report = reference_run
+    assert report.ok, report.summary()
+    assert [t.status for t in report.tiles] == ["ok"] * 4
+    got, mgrid, names, _ = read_class_raster(d / "out" / "classes.tif")
+    assert mgrid.with_crs(None) == grid.with_crs(None) and names == model.class_names
+    assert (got == classes).mean() >= 0.999
+    np.testing.assert_array_equal(got, classes)
+    # cost with a 0.6 m inflation radius: the cost pad makes it seamless too
+    want = cost_from_classes(classes, model.class_names, load_vehicle(vehicle), cell_size=grid.cell_size)
+    cost, cgrid, _ = read_cost_raster(d / "out" / "cost.tif")
+    assert cgrid.with_crs(None) == grid.with_crs(None)
+    np.testing.assert_allclose(cost, want.astype(np.float32), rtol=0, atol=0)
+    dtm, dgrid, _ = read_raster(d / "out" / "dtm.tif")
+    np.testing.assert_allclose(dtm, cube.dtm.astype(np.float32), atol=1e-4)
+    assert not partial_files(d / "out")
+
+
+def test_tile_features_equal_whole_survey_features(data, merged):
+    d, paths, model_path, vehicle = data
+    cloud, model, grid, classes, probs, cube = merged
+    index = build_index(paths)
+    survey = index.survey_grid(model.feature_config.cell_size)
+    assert survey == grid
+    pad = int(np.ceil(model_halo_m(model) / grid.cell_size))
+    for t in index.tiles:
+        tg = footprint_grid(t, survey)
+        wg = work_grid(tg, survey, pad)
+        assert wg.size < survey.size or t.name in ("tile_0", "tile_3")  # interior tiles: halo < survey
+        pts, used, problems = read_halo(index, wg.bounds)
+        assert not problems and t.name in used
+        c, p, tcube = classify_on_grid(pts, tg, wg, model)
+        rs, cs = tg.window_in(grid)
+        np.testing.assert_array_equal(tcube.valid, cube.valid[rs, cs])
+        np.testing.assert_allclose(tcube.values, cube.values[rs, cs], atol=1e-6, rtol=0)
+        np.testing.assert_array_equal(c, classes[rs, cs])
+
+
+def test_write_las_sets_classes_from_cells(data, merged, reference_run):
+    d, paths, model_path, vehicle = data
+    cloud, model, grid, classes, probs, cube = merged
+    from aerialmap.classes import load_class_list
+
+    cl = load_class_list("default")
+    codes = np.array([cl.asprs_code(cl.names.index(n)) for n in model.class_names] + [1])
+    for p in paths:
+        src, out = laspy.read(p), laspy.read(d / "out" / "las" / f"{p.stem}.laz")
+        np.testing.assert_array_equal(np.asarray(src.X), np.asarray(out.X))
+        np.testing.assert_array_equal(np.asarray(src.red), np.asarray(out.red))
+        r, c = grid.world_to_cell(np.asarray(src.x), np.asarray(src.y))
+        want = codes[classes[r, c]]
+        orig = np.asarray(src.classification)
+        want = np.where(np.isin(orig, [7, 18]), orig, want)
+        np.testing.assert_array_equal(np.asarray(out.classification), want)
+
+
+def test_rerun_skips_touched_tile_recomputes_it_and_its_neighbours(data, reference_run):
+    d, paths, model, vehicle = data
+    cfg, _ = reference_run
+    before = tree_bytes(d / "out")
+    again = run_job(load_job(cfg))
+    assert [t.status for t in again.tiles] == ["skipped"] * 4
+    assert tree_bytes(d / "out") == before
+    st = paths[3].stat()
+    os.utime(paths[3], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    third = run_job(load_job(cfg))
+    status = {t.name: t.status for t in third.tiles}
+    # recomputed: tile_3 and the tiles whose halo reaches it; tile_0 is too far away
+    tasks = make_tasks(build_index(paths), model, d / "out", tile_dir=lambda n: d / "out" / "tiles" / n)
+    reach = {t.tile.name for t in tasks if "tile_3" in {n.name for n in t.neighbours}}
+    assert "tile_2" in reach and "tile_0" not in reach
+    assert status == {n: "ok" if n in reach else "skipped" for n in status}
+    assert tree_bytes(d / "out") == before  # same points: same outputs
+    forced = run_job(load_job(cfg), force=True)
+    assert [t.status for t in forced.tiles] == ["ok"] * 4
+
+
+def test_bad_tiles_are_reported_and_the_batch_completes(data, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    for p in paths[:2]:
+        shutil.copy(p, tiles / p.name)
+    (tiles / "empty.laz").write_bytes(b"")
+    trunc = paths[2].read_bytes()
+    (tiles / "truncated.laz").write_bytes(trunc[: len(trunc) // 2])  # header fine, points cut
+    from aerialmap.io.pointcloud import read_points
+
+    far = read_points(paths[3])
+    far.crs = normalise_crs("EPSG:2154")
+    write_las(tiles / "other_crs.laz", far)
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=tiles, out=tmp_path / "out", model=model, vehicle=vehicle)
+    assert main(["run", str(cfg), "-q"]) == 2
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    status = {t["name"]: (t["status"], t["error"] or "") for t in rep["tiles"]}
+    assert status["tile_0"][0] == "ok" and status["tile_1"][0] == "ok"
+    assert status["empty"][0] == "bad" and "empty" in status["empty"][1]
+    assert status["other_crs"][0] == "bad" and "EPSG:2154" in status["other_crs"][1]
+    assert status["truncated"][0] == "error" and "truncated" in status["truncated"][1]
+    assert rep["counts"] == {"ok": 2, "skipped": 0, "error": 1, "bad": 2}
+    # tile_1's halo reaches the truncated tile: reported as a warning, not a failure
+    t1 = next(t for t in rep["tiles"] if t["name"] == "tile_1")
+    assert any("truncated" in w for w in t1["warnings"])
+    assert (tmp_path / "out" / "classes.tif").is_file()
+    captured = capsys.readouterr()
+    assert "1 failed, 2 bad" in captured.out
+    assert captured.err.startswith("error: 3 of 5 tiles failed")
+    assert len(captured.err.strip().splitlines()) == 1
+
+
+def test_cli_run_trains_once_and_plans_a_route(data, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    x0, y0 = 500003.0, 4100020.0
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles" / "*.laz", out=tmp_path / "out", vehicle=vehicle,
+                   extra={"routes": [{"name": "across", "waypoints": [[x0, y0], [x0 + 110.0, y0 + 5.0]],
+                                      "margin_m": 10.0}]})
+    assert main(["run", str(cfg), "--scheduler", "sync", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "4 done" in out and "route across" in out
+    route = json.loads((tmp_path / "out" / "routes" / "across.geojson").read_text())
+    assert route["features"][0]["geometry"]["type"] == "LineString"
+    assert json.loads((tmp_path / "out" / "model.json").read_text())["tiles"][0].endswith("tile_0.laz")
+    assert main(["run", str(cfg), "--scheduler", "sync", "-q"]) == 0
+    assert "4 skipped" in capsys.readouterr().out  # model up to date: not retrained, tiles kept
+
+
+def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch):
+    d, paths, model, vehicle = data
+    monkeypatch.setenv("AERIALMAP_SCHEDULER", "sync")  # the LocalCluster path is tested in test_batch_cluster
+    cloud, cmodel, grid, classes, probs, cube = merged
+    out = tmp_path / "cls"
+    assert main(["classify", *map(str, paths), "--model", str(model), "--out", str(out), "-q"]) == 0
+    for p in paths:
+        assert (out / p.stem / "classes.tif").is_file()
+    got, mgrid, _, _ = read_class_raster(out / "classes.tif")
+    assert mgrid.with_crs(None) == grid.with_crs(None)
+    np.testing.assert_array_equal(got, classes)
+    assert (out / "classes.vrt").is_file()
