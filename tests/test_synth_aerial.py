@@ -154,7 +154,7 @@ def test_not_separable_by_one_feature(survey):
     assert min(like_road(roof)) > 0.6  # roofs pass for asphalt in colour and in intensity ...
     grass_rgb, grass_int = like_road((pc == GRASS) & first)
     assert grass_rgb < 0.25 and grass_int < 0.05  # ... grass does not
-    assert max(like_road((pc == TREE) & first)) < 0.05
+    assert max(like_road((pc == TREE) & first)) < 0.3  # only some leafless crowns are grey and dim
     assert abs(np.mean(c.rgb[road]) - np.mean(c.rgb[roof])) < 0.05 * 65535
     hag = c.z - survey.dtm(c.x, c.y)
     lo, hi = np.percentile(hag[pc == BUILDING], [10, 90])

@@ -58,8 +58,8 @@ def test_paint_scene_by_hand():
                        ridge_h=2.0, tone=0.4)
     trees = sc.Trees(cx=np.array([1004.0]), cy=np.array([2014.0]), radius=np.array([2.0]),
                      top=np.array([9.0]), crown_base=np.array([3.0]), cone=np.array([False]),
-                     ground_z=np.array([100.0]),
-                     penetration=np.array([0.5]), tone=np.array([[0.2, 0.3, 0.1]]), lobes=np.zeros((1, 4)))
+                     ground_z=np.array([100.0]), penetration=np.array([0.5]), leafless=np.array([False]),
+                     tone=np.array([[0.2, 0.3, 0.1]]), lobes=np.zeros((1, 4)))
     layout = sc.Layout(terrain=terrain, roads=[road], buildings=[flat], trees=trees,
                        shrubs=np.zeros((0, 4)), patches=np.array([[1017.0, 2017.0, 1.5, 1.5, 0.0]]))
     lat = regular()

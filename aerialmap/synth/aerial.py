@@ -35,7 +35,6 @@ from pathlib import Path
 
 import numpy as np
 from pydantic import Field, model_validator
-from scipy import ndimage
 
 from ..config import StrictModel
 from ..errors import InputError
@@ -80,6 +79,7 @@ class SurveyConfig(StrictModel):
     trees_per_ha: float = Field(35.0, ge=0)
     tree_radius_m: Range = (3.0, 8.0)
     tree_height_m: Range = (5.0, 15.0)
+    leafless_fraction: float = Field(0.2, ge=0, le=1, description="share of broadleaves without leaves")
     overhang_fraction: float = Field(0.15, ge=0, le=1, description="share of trees placed over a roof edge")
     shrubs_per_ha: float = Field(80.0, ge=0)
     nodata_patches_per_ha: float = Field(1.0, ge=0)
@@ -242,41 +242,45 @@ def _wall_points(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator)
     return np.column_stack([x, y, z]), idx
 
 
-def _train_box(cfg: SurveyConfig, x, y, cls, roof_h) -> tuple[float, float, float, float]:
-    """The box of ``train_fraction`` of the area that best represents every class.
+_LEAFLESS, _LOW_ROOF = 4, 5  # strata beyond the four classes, for choosing the training box
 
-    The score of a candidate box is the representation (share in the box / share in the survey) of its
-    worst-represented class. Boxes holding one of the lowest roofs (within the lowest quarter of the roof
-    height range) win when their score is at least a quarter of the best: roofs look like roads, so a
-    training region with only tall buildings teaches that low roofs are roads.
-    ``roof_h`` is the height above the terrain of each building point (NaN for other points).
+
+def _low_roofs(layout: sc.Layout) -> np.ndarray:
+    """Per building: is its roof in the lowest quarter of the survey's range of roof heights?"""
+    top = np.array([b.eave_h + b.ridge_h for b in layout.buildings] or [0.0])
+    return top <= top.min() + 0.25 * (top.max() - top.min())
+
+
+def _train_box(cfg: SurveyConfig, x, y, stratum) -> tuple[float, float, float, float]:
+    """The box of ``train_fraction`` of the area that best represents every class and every stratum.
+
+    A box's score is the representation (share in the box / share in the survey) of its worst-represented
+    class. Strata are the classes plus leafless crowns and low roofs, which look like roofs and roads in
+    colour: a training region without them teaches the wrong thing. The box with the best score over all
+    strata wins unless that costs more than three quarters of the best class-only score.
     """
     (w, h), (ox, oy), step = cfg.size_m, cfg.origin, 2.0
     nbx, nby = max(1, math.ceil(w / step)), max(1, math.ceil(h / step))
-    ok = cls >= 0
-    bins = (np.minimum(((y - oy) // step).astype(np.int64), nby - 1) * nbx
-            + np.minimum(((x - ox) // step).astype(np.int64), nbx - 1))
-    k = len(CLASS_NAMES)
-    counts = np.bincount(bins[ok] * k + cls[ok], minlength=nbx * nby * k).reshape(nby, nbx, k)
+    ok = stratum >= 0
+    bins = (np.minimum(((y[ok] - oy) // step).astype(np.int64), nby - 1) * nbx
+            + np.minimum(((x[ok] - ox) // step).astype(np.int64), nbx - 1))
+    k = _LOW_ROOF + 1
+    counts = np.bincount(bins * k + stratum[ok], minlength=nbx * nby * k).reshape(nby, nbx, k)
     integral = np.zeros((nby + 1, nbx + 1, k))
     integral[1:, 1:] = counts.cumsum(0).cumsum(1)
     side = math.sqrt(cfg.train_fraction)
     bw, bh = max(1, min(nbx, round(side * w / step))), max(1, min(nby, round(side * h / step)))
     box = (integral[bh:, bw:] - integral[:-bh, bw:] - integral[bh:, :-bw] + integral[:-bh, :-bw])
-    share = counts.sum((0, 1)) / max(counts.sum(), 1)
-    frac = box / np.maximum(box.sum(-1, keepdims=True), 1)
-    score = (frac / np.maximum(share, 1e-9)).min(-1)
-    roof = np.isfinite(roof_h)
-    if roof.any():
-        top = np.full(nbx * nby, -np.inf)
-        np.maximum.at(top, bins[roof], roof_h[roof])  # roof height per bin (walls are lower)
-        top = np.where(np.isfinite(top), top, np.inf).reshape(nby, nbx)
-        low = ndimage.minimum_filter1d(ndimage.minimum_filter1d(top, bh, axis=0), bw, axis=1)
-        low = low[bh // 2: bh // 2 + score.shape[0], bw // 2: bw // 2 + score.shape[1]]
-        lo, hi = top[np.isfinite(top)].min(), top[np.isfinite(top)].max()
-        has_low = (low <= lo + 0.25 * (hi - lo)) & (score >= 0.25 * score.max())
-        if has_low.any():
-            score = np.where(has_low, score, 0.0)
+    box[..., sc.TREE] += box[..., _LEAFLESS]
+    box[..., sc.BUILDING] += box[..., _LOW_ROOF]
+    total = box.sum((0, 1))
+    share = total / max(total[: len(CLASS_NAMES)].sum(), 1)
+    frac = box / np.maximum(box[..., : len(CLASS_NAMES)].sum(-1, keepdims=True), 1)
+    ratio = frac / np.maximum(share, 1e-12)
+    main = ratio[..., : len(CLASS_NAMES)].min(-1)
+    present = np.flatnonzero(total > 0)
+    every = ratio[..., present].min(-1)
+    score = every if every.max() >= 0.25 * main.max() else main
     j, i = np.unravel_index(int(np.argmax(score)), score.shape)
     xmin, ymin = ox + i * step, oy + j * step
     return (xmin, ymin, min(xmin + bw * step, ox + w), min(ymin + bh * step, oy + h))
@@ -307,12 +311,20 @@ def _pulse_part(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator) 
     z = pt[pulse] + ret["h"] + cfg.z_noise_m * rng.standard_normal(pulse.shape[0])
     colour = _colour_of_pulses(cfg, layout, px, py, mat, obj, tree, ret["canopy"], rng)[pulse]
     inten = _INTENSITY[cls] * _ATTENUATION[rank]  # later returns of a pulse carry less energy
+    if len(t):
+        branch = np.flatnonzero(cls == sc.TREE)
+        inten[branch] *= np.where(t.leafless[tree[pulse[branch]]], 0.55, 1.0)
     hit_obj = obj[pulse]
     for code, objs in ((sc.ROAD, layout.roads), (sc.BUILDING, layout.buildings)):
         sel = np.flatnonzero(cls == code)
         factor = 1.0 + 0.2 * (np.array([o.tone for o in objs] or [0.4]) - 0.4) / 0.07
         inten[sel] *= factor[hit_obj[sel]]
-    return {"x": x, "y": y, "z": z, "colour": colour, "inten": inten, "cls": cls,
+    stratum = cls.copy()
+    if len(t):
+        stratum[branch[t.leafless[tree[pulse[branch]]]]] = _LEAFLESS
+    roofs = np.flatnonzero(cls == sc.BUILDING)
+    stratum[roofs[_low_roofs(layout)[hit_obj[roofs]]]] = _LOW_ROOF
+    return {"x": x, "y": y, "z": z, "colour": colour, "inten": inten, "cls": cls, "stratum": stratum,
             "rn": (rank + 1).astype(np.uint8), "nr": ret["total"].astype(np.uint8)}
 
 
@@ -327,7 +339,9 @@ def _wall_part(cfg: SurveyConfig, layout: sc.Layout, rng: np.random.Generator) -
     one = np.ones(n, dtype=np.uint8)
     return {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2] + cfg.z_noise_m * rng.standard_normal(n),
             "colour": np.repeat(1.1 * tones[b][:, None], 3, axis=1), "inten": np.full(n, _WALL_INTENSITY),
-            "cls": np.full(n, sc.BUILDING, dtype=np.int8), "rn": one, "nr": one.copy()}
+            "cls": np.full(n, sc.BUILDING, dtype=np.int8),
+            "stratum": np.where(_low_roofs(layout)[b], _LOW_ROOF, sc.BUILDING).astype(np.int8),
+            "rn": one, "nr": one.copy()}
 
 
 def _outlier_part(cfg: SurveyConfig, part: dict, rng: np.random.Generator) -> dict:
@@ -337,7 +351,8 @@ def _outlier_part(cfg: SurveyConfig, part: dict, rng: np.random.Generator) -> di
     dz = np.where(rng.random(n) < 0.7, rng.uniform(8.0, 40.0, n), -rng.uniform(2.0, 10.0, n))
     one = np.ones(n, dtype=np.uint8)
     return {"x": part["x"][src], "y": part["y"][src], "z": part["z"][src] + dz, "colour": part["colour"][src],
-            "inten": part["inten"][src], "cls": np.full(n, -1, dtype=np.int8), "rn": one, "nr": one.copy()}
+            "inten": part["inten"][src], "cls": np.full(n, -1, dtype=np.int8),
+            "stratum": np.full(n, -1, dtype=np.int8), "rn": one, "nr": one.copy()}
 
 
 def _on_mm_lattice(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -381,10 +396,7 @@ def make_survey(config: SurveyConfig | None = None) -> SyntheticSurvey:
     cloud = PointCloud(x=_on_mm_lattice(pts["x"], ox, ox + w), y=_on_mm_lattice(pts["y"], oy, oy + h),
                        z=np.round(pts["z"], 3), intensity=intensity, rgb=rgb, return_number=pts["rn"],
                        number_of_returns=pts["nr"], classification=classification, crs=normalise_crs(cfg.crs))
-    roof_h = np.full(n, np.nan)
-    b = np.flatnonzero(cls == sc.BUILDING)
-    roof_h[b] = cloud.z[b] - layout.terrain(cloud.x[b], cloud.y[b])
-    box = _train_box(cfg, cloud.x, cloud.y, cls, roof_h)
+    box = _train_box(cfg, cloud.x, cloud.y, pts["stratum"])
     log.info("synthetic survey: %d points (%d roads, %d buildings, %d trees)", n, len(layout.roads),
              len(layout.buildings), len(layout.trees))
     return SyntheticSurvey(cloud=cloud, point_class=cls, class_names=list(CLASS_NAMES), train_box=box,

@@ -110,6 +110,7 @@ class Trees:
     cone: np.ndarray  # bool: conifer (cone) instead of broadleaf (ellipsoid)
     ground_z: np.ndarray
     penetration: np.ndarray  # probability that a pulse through the crown also reaches the ground
+    leafless: np.ndarray  # bool: bare branches (grey-brown, weak returns)
     tone: np.ndarray  # (n, 3) rgb 0..1
     lobes: np.ndarray  # (n, 4): irregular outline amplitudes and phases
 
@@ -361,12 +362,15 @@ def _place_trees(config: SurveyConfig, rng, terrain: Terrain, occ: np.ndarray, g
     rad_a = np.where(cone, np.minimum(rad_a, rng.uniform(3.0, 4.5, k)), rad_a)
     top = rng.uniform(*config.tree_height_m, k)
     crown_base = np.minimum(rng.uniform(1.5, 4.0, k), 0.45 * top)
-    base_rgb = np.array([0.16, 0.28, 0.12])
+    # leafless broadleaves: grey-brown branches, see-through crowns and weak (partial-hit) returns
+    leafless = ~cone & (rng.random(k) < config.leafless_fraction)
+    base_rgb = np.where(leafless[:, None], [0.40, 0.37, 0.32], [0.16, 0.28, 0.12])
     tone = base_rgb * rng.uniform(0.8, 1.3, (k, 1)) * rng.uniform(0.9, 1.1, (k, 3))
+    penetration = np.where(leafless, rng.uniform(0.6, 0.85, k), rng.uniform(0.25, 0.55, k))
     lobes = np.column_stack([rng.uniform(0.0, 0.15, k), rng.uniform(0, 2 * math.pi, k),
                              rng.uniform(0.0, 0.08, k), rng.uniform(0, 2 * math.pi, k)])
     return Trees(cx=cx_a, cy=cy_a, radius=rad_a, top=top, crown_base=crown_base, cone=cone,
-                 ground_z=terrain(cx_a, cy_a), penetration=rng.uniform(0.25, 0.55, k), tone=tone,
+                 ground_z=terrain(cx_a, cy_a), penetration=penetration, leafless=leafless, tone=tone,
                  lobes=lobes)
 
 
