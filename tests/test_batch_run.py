@@ -204,3 +204,73 @@ def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch):
     assert mgrid.with_crs(None) == grid.with_crs(None)
     np.testing.assert_array_equal(got, classes)
     assert (out / "classes.vrt").is_file()
+
+
+def _rasters_and_las(root):
+    out = tree_bytes(root, "tiles/*/*.tif")
+    out.update(tree_bytes(root, "*.tif"))
+    out.update(tree_bytes(root, "las/*.laz"))
+    return out
+
+
+def test_killed_run_resumes_to_identical_outputs(data, reference_run, tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                   extra={"output": {"dtm": True, "write_las": True}})
+    cmd = [sys.executable, "-c", "import sys; from aerialmap.cli import main; sys.exit(main(sys.argv[1:]))",
+           "run", str(cfg), "--scheduler", "sync", "-q"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not (out / "tiles" / "tile_0" / "tile.json").exists() and proc.poll() is None:
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("the batch run wrote no tile within 120 s")
+        time.sleep(0.02)
+    proc.kill()  # SIGKILL: no cleanup handler runs
+    proc.wait()
+    done = sorted(p.parent.name for p in out.glob("tiles/*/tile.json"))
+    assert "tile_0" in done and len(done) < 4, done  # killed mid-run
+    assert not (out / "classes.tif").exists()
+    report = run_job(load_job(cfg))
+    assert report.ok
+    status = {t.name: t.status for t in report.tiles}
+    assert all(status[n] == "skipped" for n in done)
+    assert not partial_files(out)
+    assert _rasters_and_las(out) == _rasters_and_las(d / "out")
+
+
+def test_dask_worker_death_is_retried_elsewhere(data, reference_run, tmp_path):
+    """A real LocalCluster (2 worker processes); the first attempt at tile_1 kills its worker."""
+    import logging
+    import signal
+
+    from distributed import LocalCluster
+
+    from aerialmap.batch.tilework import process_tile
+
+    d, paths, model, vehicle = data
+    marker = tmp_path / "killed_once"
+
+    def kill_worker_once(task):
+        if task.tile.name == "tile_1" and not marker.exists():
+            marker.write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
+        return process_tile(task)
+
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                   extra={"output": {"dtm": True}})
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, memory_limit="1.5GiB",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        report = run_job(load_job(cfg), scheduler=cluster.scheduler_address, tile_function=kill_worker_once)
+    assert marker.exists()  # a worker really died
+    assert report.ok, report.summary()
+    assert [t.status for t in report.tiles] == ["ok"] * 4
+    assert report.workers == 2
+    for name in ("classes.tif", "cost.tif", "dtm.tif"):
+        assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
