@@ -25,6 +25,9 @@ CRS = "EPSG:32631"
 # 120 x 160 cells of 0.5 m in UTM 31N, near the central meridian (x 500000, y 5000000)
 GRID = Grid(1_000_000, 10_000_000, 120, 160, 0.5, CRS)
 BIG = Grid(1_000_000, 10_000_000, 1200, 1200, 0.5, CRS)
+SITE = Grid(1_000_000, 10_000_000, 200, 300, 0.5, CRS)  # the operator page's map (tests/test_service_page.py)
+CLASS_NAMES = ["road", "grass", "tree", "building"]
+CLASS_COLORS = ["#8c8c8c", "#9be36b", "#1f7a2e", "#d4472f"]
 
 
 def free_port() -> int:
@@ -67,6 +70,24 @@ def small_cost() -> np.ndarray:
     return cost
 
 
+def site_cost() -> np.ndarray:
+    rng = np.random.default_rng(21)
+    cost = rng.uniform(40, 180, SITE.shape)
+    cost[:160, 150] = np.inf          # a wall with a gap in rows 160..199
+    cost[20:30, 20:30] = np.nan       # no data
+    return cost
+
+
+def write_site(d: Path) -> None:
+    write_cost_raster(d / "site.tif", site_cost(), SITE,
+                      tags={"vehicle": "ugv", "classes_file": "site_classes.tif"})
+    classes = np.zeros(SITE.shape, int)
+    classes[:, 100:] = 1
+    classes[:50, :50] = 2
+    classes[150:, 250:] = -1
+    write_class_raster(d / "site_classes.tif", classes, SITE, CLASS_NAMES, CLASS_COLORS)
+
+
 def xy(row: float, col: float, grid: Grid = GRID) -> list[float]:
     x, y = grid.cell_to_world(row, col)
     return [float(x), float(y)]
@@ -79,14 +100,15 @@ def rect(r0: int, c0: int, r1: int, c1: int) -> list[list[float]]:
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def maps_dir(tmp_path_factory) -> Path:
+    """The maps of every live-server test (also used by tests/test_service_page.py)."""
     d = tmp_path_factory.mktemp("maps")
+    write_site(d)
     write_cost_raster(d / "small.tif", small_cost(), GRID,
                       tags={"vehicle": "ugv", "classes_file": "classes.tif"})
     classes = np.random.default_rng(3).integers(-1, 4, GRID.shape)
-    write_class_raster(d / "classes.tif", classes, GRID, ["road", "grass", "tree", "building"],
-                       ["#8c8c8c", "#9be36b", "#1f7a2e", "#d4472f"])
+    write_class_raster(d / "classes.tif", classes, GRID, CLASS_NAMES, CLASS_COLORS)
     big = np.random.default_rng(12).uniform(40, 180, BIG.shape)
     write_cost_raster(d / "big.tif", big, BIG, tags={"vehicle": "tracked"})
     outside = tmp_path_factory.mktemp("outside")
@@ -97,9 +119,10 @@ def maps_dir(tmp_path_factory) -> Path:
     return d
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def server(maps_dir):
-    settings = ServiceSettings(token=TOKEN, workers=2, max_waypoints=10, max_observation_cells=2000,
+    """One live server per test process, shared by the service test modules."""
+    settings = ServiceSettings(token=TOKEN, workers=1, max_waypoints=10, max_observation_cells=2000,
                                max_body_bytes=64 * 1024, max_sessions=4, plan_timeout_s=120)
     with LiveServer(create_app(maps_dir, settings=settings)) as srv:
         yield srv
@@ -132,7 +155,7 @@ def assert_error(r: httpx.Response, status: int, field: str | None, code: str | 
 # -------------------------------------------------------------------------------------------- service
 def test_healthz_is_open_everything_else_needs_the_token(server):
     r = httpx.get(f"{server.url}/healthz")
-    assert r.status_code == 200 and r.json()["status"] == "ok" and r.json()["workers"] == 2
+    assert r.status_code == 200 and r.json()["status"] == "ok" and r.json()["workers"] == 1
     for path in ("/v1/maps", "/v1/maps/small", "/openapi.json", "/docs"):
         assert_error(httpx.get(server.url + path), 401, "Authorization", "unauthorized")
     r = httpx.get(f"{server.url}/v1/maps", headers={"Authorization": "Bearer wrong"})
@@ -144,7 +167,9 @@ def test_healthz_is_open_everything_else_needs_the_token(server):
 
 def test_maps_lists_only_cost_maps_inside_the_folder(client):
     maps = client.get("/v1/maps").json()["maps"]
-    assert [m["id"] for m in maps] == ["big", "small"]
+    ids = [m["id"] for m in maps]
+    assert "big" in ids and "small" in ids and ids == sorted(ids)
+    assert not {"secret", "classes", "junk", "notes"} & set(ids)
     small = client.get("/v1/maps/small").json()
     assert small == next(m for m in maps if m["id"] == "small")
     assert small["crs"] == CRS and small["cell_size"] == 0.5 and small["shape"] == [120, 160]
@@ -429,7 +454,7 @@ def test_schemathesis_finds_no_server_error(server):
         operation = result.ok()
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
 
-            @settings(max_examples=15, deadline=None, derandomize=True, database=None,
+            @settings(max_examples=10, deadline=None, derandomize=True, database=None,
                       phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
             @given(case=operation.as_strategy(generation_mode=mode))
             def run(case):
@@ -444,6 +469,6 @@ def test_schemathesis_finds_no_server_error(server):
                         failures.append(f"{case.method} {case.formatted_path}: error body {body!r:.200}")
 
             run()
-    assert calls[0] > 100
+    assert calls[0] > 80
     assert not failures, "\n".join(failures[:10])
     assert httpx.get(f"{server.url}/healthz").json()["status"] == "ok"

@@ -21,7 +21,7 @@ from aerialmap.io.raster import write_cost_raster
 
 TOKEN = "env-token"
 TINY = Grid(1_000_000, 10_000_000, 40, 40, 0.5, "EPSG:32631")
-LARGE = Grid(1_000_000, 10_000_000, 1500, 1500, 0.5, "EPSG:32631")
+LARGE = Grid(1_000_000, 10_000_000, 1000, 1000, 0.5, "EPSG:32631")
 
 
 def xy(grid: Grid, row: float, col: float) -> list[float]:
@@ -35,7 +35,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def served(tmp_path_factory):
     d = tmp_path_factory.mktemp("maps")
     rng = np.random.default_rng(5)
@@ -71,22 +71,20 @@ def auth() -> dict:
     return {"Authorization": f"Bearer {TOKEN}"}
 
 
-def test_token_comes_from_the_environment(served):
-    _, url = served
+def check_token_from_the_environment(url: str) -> None:
     assert httpx.get(f"{url}/v1/maps").status_code == 401
     r = httpx.get(f"{url}/v1/maps", headers=auth())
     assert r.status_code == 200 and [m["id"] for m in r.json()["maps"]] == ["large", "tiny"]
 
 
-def test_plan_over_the_time_limit_is_stopped_and_the_service_recovers(served):
-    _, url = served
+def check_time_limit_stops_the_plan_and_the_service_recovers(url: str) -> None:
     r = httpx.post(f"{url}/v1/sessions", headers=auth(), timeout=60,
                    json={"map": "tiny", "start": xy(TINY, 1, 1), "goal": xy(TINY, 30, 35)})
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     before = httpx.get(f"{url}/healthz").json()["restarts"]
     r = httpx.post(f"{url}/v1/plan", headers=auth(), timeout=120, json={
-        "map": "large", "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 1499, 1499), xy(LARGE, 0, 1499)]})
+        "map": "large", "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 999, 999), xy(LARGE, 0, 999)]})
     assert r.status_code == 503, r.text
     assert r.json()["error"] == "plan_timeout" and "1 s limit" in r.json()["message"]
     # the session lived on the worker that was replaced
@@ -99,8 +97,7 @@ def test_plan_over_the_time_limit_is_stopped_and_the_service_recovers(served):
     assert r.status_code == 200, r.text
 
 
-def test_session_expires_when_idle(served):
-    _, url = served
+def check_session_expires_when_idle(url: str) -> None:
     r = httpx.post(f"{url}/v1/sessions", headers=auth(),
                    json={"map": "tiny", "start": xy(TINY, 1, 1), "goal": xy(TINY, 30, 35)}, timeout=60)
     assert r.status_code == 201, r.text
@@ -114,8 +111,7 @@ def test_session_expires_when_idle(served):
     assert r.status_code == 404 and r.json()["error"] == "unknown_session"
 
 
-def test_interrupt_stops_the_server_and_its_workers(served):
-    proc, url = served
+def check_interrupt_stops_the_server_and_its_workers(proc: subprocess.Popen, url: str) -> None:
     workers = psutil.Process(proc.pid).children(recursive=True)
     assert workers, "no planner worker processes"
     proc.send_signal(signal.SIGINT)
@@ -124,3 +120,12 @@ def test_interrupt_stops_the_server_and_its_workers(served):
     assert not alive, f"worker processes left behind: {alive}"
     with pytest.raises(httpx.TransportError):
         httpx.get(f"{url}/healthz", timeout=2)
+
+
+def test_serve_command(served):
+    """One server, one scenario (the steps depend on each other, so they run in this order)."""
+    proc, url = served
+    check_token_from_the_environment(url)
+    check_time_limit_stops_the_plan_and_the_service_recovers(url)
+    check_session_expires_when_idle(url)
+    check_interrupt_stops_the_server_and_its_workers(proc, url)

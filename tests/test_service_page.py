@@ -16,41 +16,13 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from test_service import LiveServer
-
-from aerialmap.grid import Grid
-from aerialmap.io.raster import write_class_raster, write_cost_raster
-from aerialmap.service import ServiceSettings, create_app
+from test_service import CLASS_COLORS as COLORS
+from test_service import CLASS_NAMES as NAMES
+from test_service import SITE, TOKEN, maps_dir, server, site_cost  # noqa: F401 - shared fixtures
 
 ROOT = Path(__file__).resolve().parents[1]
-TOKEN = "page-token"
-GRID = Grid(1_000_000, 10_000_000, 200, 300, 0.5, "EPSG:32631")
-NAMES = ["road", "grass", "tree", "building"]
-COLORS = ["#8c8c8c", "#9be36b", "#1f7a2e", "#d4472f"]
+GRID = SITE
 ROUTE_RGB = (0xFF, 0x2D, 0x95)
-
-
-def site_cost() -> np.ndarray:
-    rng = np.random.default_rng(21)
-    cost = rng.uniform(40, 180, GRID.shape)
-    cost[:160, 150] = np.inf          # a wall with a gap in rows 160..199
-    cost[20:30, 20:30] = np.nan       # no data
-    return cost
-
-
-@pytest.fixture(scope="module")
-def page_server(tmp_path_factory):
-    d = tmp_path_factory.mktemp("site")
-    write_cost_raster(d / "site.tif", site_cost(), GRID,
-                      tags={"vehicle": "ugv", "classes_file": "site_classes.tif"})
-    classes = np.zeros(GRID.shape, int)
-    classes[:, 100:] = 1
-    classes[:50, :50] = 2
-    classes[150:, 250:] = -1
-    write_class_raster(d / "site_classes.tif", classes, GRID, NAMES, COLORS)
-    settings = ServiceSettings(token=TOKEN, workers=1)
-    with LiveServer(create_app(d, settings=settings)) as srv:
-        yield srv
 
 
 def auth() -> dict:
@@ -58,8 +30,8 @@ def auth() -> dict:
 
 
 # ------------------------------------------------------------------------------------------ renderings
-def test_page_and_assets_are_served_without_token_and_without_external_urls(page_server):
-    url = page_server.url
+def test_page_and_assets_are_served_without_token_and_without_external_urls(server):  # noqa: F811 - the shared fixture
+    url = server.url
     html = httpx.get(url + "/").text
     assert "<canvas" in html and "/static/app.js" in html
     for asset in ("/static/app.js", "/static/style.css"):
@@ -70,8 +42,8 @@ def test_page_and_assets_are_served_without_token_and_without_external_urls(page
     assert httpx.get(url + "/v1/maps/site/render.png").status_code == 401
 
 
-def test_cost_rendering(page_server):
-    r = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"layer": "cost", "max_px": 300},
+def test_cost_rendering(server):  # noqa: F811 - the shared fixture
+    r = httpx.get(server.url + "/v1/maps/site/render.png", params={"layer": "cost", "max_px": 300},
                   headers=auth())
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGBA"))
@@ -85,32 +57,32 @@ def test_cost_rendering(page_server):
     passable = np.isfinite(cost)
     assert np.unravel_index(np.argmax(np.where(passable, lum, -1)), lum.shape) == \
         np.unravel_index(np.argmax(np.where(passable, cost, -1)), cost.shape)
-    small = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"max_px": 150}, headers=auth())
+    small = httpx.get(server.url + "/v1/maps/site/render.png", params={"max_px": 150}, headers=auth())
     assert Image.open(io.BytesIO(small.content)).size == (150, 100)
 
 
-def test_class_rendering_and_legend(page_server):
-    r = httpx.get(page_server.url + "/v1/maps/site/render.png", params={"layer": "classes", "max_px": 300},
+def test_class_rendering_and_legend(server):  # noqa: F811 - the shared fixture
+    r = httpx.get(server.url + "/v1/maps/site/render.png", params={"layer": "classes", "max_px": 300},
                   headers=auth())
     img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGBA"))
     assert tuple(img[100, 60]) == (0x8C, 0x8C, 0x8C, 255)     # road
     assert tuple(img[100, 200]) == (0x9B, 0xE3, 0x6B, 255)    # grass
     assert tuple(img[10, 10]) == (0x1F, 0x7A, 0x2E, 255)      # tree
     assert img[180, 280, 3] == 0                              # unknown: transparent
-    legend = httpx.get(page_server.url + "/v1/maps/site/legend", headers=auth()).json()
+    legend = httpx.get(server.url + "/v1/maps/site/legend", headers=auth()).json()
     assert legend["classes"] == [{"name": n, "color": c} for n, c in zip(NAMES, COLORS, strict=True)]
     cost = site_cost()
     assert legend["cost"]["vmin"] == pytest.approx(np.nanmin(cost[np.isfinite(cost)]), rel=1e-6)
     assert legend["cost"]["vmax"] == pytest.approx(np.nanmax(cost[np.isfinite(cost)]), rel=1e-6)
 
 
-def test_rendering_errors(page_server):
-    url = page_server.url + "/v1/maps/site/render.png"
+def test_rendering_errors(server):  # noqa: F811 - the shared fixture
+    url = server.url + "/v1/maps/site/render.png"
     r = httpx.get(url, params={"layer": "height"}, headers=auth())
     assert r.status_code == 422 and r.json()["field"] == "layer"
     r = httpx.get(url, params={"max_px": 100000}, headers=auth())
     assert r.status_code == 422 and r.json()["field"] == "max_px"
-    r = httpx.get(page_server.url + "/v1/maps/nope/render.png", headers=auth())
+    r = httpx.get(server.url + "/v1/maps/nope/render.png", headers=auth())
     assert r.status_code == 404 and r.json()["field"] == "map"
 
 
@@ -253,10 +225,11 @@ def inside(route: dict, rect: tuple[float, float, float, float]) -> bool:
     return any(x0 <= x <= x1 and y0 <= y <= y1 for x, y in route["geometry"]["coordinates"])
 
 
-def test_operator_page_in_headless_chromium(page_server, browser):
+def test_operator_page_in_headless_chromium(server, browser):  # noqa: F811 - the shared fixture
     d = browser
-    d.get(f"{page_server.url}/#token={TOKEN}")
+    d.get(f"{server.url}/?map=site#token={TOKEN}")
     d.wait("return document.body.dataset.ready === '1'")
+    assert d.js("return window.aerialmap.state.map.id") == "site"
     assert d.js("return location.hash") == ""  # the token left the address bar
     assert "road" not in d.js("return document.getElementById('legend').textContent")  # cost legend first
     assert "impassable" in d.js("return document.getElementById('legend').textContent")
@@ -271,7 +244,7 @@ def test_operator_page_in_headless_chromium(page_server, browser):
     # the clicks landed where intended (within one canvas pixel of the map)
     cell = GRID.cell_size * 300 / d.js("return document.getElementById('map').width")
     np.testing.assert_allclose(st["w"], [a, b], atol=1.5 * cell)
-    direct = httpx.post(page_server.url + "/v1/plan", json={"map": "site", "waypoints": st["w"]},
+    direct = httpx.post(server.url + "/v1/plan", json={"map": "site", "waypoints": st["w"]},
                         headers=auth()).json()
     shown = d.js("return [document.getElementById('route-cost').textContent, "
                  "document.getElementById('route-length').textContent]")

@@ -161,13 +161,10 @@ def worker_main(conn, maps_per_worker: int) -> None:
     """Loop of a worker process: one message in, one reply out, until the pipe closes."""
     logging.basicConfig(level=logging.WARNING)
     state = _WorkerState(maps_per_worker)
-    try:  # compile / load the planners' kernels before declaring the worker ready
-        from ..grid import Grid
-        from ..plan.route import plan_route
+    # compile or load the planners' kernels before declaring the worker ready (a no-op when the fork
+    # server already did it)
+    from . import _preload  # noqa: F401
 
-        plan_route(np.ones((4, 4)), Grid(0, 3, 4, 4, 1.0), [(0.5, 0.5), (3.5, 3.5)])
-    except Exception:  # noqa: BLE001 - a broken planner is reported on the first real request
-        log.exception("planner warm-up failed")
     conn.send(("ready", _pid()))
     while True:
         try:
@@ -193,6 +190,18 @@ def worker_main(conn, maps_per_worker: int) -> None:
 
 
 # ================================================================================ server side
+def _context():
+    """Fork server preloaded with the compiled planners where available (fast starts), else spawn.
+
+    Workers are never forked from the server process itself: it runs threads (uvicorn, asyncio).
+    """
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["aerialmap.service._preload"])
+        return ctx
+    return mp.get_context("spawn")
+
+
 @dataclass
 class _Worker:
     index: int
@@ -222,7 +231,7 @@ class WorkerPool:
     """
 
     def __init__(self, n: int, *, maps_per_worker: int) -> None:
-        self._ctx = mp.get_context("spawn")
+        self._ctx = _context()
         self._workers = [_Worker(i) for i in range(n)]
         self._maps_per_worker = maps_per_worker
         self.restarts = 0
