@@ -174,10 +174,10 @@ def test_not_separable_by_one_feature(survey):
     assert z_spread(TREE) > 5 * z_spread(BUILDING)  # volumetric crowns vs planar roofs
 
 
-@pytest.mark.parametrize("suffix", [".las", ".laz"])
-def test_written_las_reads_back_identically(tmp_path, suffix):
+@pytest.mark.parametrize(("suffix", "point_format"), [(".las", 7), (".laz", 7), (".las", 3)])
+def test_written_las_reads_back_identically(tmp_path, suffix, point_format):
     s = make_survey(SMALL)
-    out = write_survey(s, tmp_path / f"survey{suffix}")
+    out = write_survey(s, tmp_path / f"survey{suffix}", point_format=point_format)
     assert out.is_file() and not list(tmp_path.glob(".*part*"))
     back = read_points(out)
     assert len(back) == len(s)

@@ -1,10 +1,13 @@
 """A synthetic colourised aerial lidar survey with per-point ground truth: the embedded default data.
 
 The scene (:mod:`aerialmap.synth.scene`) holds a gently sloped, undulating terrain, a network of asphalt
-roads, grass with low shrubs, broadleaf and conifer trees (some overhanging buildings), buildings with flat
-or gabled roofs coloured like the roads, and patches that return no pulse (water). A jittered scan-line
-pattern of ``density_per_m2`` pulses per m2 samples it; pulses through a crown give several returns (first
-on the crown, intermediate ones inside it, and with some probability a last return on what lies below).
+roads, grass with low shrubs, broadleaf and conifer trees (some overhanging buildings, some broadleaves
+leafless: grey-brown and dim), buildings with flat or gabled roofs coloured like the roads, and patches
+that return no pulse (water). A jittered scan-line pattern of ``density_per_m2`` pulses per m2 samples
+it; pulses through a crown give several returns (first on the crown, intermediate ones inside it, and
+with some probability a last return on what lies below). No single feature separates the classes: roofs
+share the roads' colour and intensity, leafless crowns are nearly as grey and dim as roofs, trees and
+buildings overlap in height; it takes height with colour or intensity, plus crown scatter or returns.
 
 Ground truth
 ------------
