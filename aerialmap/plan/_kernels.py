@@ -28,7 +28,7 @@ DC = np.array([0, 0, -1, 1, -1, 1, -1, 1], dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------------------------------- heap
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _less(a1, a2, b1, b2):
     return a1 < b1 or (a1 == b1 and a2 < b2)
 
@@ -136,7 +136,7 @@ def heapify(hk1, hk2, hnode, pos, size):
 
 
 # ---------------------------------------------------------------------------------------------------- graph
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def octile(a, b, cols):
     """Octile distance in cells between flat cells ``a`` and ``b`` (the 8-connected metric)."""
     dr = abs(a // cols - b // cols)
@@ -172,7 +172,7 @@ def recompute_rhs(cost, rows, cols, cell, g, u):
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _update_vertex(g, rhs, hk1, hk2, hnode, pos, hsize, u, start, cols, hscale, km):
     gu = g[u]
     ru = rhs[u]
