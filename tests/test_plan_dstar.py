@@ -170,6 +170,16 @@ def test_zero_costs_and_same_cell():
     assert path.tolist() == [[1, 1]] and total == 0.0
 
 
+def test_zero_cost_plateau_far_from_goal():
+    # g is large on the plateau; the search must still tell its cells apart and extract a path.
+    cost = np.full((150, 150), 5000.0)
+    cost[10:60, 10:140] = 0.0
+    start, goal = (30, 12), (149, 149)
+    path, total = dstar_plan(cost, start, goal, cell_size=0.3)
+    assert total == pytest.approx(mcp_cost(cost, start, goal, 0.3), rel=1e-9)
+    assert tuple(path[-1]) == goal
+
+
 def test_input_errors():
     with pytest.raises(InputError, match="outside"):
         DStarLite(np.ones((3, 3)), (0, 3), (1, 1), cell_size=1.0)

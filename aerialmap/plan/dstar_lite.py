@@ -11,9 +11,9 @@ lower bound of the move costs. If a change lowers the smallest cost, every queue
 new heuristic (and ``km`` restarts at 0), which keeps the search exact.
 
 Cells of zero cost would make ``g`` flat over a region, and the path extraction (which follows the cheapest
-neighbour) could wander in circles there. Inside the search such cells therefore cost a tiny positive amount,
-``1e-12`` times the smallest positive cost, so ties break towards fewer moves; the reported path cost is
-computed with the true zero.
+neighbour) could wander in circles there. Inside the search such cells therefore cost a tiny positive amount
+(see :func:`_zero_stand_in`), so ties break towards fewer moves; the reported path cost is computed with the
+true zero.
 """
 
 from __future__ import annotations
@@ -32,6 +32,18 @@ __all__ = ["DStarLite", "dstar_plan"]
 
 # Shrinks the heuristic by a relative 1e-12 so that rounding never makes it overestimate a move.
 _H_SLACK = 1.0 - 1e-12
+
+
+def _zero_stand_in(positive: np.ndarray, extent: int) -> float:
+    """Cost used in the search for zero-cost cells.
+
+    Large enough that a move onto it still changes ``g`` in floating point anywhere on the map
+    (``g`` is at most about ``max cost x (rows + cols)`` along typical paths, resolved at 2e-16 relative),
+    small enough to stay far below every positive cost, so it only breaks ties between zero-cost moves.
+    """
+    if positive.size == 0:
+        return 1e-9
+    return float(min(1e-13 * float(positive.max()) * max(extent, 1), 1e-6 * float(positive.min())))
 
 
 class DStarLite:
@@ -67,8 +79,9 @@ class DStarLite:
         self.goal: tuple[int, int] = check_cell(goal, self.shape, "goal")
         rows, cols = self.shape
         n = rows * cols
+        rows, cols = self.shape
         positive = c[np.isfinite(c) & (c > 0)]
-        self._zero = 1e-12 * (float(positive.min()) if positive.size else 1.0)
+        self._zero = _zero_stand_in(positive, rows + cols)
         c[c == 0] = self._zero
         self._cost = c.ravel()
         self._g = np.full(n, np.inf)
