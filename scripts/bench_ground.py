@@ -6,7 +6,7 @@ method it prints points per second of ``ground_surface`` onto the 0.3 m feature 
 the peak resident memory added during the call, and the ratio to the ``lowest`` baseline measured in the
 same process. The last line is one JSON object with all figures.
 
-Usage: ``python scripts/bench_ground.py [--sizes 1000000 10000000] [--repeat 2]``
+Usage: ``python scripts/bench_ground.py [--sizes 1000000 10000000] [--repeat 2] [--shuffle]``
 """
 
 from __future__ import annotations
@@ -26,8 +26,13 @@ from aerialmap.grid import Grid
 DENSITY = 18.0  # points per square metre
 
 
-def make_scene(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(x, y, z, is_ground)`` of a synthetic scene with about ``n`` points."""
+def make_scene(n: int, seed: int = 0, *, shuffle: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(x, y, z, is_ground)`` of a synthetic scene with about ``n`` points.
+
+    Points come in acquisition order (scan lines 0.5 m apart, each swept along x), as in a LAS file;
+    ``shuffle`` gives them in random order instead (the worst case for memory locality).
+    """
     rng = np.random.default_rng(seed)
     side = float(np.sqrt(n / DENSITY))
     x = rng.uniform(1000.0, 1000.0 + side, n)
@@ -51,7 +56,8 @@ def make_scene(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarra
     in_tree = np.isin(cell, tree_cell) & is_ground & (rng.random(n) < 0.6)
     z[in_tree] += rng.uniform(3.0, 12.0, int(in_tree.sum()))
     is_ground[in_tree] = False
-    return x, y, z, is_ground
+    order = rng.permutation(n) if shuffle else np.lexsort((x, np.floor(y / 0.5)))
+    return x[order], y[order], z[order], is_ground[order]
 
 
 def _measure(fn, repeat: int) -> tuple[float, int]:
@@ -82,12 +88,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--shuffle", action="store_true", help="points in random order instead of scan order")
     args = ap.parse_args()
     results = []
     print(f"{'points':>10} {'method':>7} {'s':>7} {'Mpts/s':>8} {'peak MB':>8} {'B/pt':>6} "
           f"{'x lowest':>8} {'err %':>6}")
     for n in args.sizes:
-        x, y, z, truth = make_scene(n)
+        x, y, z, truth = make_scene(n, shuffle=args.shuffle)
         grid = Grid.from_points(x, y, 0.3)
         classify_ground(x[:20000], y[:20000], z[:20000])  # compile the numba kernels outside the timing
         times = {}

@@ -100,30 +100,55 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
 
 
 @numba.njit(cache=True, nogil=True)
-def near_surface_sums(surface: np.ndarray, tolerance: np.ndarray, x: np.ndarray, y: np.ndarray,
-                      z: np.ndarray, keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
-                      inv_cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Points kept and within ``tolerance`` of ``surface`` (both bilinear at the point), and per flat cell
-    of ``idx`` their count and the sums of ``z`` and of their row and column offsets from the cell centre
-    (in cells)."""
+def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
+                      keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
+                      inv_cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
+
+    Parameters
+    ----------
+    surface_tol : (rows, cols, 2) float64
+        Surface elevation and tolerance per cell, interleaved so one point touches few cache lines.
+    x, y, z, keep, idx : (n,) arrays
+        Points, which of them may be ground, and their flat cell index.
+    col_origin, row_origin, inv_cell : float
+        Fractional cell position of a point: ``(row_origin - y * inv_cell, x * inv_cell - col_origin)``.
+
+    Returns
+    -------
+    ground : (n,) bool
+    sums : (rows * cols, 4) float64
+        Per cell over the ground points: count, sum of z, sums of the row and column offsets from the
+        cell centre (in cells).
+    """
     n = x.shape[0]
-    size = surface.size
-    cols = surface.shape[1]
+    rows, cols = surface_tol.shape[0], surface_tol.shape[1]
     out = np.zeros(n, dtype=np.bool_)
-    cnt = np.zeros(size, dtype=np.int64)
-    tot = np.zeros(size)
-    sdr = np.zeros(size)
-    sdc = np.zeros(size)
+    sums = np.zeros((rows * cols, 4))
     for i in range(n):
         if not keep[i]:
             continue
-        fr = row_origin - y[i] * inv_cell
-        fc = x[i] * inv_cell - col_origin
-        if abs(z[i] - _bilinear_at(surface, fr, fc)) <= _bilinear_at(tolerance, fr, fc):
+        fr = min(max(row_origin - y[i] * inv_cell, 0.0), rows - 1.0)
+        fc = min(max(x[i] * inv_cell - col_origin, 0.0), cols - 1.0)
+        r0 = min(int(fr), max(rows - 2, 0))
+        c0 = min(int(fc), max(cols - 2, 0))
+        r1 = min(r0 + 1, rows - 1)
+        c1 = min(c0 + 1, cols - 1)
+        tr = fr - r0
+        tc = fc - c0
+        w00 = (1.0 - tr) * (1.0 - tc)
+        w01 = (1.0 - tr) * tc
+        w10 = tr * (1.0 - tc)
+        w11 = tr * tc
+        s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
+             + w11 * surface_tol[r1, c1, 0])
+        t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
+             + w11 * surface_tol[r1, c1, 1])
+        if abs(z[i] - s) <= t:
             j = idx[i]
             out[i] = True
-            cnt[j] += 1
-            tot[j] += z[i]
-            sdr[j] += fr - j // cols
-            sdc[j] += fc - j % cols
-    return out, cnt, tot, sdr, sdc
+            sums[j, 0] += 1.0
+            sums[j, 1] += z[i]
+            sums[j, 2] += (row_origin - y[i] * inv_cell) - j // cols
+            sums[j, 3] += (x[i] * inv_cell - col_origin) - j % cols
+    return out, sums

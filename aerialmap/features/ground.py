@@ -309,18 +309,19 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     ground = None
     for _ in range(1 + config.refine_passes):
         tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
-        new, cnt, tot, sdr, sdc = near_surface_sums(np.ascontiguousarray(surface), tol, x, y, z, keep, idx,
-                                                    *origins)
+        new, sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins)
+        cnt = sums[:, 0]
         if not cnt.any():
             return new, surface
         if ground is not None and np.array_equal(new, ground):
             break
         ground = new
         has = cnt > 0
-        n = np.where(has, cnt, 1)
+        n = np.where(has, cnt, 1.0)
         # the mean of a cell's points sits at their mean position: move it to the centre along the slope
         g_r, g_c = np.gradient(surface)
-        mean = (tot / n - g_r.ravel() * (sdr / n) - g_c.ravel() * (sdc / n)).reshape(grid.shape)
+        mean = (sums[:, 1] - g_r.ravel() * sums[:, 2] - g_c.ravel() * sums[:, 3]) / n
+        mean = mean.reshape(grid.shape)
         surface = fill_gaps(mean, has.reshape(grid.shape), iterations=config.relax_iterations)
     return ground, surface
 
