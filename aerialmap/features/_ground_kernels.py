@@ -152,3 +152,33 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
             sums[j, 2] += (row_origin - y[i] * inv_cell) - j // cols
             sums[j, 3] += (x[i] * inv_cell - col_origin) - j % cols
     return out, sums
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_index(x: np.ndarray, y: np.ndarray, cell: float, col0: int, row0: int, rows: int,
+               cols: int) -> np.ndarray:
+    """Flat row-major cell index of each point in a lattice grid (as :meth:`Grid.flat_index`, -1 outside)."""
+    n = x.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c = int(np.floor(x[i] / cell)) - col0
+        r = row0 - int(np.floor(y[i] / cell))
+        out[i] = r * cols + c if (0 <= r < rows and 0 <= c < cols) else -1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def resample_separable(raster: np.ndarray, r0: np.ndarray, r1: np.ndarray, tr: np.ndarray, c0: np.ndarray,
+                       c1: np.ndarray, tc: np.ndarray) -> np.ndarray:
+    """Bilinear resampling with per-row and per-column indices and weights (one output allocation)."""
+    rows, cols = r0.shape[0], c0.shape[0]
+    out = np.empty((rows, cols))
+    for i in range(rows):
+        a = raster[r0[i]]
+        b = raster[r1[i]]
+        t = tr[i]
+        for j in range(cols):
+            top = a[c0[j]] + (a[c1[j]] - a[c0[j]]) * tc[j]
+            bot = b[c0[j]] + (b[c1[j]] - b[c0[j]]) * tc[j]
+            out[i, j] = top + (bot - top) * t
+    return out

@@ -45,7 +45,14 @@ from scipy import ndimage
 from ..config import StrictModel
 from ..errors import InputError
 from ..grid import Grid
-from ._ground_kernels import bilinear, jacobi_relax, near_surface_sums, third_lowest
+from ._ground_kernels import (
+    bilinear,
+    cell_index,
+    jacobi_relax,
+    near_surface_sums,
+    resample_separable,
+    third_lowest,
+)
 
 log = logging.getLogger(__name__)
 
@@ -241,14 +248,19 @@ def _resample_to(raster: np.ndarray, src: Grid, dst: Grid) -> np.ndarray:
     _, yc = dst.cell_to_world(np.arange(dst.rows), np.zeros(1))
     c0, c1, tc = _axis_weights(xc / src.cell_size - (src.col0 + 0.5), src.cols)
     r0, r1, tr = _axis_weights((src.row0 + 0.5) - yc / src.cell_size, src.rows)
-    tmp = raster[:, c0] * (1.0 - tc) + raster[:, c1] * tc
-    return tmp[r0, :] * (1.0 - tr)[:, None] + tmp[r1, :] * tr[:, None]
+    return resample_separable(np.ascontiguousarray(raster, dtype=np.float64), r0, r1, tr, c0, c1, tc)
 
 
 def _slope(dtm: np.ndarray, cell: float) -> np.ndarray:
     """Gradient magnitude (rise over run) of a raster."""
     gy, gx = np.gradient(dtm, cell)
     return np.hypot(gx, gy)
+
+
+def _flat_index(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:meth:`Grid.flat_index` in one pass (``-1`` outside the grid)."""
+    return cell_index(x, y, float(grid.cell_size), int(grid.col0), int(grid.row0), int(grid.rows),
+                      int(grid.cols))
 
 
 def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None) -> Grid:
@@ -329,7 +341,7 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
 def _smrf(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
     c = config.cell_size_m
     grid = _raster_grid(x, y, c, extent)
-    idx = grid.bin_points(x, y)
+    idx = _flat_index(grid, x, y)
     outlier = _low_outliers(idx, z, grid, config)
     keep = ~outlier
     zmin = cell_minimum(idx[keep], z[keep], grid.size).reshape(grid.shape)
@@ -365,7 +377,7 @@ def _disk_minimum(a: np.ndarray, radius_cells: float) -> np.ndarray:
 
 def _lowest_surface(x, y, z, grid: Grid, config: GroundConfig) -> np.ndarray:
     """The papers' ground: lowest elevation within ``search_radius_m`` of each cell centre of ``grid``."""
-    inside = grid.flat_index(x, y)
+    inside = _flat_index(grid, x, y)
     sel = inside >= 0
     zmin = np.full(grid.shape, np.inf)
     if sel.any():
