@@ -1,0 +1,85 @@
+"""Seamless tiles on real data: six IGN LiDAR HD tiles (../shared/data/lidar/ign_tiles) against one merge."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+from conftest import shared
+
+from aerialmap.batch.runner import classify_tiles_tool
+from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
+from aerialmap.batch.tilework import classify_on_grid
+from aerialmap.classify.context import CellModel, ModelConfig
+from aerialmap.classify.mlp import MLPConfig
+from aerialmap.io.pointcloud import read_points
+from aerialmap.io.raster import read_class_raster
+from aerialmap.pipeline import PipelineConfig, classify_cloud, grid_for, model_halo_m, train_tool
+
+# default features (SMRF ground, PCA, 5x5 windows); a tiny network: the test is about tiling, not accuracy
+PIPELINE = PipelineConfig(classes="asprs",
+                          model=ModelConfig(mlp=MLPConfig(hidden=(16,), steps=300), context_iterations=1))
+
+
+def merge_las(paths: list[Path], out: Path) -> Path:
+    """One LAZ holding every point record of ``paths`` unchanged (they share format, scales and offsets)."""
+    first = laspy.read(paths[0])
+    arrays = [first.points.array] + [laspy.read(p).points.array for p in paths[1:]]
+    h = first.header
+    merged = laspy.LasData(h)
+    merged.points = laspy.ScaleAwarePointRecord(np.concatenate(arrays), h.point_format, h.scales, h.offsets)
+    merged.write(str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def ign(tmp_path_factory):
+    folder = shared("lidar", "ign_tiles")
+    paths = sorted(folder.glob("*.laz"))
+    if len(paths) != 6:
+        pytest.skip(f"expected six IGN tiles in {folder}")
+    d = tmp_path_factory.mktemp("ign")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train_tool([p for p in paths if "77055_627755" in p.name], d / "model.pt", config=PIPELINE,
+                   truth="asprs")
+    model = CellModel.load(d / "model.pt")
+    # the reference: one merged file of the six tiles (same point records and scales), classified at once
+    merged = read_points(merge_las(paths, d / "merged.laz"))
+    grid = grid_for(merged, model.feature_config.cell_size)
+    classes, probs, cube = classify_cloud(merged, model, grid=grid)
+    return paths, d, model, grid, classes, cube
+
+
+def test_ign_mosaic_equals_merged_file_run(ign):
+    paths, d, model, grid, classes, cube = ign
+    r = classify_tiles_tool(paths, d / "model.pt", d / "out", scheduler="sync")
+    assert r["tiles"] == 6 and r["failed"] == 0
+    got, mgrid, names, _ = read_class_raster(r["mosaic"])
+    assert (mgrid.col0, mgrid.row0, mgrid.shape) == (grid.col0, grid.row0, grid.shape)
+    identical = float((got == classes).mean())
+    assert identical >= 0.999, f"only {identical:.4%} of cells identical"
+    # the first tile's points stop 8 m short of its east edge: its lattice footprint still owns those cells
+    first = read_class_raster(d / "out" / paths[0].stem / "classes.tif")[1]
+    assert first.xmax == pytest.approx(770550.0, abs=0.3)
+
+
+def test_ign_tile_features_equal_merged_features(ign):
+    paths, d, model, grid, classes, cube = ign
+    index = build_index([Path(p) for p in paths])
+    assert index.lattice == (50.0, 0.0, 0.0)
+    survey = index.survey_grid(model.feature_config.cell_size)
+    pad = int(np.ceil(model_halo_m(model) / survey.cell_size))
+    for t in index.tiles:
+        tg = footprint_grid(t, survey)
+        wg = work_grid(tg, survey, pad)
+        pts, used, problems = read_halo(index, wg.bounds)
+        assert not problems
+        c, p, tcube = classify_on_grid(pts, tg, wg, model)
+        rs, cs = tg.window_in(grid)
+        np.testing.assert_array_equal(tcube.valid, cube.valid[rs, cs])
+        np.testing.assert_allclose(tcube.values, cube.values[rs, cs], atol=1e-6, rtol=0, err_msg=t.name)
+        assert (c == classes[rs, cs]).mean() >= 0.999
