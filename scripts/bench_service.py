@@ -47,6 +47,26 @@ def make_map(path: Path, seed: int = 0) -> None:
     write_cost_raster(path, cost, GRID, tags={"vehicle": "ugv"})
 
 
+def make_page_map(path: Path, seed: int = 2) -> None:
+    """A 4000 x 4000 cost map (0.3 m cells) for the page-open timing."""
+    g = Grid(1_000_000, 10_000_000, 4000, 4000, 0.3, "EPSG:32631")
+    cost = np.random.default_rng(seed).uniform(40, 180, g.shape).astype(np.float32)
+    cost[1000:1200, 500:3500] = np.inf
+    write_cost_raster(path, cost, g, tags={"vehicle": "ugv"})
+
+
+def time_page_open(url: str, map_id: str) -> float:
+    """Seconds to fetch what the page needs to show a map (list, legend, cost PNG; legend and PNG are
+    fetched concurrently by the page, sequentially here, so this is an upper bound)."""
+    t0 = time.perf_counter()
+    with httpx.Client(base_url=url, timeout=120) as c:
+        c.get("/v1/maps").raise_for_status()
+        c.get(f"/v1/maps/{map_id}/legend", params={"max_px": 1024}).raise_for_status()
+        r = c.get(f"/v1/maps/{map_id}/render.png", params={"layer": "cost", "max_px": 1024})
+        r.raise_for_status()
+    return time.perf_counter() - t0
+
+
 def make_requests(cost: np.ndarray, n: int, seed: int = 1) -> list[list[list[float]]]:
     """``n`` start/goal pairs on passable cells, 100..600 cells apart (50..300 m)."""
     rng = np.random.default_rng(seed)
@@ -100,6 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--requests", type=int, default=40)
     ap.add_argument("--concurrency", type=int, default=4)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-page", action="store_true", help="skip the 4000 x 4000 page-open timing")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)
@@ -107,6 +128,8 @@ def main(argv: list[str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         make_map(d / "bench.tif")
+        if not args.no_page:
+            make_page_map(d / "page4000.tif")
         cost, grid, _ = read_cost_raster(d / "bench.tif")
         reqs = make_requests(cost, args.requests)
 
@@ -137,6 +160,10 @@ def main(argv: list[str] | None = None) -> dict:
             # warm up: every worker loads the map once
             asyncio.run(run_load(url, reqs[:args.workers], args.workers))
             lat, failures, wall = asyncio.run(run_load(url, reqs, args.concurrency))
+            page = {}
+            if not args.no_page:
+                page["page_open_4000_cold_ms"] = 1000 * time_page_open(url, "page4000")
+                page["page_open_4000_cached_ms"] = 1000 * time_page_open(url, "page4000")
         finally:
             proc.terminate()
             proc.wait(60)
@@ -147,12 +174,15 @@ def main(argv: list[str] | None = None) -> dict:
            "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
            "mean_ms": float(lat_ms.mean()), "direct_mean_ms": direct_mean * 1000,
            "direct_req_per_s": 1 / direct_mean,
-           "service_vs_direct": float(wall / len(reqs)) / direct_mean}
+           "service_vs_direct": float(wall / len(reqs)) / direct_mean, **page}
     print(f"{'map':>10} {'reqs':>5} {'conc':>5} {'workers':>7} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'direct req/s':>12} {'failed':>6}")
     print(f"{res['map']:>10} {res['requests']:>5} {res['concurrency']:>5} {res['workers']:>7} "
           f"{res['req_per_s']:>7.2f} {res['p50_ms']:>8.0f} {res['p99_ms']:>8.0f} "
           f"{res['direct_req_per_s']:>12.2f} {res['failed']:>6}")
+    if page:
+        print(f"page open, 4000 x 4000 map: {page['page_open_4000_cold_ms']:.0f} ms cold, "
+              f"{page['page_open_4000_cached_ms']:.0f} ms cached")
     for f in failures[:5]:
         log.info("failure: %s", f)
     print(json.dumps(res))

@@ -45,10 +45,15 @@ def _lut(n: int = 256) -> np.ndarray:
 _COST_LUT = _lut()
 
 
-def _out_shape(rows: int, cols: int, max_px: int) -> tuple[int, int]:
+def _out_shape(rows: int, cols: int, max_px: int, overviews: list[int] | None = None) -> tuple[int, int]:
+    """Output size at most ``max_px`` on the longer side; an internal overview's own size when one is at
+    least three quarters of ``max_px`` (read as stored, no resampling)."""
     k = max(rows, cols) / max_px
     if k <= 1:
         return rows, cols
+    for f in sorted(overviews or [], reverse=True):
+        if f >= k and max(rows, cols) / f >= 0.75 * max_px:
+            return -(-rows // f), -(-cols // f)
     return max(1, round(rows / k)), max(1, round(cols / k))
 
 
@@ -60,7 +65,7 @@ def render_cost(path: Path, max_px: int) -> tuple[bytes, dict]:
     from ..io.raster import COST_IMPASSABLE_ON_DISK
 
     with rasterio.open(path) as src:
-        shape = _out_shape(src.height, src.width, max_px)
+        shape = _out_shape(src.height, src.width, max_px, src.overviews(1))
         data = src.read(1, out_shape=shape, resampling=Resampling.nearest)
         nodata = src.nodata
         imp = float(src.tags().get("impassable_value", COST_IMPASSABLE_ON_DISK))
@@ -86,7 +91,7 @@ def render_classes(path: Path, max_px: int) -> tuple[bytes, dict]:
     from rasterio.enums import Resampling
 
     with rasterio.open(path) as src:
-        shape = _out_shape(src.height, src.width, max_px)
+        shape = _out_shape(src.height, src.width, max_px, src.overviews(1))
         data = src.read(1, out_shape=shape, resampling=Resampling.nearest)
         try:
             cmap = src.colormap(1)
@@ -105,7 +110,7 @@ def _png(rgba: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(rgba, mode="RGBA").save(buf, format="PNG", compress_level=3)
+    Image.fromarray(rgba, mode="RGBA").save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
