@@ -187,3 +187,7 @@ def test_cli_waypoint_crs(scene, tmp_path):
     route = plan_file(tif, text, out=tmp_path / "p.geojson", waypoint_crs="EPSG:4326", preview=False)
     assert tuple(route.path_rc[0]) == (10, 10) and tuple(route.path_rc[-1]) == (20, 40)
     assert not (tmp_path / "p.png").exists()
+    swapped = ";".join(f"{lat!r},{lon!r}" for lon, lat in pts)
+    msg = r"waypoint 1 \([\d.]+, [\d.]+\) in EPSG:4326 is at \(.*\) in the map CRS, off the map"
+    with pytest.raises(WaypointError, match=msg):
+        plan_file(tif, swapped, out=tmp_path / "q.geojson", waypoint_crs="EPSG:4326", preview=False)

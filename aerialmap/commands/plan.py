@@ -84,7 +84,16 @@ def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, pla
     cost, grid, _ = read_cost_raster(src)
     w = parse_waypoints(waypoints) if isinstance(waypoints, str) else np.asarray(waypoints, dtype=np.float64)
     if waypoint_crs:
-        w = transform_waypoints(w, waypoint_crs, grid.crs)
+        given = w
+        w = transform_waypoints(given, waypoint_crs, grid.crs)
+        off = np.flatnonzero(~grid.contains_point(w[:, 0], w[:, 1]))
+        if off.size:
+            i = int(off[0])
+            xmin, ymin, xmax, ymax = grid.bounds
+            raise WaypointError(f"waypoint {i + 1} ({given[i, 0]}, {given[i, 1]}) in {waypoint_crs} is at "
+                                f"({w[i, 0]:.3f}, {w[i, 1]:.3f}) in the map CRS, off the map (x {xmin:.3f}.."
+                                f"{xmax:.3f}, y {ymin:.3f}..{ymax:.3f}); check the coordinates and their "
+                                "order (x/lon first)")
     route = plan_route(cost, grid, w, planner=planner, planner_options=planner_options)
     write_route_geojson(out, route, grid.crs)
     log.info("route: %d cells, cost %.1f, %.1f m (%s) -> %s", len(route.path_rc), route.cost, route.length_m,
