@@ -232,3 +232,24 @@ def test_ai4mars_quick(tmp_path):
     )
     assert KEYS <= m.keys() and m["test_cells"] > 0 and len(m["per_class_accuracy"]) == 3
     assert m["mean_class_accuracy"] > 50  # well above chance (33 %) with three training images
+
+
+def test_demo_cli(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["rover", "demo", "--out", str(out), "--scenes", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "best single sensor" in text and "texture path" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["texture"]["navigable"]["mean_class_accuracy"] > 70
+    route = summary["texture"]["route"]
+    from aerialmap.io.raster import read_cost_raster
+
+    cost, _, _ = read_cost_raster(out / "texture_cost.tif")
+    assert "path" in route and all(np.isfinite(cost[r, c]) for r, c in route["path"])
+    assert route["path"][0] == route["start"] and route["path"][-1] == route["goal"]
+    fus = json.loads((out / "fusion_metrics.json").read_text())
+    names = {r["name"] for r in fus["rows"]}
+    assert {"color", "texture", "range", "vibration", "bayesian", "meta_mog", "data_mog", "data_svm"} == names
+    for f in ("texture_preview.png", "texture_navigable_roc.png", "fusion_roc_bayesian.png",
+              "fusion_confusion_data_svm.png"):
+        assert (out / f).stat().st_size > 0

@@ -94,12 +94,13 @@ def classify(
 def demo(
     out: Path = typer.Option(Path("rover_demo"), "--out", help="Output folder."),
     seed: int = typer.Option(0, "--seed"),
+    scenes: int = typer.Option(3, "--scenes", min=1, help="Multi-sensor scenes for training (and for test)."),
     overwrite: bool = typer.Option(False, "--overwrite"),
 ) -> None:
     """Embedded scenes: texture path (k-means, wavefront route) and multi-sensor fusion, with metrics."""
     from ..rover.demo import demo_tool
 
-    summary = demo_tool(out, seed=seed, overwrite=overwrite)
+    summary = demo_tool(out, seed=seed, scenes=scenes, overwrite=overwrite)
     typer.echo(summary["text"])
 
 

@@ -207,14 +207,23 @@ def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
     return res
 
 
-def demo_tool(out: str | Path, *, seed: int = 0, overwrite: bool = False) -> dict:
-    """Run the texture and multi-sensor demos into ``out``; returns a summary with a printable ``text``."""
+def demo_tool(out: str | Path, *, seed: int = 0, scenes: int = 3, overwrite: bool = False) -> dict:
+    """Run the texture and multi-sensor demos into ``out``; returns a summary with a printable ``text``.
+
+    Parameters
+    ----------
+    out : path
+        Output folder (metrics JSON, confusion and ROC PNGs, class/cost GeoTIFFs, previews, ``summary.json``).
+    seed : int
+    scenes : int
+        Multi-sensor scenes used for training and, separately, for testing.
+    """
     outp = Path(out)
     if (outp / "summary.json").exists() and not overwrite:
         raise OutputExistsError(f"{outp / 'summary.json'} exists; pass --overwrite or choose another --out")
     outp.mkdir(parents=True, exist_ok=True)
     tex = texture_demo(outp, seed=seed)
-    fus = fusion_benchmark(seed=seed, out=outp)
+    fus = fusion_benchmark(seed=seed, n_train=scenes, n_test=scenes, out=outp)
     route = tex.get("route", {})
     text = "\n".join(
         [

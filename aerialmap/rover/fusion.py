@@ -206,12 +206,17 @@ class StackedFusion:
         Low-level models are MoGs unless a sensor names another classifier.
     folds : int
         Out-of-fold rounds producing the meta-level training features.
+    meta_modes : tuple of int
+        Candidate modes per class of the meta MoG; the one with the best cross-validated mean class accuracy
+        on the (out-of-fold) training features is used.
     """
 
-    def __init__(self, classes: list[str], sensors: list[Sensor], *, folds: int = 3, seed: int = 0) -> None:
+    def __init__(self, classes: list[str], sensors: list[Sensor], *, folds: int = 3,
+                 meta_modes: tuple[int, ...] = (1, 2, 3), seed: int = 0) -> None:
         self.classes_ = list(classes)
         self.sensors = list(sensors)
         self.folds = int(folds)
+        self.meta_modes = tuple(int(m) for m in meta_modes)
         self.seed = int(seed)
 
     def _fit_low(self, X: np.ndarray, y: np.ndarray) -> list:
@@ -236,8 +241,28 @@ class StackedFusion:
         for tr, te in cv.split(X, y):
             meta_X[te] = self._meta_features(self._fit_low(X[tr], y[tr]), X[te])
         self.models_ = self._fit_low(X, y)
-        self.meta_ = MoGClassifier(self.classes_, components=(1, 2, 3), seed=self.seed).fit(meta_X, y)
+        self.meta_components_ = self._choose_modes(meta_X, y)
+        self.meta_ = MoGClassifier(self.classes_, components=(self.meta_components_,), seed=self.seed)
+        self.meta_.fit(meta_X, y)
         return self
+
+    def _choose_modes(self, meta_X: np.ndarray, y: np.ndarray) -> int:
+        """Modes per class of the meta MoG by cross-validated mean class accuracy on the training data."""
+        from sklearn.model_selection import StratifiedKFold
+
+        from .mog import MoGClassifier
+
+        cv = StratifiedKFold(n_splits=self.folds, shuffle=True, random_state=self.seed + 1)
+        best, best_score = self.meta_modes[0], -1.0
+        for m in self.meta_modes:
+            scores = []
+            for tr, te in cv.split(meta_X, y):
+                clf = MoGClassifier(self.classes_, components=(m,), seed=self.seed).fit(meta_X[tr], y[tr])
+                pred = np.argmax(clf.predict_proba(meta_X[te]), axis=1)
+                scores.append(np.mean([np.mean(pred[y[te] == k] == k) for k in np.unique(y[te])]))
+            if np.mean(scores) > best_score + 1e-9:
+                best, best_score = m, float(np.mean(scores))
+        return best
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         X = np.nan_to_num(np.asarray(X, dtype=np.float64))

@@ -113,11 +113,20 @@ class SVMClassifier:
         platt = CalibratedClassifierCV(svc, method="sigmoid", cv=self.folds, ensemble=False)
         self.pipeline_ = Pipeline([("scale", StandardScaler()), ("svc", platt)])
         self.pipeline_.fit(X, y)
+        self.train_prior_ = counts[self.pipeline_.classes_] / counts[self.pipeline_.classes_].sum()
         return self
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
-        """(n, k) Platt-scaled posteriors; classes absent from training get probability 0."""
+        """(n, k) Platt-scaled posteriors; classes absent from training get probability 0.
+
+        With ``class_weight="balanced"`` the posteriors are re-weighted to equal class priors
+        (``p(c | x) / p_train(c)``, renormalised), the decision rule that matches the class-balanced training
+        and the mean-class-accuracy criterion (Platt scaling alone would restore the training frequencies).
+        """
         p = self.pipeline_.predict_proba(np.asarray(X, dtype=np.float64))
+        if self.class_weight == "balanced":
+            p = p / self.train_prior_
+            p = p / p.sum(axis=1, keepdims=True)
         out = np.zeros((p.shape[0], len(self.classes_)))
         out[:, self.pipeline_.classes_] = p
         return out
