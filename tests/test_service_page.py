@@ -275,6 +275,18 @@ def test_operator_page_in_headless_chromium(server, browser):  # noqa: F811 - th
     assert "incrementally" in d.js("return document.getElementById('route-status').textContent")
     assert route_pixels_match(d, st2) > 0.9
 
+    # drag waypoint 2 elsewhere: the session is re-opened with every obstacle drawn so far
+    d.click_css("#mode-waypoints")
+    c = world(60, 285)
+    drag(d, b, c)
+    d.wait("return document.body.dataset.plans === '5'")
+    st3 = d.js("const s = window.aerialmap.state; return {w: s.waypoints, route: s.route};")
+    np.testing.assert_allclose(st3["w"][1], c, atol=1.5 * cell)
+    end = st3["route"]["geometry"]["coordinates"][-1]
+    assert abs(end[0] - st3["w"][1][0]) <= GRID.cell_size and abs(end[1] - st3["w"][1][1]) <= GRID.cell_size
+    assert st3["route"]["properties"]["session"] != st["properties"]["session"]
+    assert st3["route"]["properties"]["replans"] == 1 and not inside(st3["route"], rect)
+
     # the class layer and its legend
     d.click_css("#layer-classes")
     d.wait("return document.getElementById('legend').textContent.includes('road')")
