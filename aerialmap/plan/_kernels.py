@@ -9,7 +9,8 @@ cells ``a`` and ``b`` costs ``(cost[a] + cost[b]) / 2 * step`` with ``step`` the
 The priority queue is a binary min-heap over three parallel arrays (first key, second key, cell) plus a
 position index ``pos[cell]`` (``-1`` when the cell is not queued), so decrease-key, increase-key and removal
 of an arbitrary cell are ``O(log n)``. Its scalar state (the number of entries) lives in a one-element array
-so the compiled functions can change it in place.
+so the compiled functions can change it in place. The long-running kernels release the GIL, so planning
+sessions in different threads (the service) run in parallel.
 """
 
 from __future__ import annotations
@@ -189,7 +190,7 @@ def update_vertex(g, rhs, hk1, hk2, hnode, pos, hsize, u, start, cols, hscale, k
     _update_vertex(g, rhs, hk1, hk2, hnode, pos, hsize, u, start, cols, hscale, km)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def compute_shortest_path(cost, rows, cols, cell, hscale, km, g, rhs, hk1, hk2, hnode, pos, hsize, start,
                           goal):
     """D* Lite ``ComputeShortestPath`` (optimised version of Koenig and Likhachev 2002, figure 4).
@@ -262,7 +263,7 @@ def compute_shortest_path(cost, rows, cols, cell, hscale, km, g, rhs, hk1, hk2, 
     return expanded
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def apply_cell_changes(cost, rows, cols, cell, hscale, km, g, rhs, hk1, hk2, hnode, pos, hsize, start, goal,
                        cells, new_costs):
     """Set ``cost[cells] = new_costs`` and repair ``rhs`` of every cell whose edges changed.
@@ -291,7 +292,7 @@ def apply_cell_changes(cost, rows, cols, cell, hscale, km, g, rhs, hk1, hk2, hno
             _update_vertex(g, rhs, hk1, hk2, hnode, pos, hsize, s, start, cols, hscale, km)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rekey_all(g, rhs, hk1, hk2, hnode, pos, hsize, start, cols, hscale):
     """Recompute every queued key for a new heuristic scale (with ``km = 0``) and restore heap order."""
     size = hsize[0]
@@ -305,7 +306,7 @@ def rekey_all(g, rhs, hk1, hk2, hnode, pos, hsize, start, cols, hscale):
     heapify(hk1, hk2, hnode, pos, size)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def descend(cost, rows, cols, cell, g, start, goal):
     """D* Lite path extraction: from ``start`` step to the neighbour minimising ``c(s, s') + g(s')``.
 
@@ -366,7 +367,7 @@ def path_cost_flat(cost, cols, cell, path):
 
 
 # -------------------------------------------------------------------------------------------------- wavefront
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wavefront_fill(cost, rows, cols, cell, goal, weighted):
     """4-connected wavefront (flood fill) from ``goal``; impassable cells stay at ``inf``.
 
@@ -415,7 +416,7 @@ def wavefront_fill(cost, rows, cols, cell, goal, weighted):
     return dist, hops
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wavefront_descend(rows, cols, dist, hops, start, goal):
     """Descend the wave from ``start`` to ``goal`` moving to the lowest of the 8 neighbours each step.
 
