@@ -149,21 +149,26 @@ def _transformer(src: str, dst: str):
     return Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)
 
 
+@lru_cache(maxsize=64)
+def _parse_crs(text: str):
+    from pyproj import CRS
+
+    return CRS.from_user_input(text)
+
+
 def _check_crs(crs: str | None, info: MapInfo) -> str | None:
     """The request CRS, or None when coordinates are in the map CRS."""
     if crs is None:
         return None
-    from pyproj import CRS
-
     try:
-        want = CRS.from_user_input(crs)
+        want = _parse_crs(crs)
     except Exception:  # noqa: BLE001 - any PROJ failure means the string is not a usable CRS
         raise FieldError("crs", f"invalid CRS {crs[:80]!r}; give e.g. EPSG:4326 or omit it to use the map's "
                          f"CRS ({info.crs_name})", "bad_crs") from None
     if info.grid.crs is None:
         raise FieldError("crs", f"map '{info.id}' has no CRS, so coordinates in {crs[:80]!r} cannot be "
                          "placed on it; omit 'crs' and give map coordinates", "bad_crs")
-    if want == CRS.from_user_input(info.grid.crs):
+    if want == _parse_crs(info.grid.crs):
         return None
     return crs
 
