@@ -60,6 +60,27 @@ def test_ugv_has_the_paper_costs():
     assert p.class_costs(ASPRS).tolist() == [40, 100, 180, math.inf, math.inf]
 
 
+def test_yaml_and_python_profiles_are_the_same(tmp_path):
+    import yaml
+
+    costs = {"road": 10, "grass": 50, "tree": "impassable", "building": "impassable"}
+    data = {"name": "bike", "classes": costs,
+            "unknown": "nodata", "expected_cost": True, "impassable_probability": 0.25, "radius_m": 0.6,
+            "max_slope_deg": 12}
+    f = tmp_path / "bike.yaml"
+    f.write_text(yaml.safe_dump(data))
+    from_yaml, from_python = load_vehicle(f), VehicleProfile(**data)
+    assert from_yaml.model_dump() == from_python.model_dump()
+    rng = np.random.default_rng(9)
+    classes = rng.integers(-1, 4, (20, 30))
+    prob = rng.dirichlet(np.ones(4), size=classes.shape)
+    dtm = rng.normal(0, 0.05, classes.shape).cumsum(axis=1)
+    a, b = (cost_from_classes(classes, DEFAULT, p, cell_size=0.3, probabilities=prob, dtm=dtm)
+            for p in (from_yaml, from_python))
+    np.testing.assert_array_equal(a, b)
+    assert from_yaml.source == str(f) and from_python.source == "<in memory>"
+
+
 def test_unknown_vehicle_name_lists_known_profiles():
     with pytest.raises(ConfigError, match=r"unknown vehicle 'hovercraft'.*ugv"):
         load_vehicle("hovercraft")
