@@ -201,20 +201,24 @@ def main() -> None:
     for n in args.sizes:
         rows.append(bench(n, args.map, args.repeat if n <= 2000 else 1, args.ahead))
     head = (f"{'grid':>11} {'MCP s':>8} {'D* first s':>10} {'first/MCP':>9} {'replan s':>9} {'ratio':>7} "
-            f"{'@25% ratio':>10} {'@50% ratio':>10} {'D* MB':>7} {'peak RSS MB':>11}")
+            f"{'@25% ratio':>10} {'@50% ratio':>10} {'D* MB':>7} {'peak RSS MB':>11}  "
+            f"expanded: first / replan / @25% / @50%")
     print(f"map: {args.map}, cell {CELL} m, {BLOCK}x{BLOCK} obstacle {args.ahead} cells ahead on the path")
     print(head)
     for r in rows:
         print(f"{r['size']:>5}x{r['size']:<5} {r['mcp_s']:8.3f} {r['dstar_first_s']:10.3f} "
               f"{r['first_plan_ratio']:9.3f} {r['replan_ahead_s']:9.4f} {r['replan_ahead_ratio']:7.4f} "
               f"{r['replan_quarter_ratio']:10.4f} {r['replan_half_ratio']:10.4f} {r['dstar_state_mb']:7.0f} "
-              f"{r['peak_rss_mb']:11.0f}")
+              f"{r['peak_rss_mb']:11.0f}  {r['expanded_first']} / {r['replan_ahead_expanded']} / "
+              f"{r['replan_quarter_expanded']} / {r['replan_half_expanded']}")
     last = rows[-1]
     print(json.dumps({"size": last["size"], "map": args.map,
                       "first_plan_ratio": round(last["first_plan_ratio"], 4),
                       "replan_ratio": round(last["replan_ratio"], 5),
                       "replan_ratio_quarter_path": round(last["replan_quarter_ratio"], 5),
                       "replan_ratio_half_path": round(last["replan_half_ratio"], 5),
+                      "replan_expanded_ratio": round(last["replan_ahead_expanded"] / last["expanded_first"],
+                                                     5),
                       "mcp_s": round(last["mcp_s"], 3), "dstar_first_s": round(last["dstar_first_s"], 3),
                       "peak_rss_mb": round(last["peak_rss_mb"], 1)}))
 
