@@ -201,6 +201,8 @@ def test_config_is_strict_and_inputs_are_checked():
         classify_ground(np.zeros(0), np.zeros(0), np.zeros(0))
     with pytest.raises(InputError):
         classify_ground(np.zeros(3), np.zeros(3), np.array([0.0, np.nan, 1.0]))
+    with pytest.raises(InputError, match="too wide an area"):  # one stray point 100 km away
+        classify_ground(np.array([0.0, 1.0, 1e5]), np.array([0.0, 1.0, 1e5]), np.zeros(3))
 
 
 def test_deterministic():

@@ -263,12 +263,23 @@ def _flat_index(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
                       int(grid.cols))
 
 
+MAX_RASTER_CELLS = 400_000_000
+
+
+def _check_raster_size(grid: Grid) -> Grid:
+    if grid.size > MAX_RASTER_CELLS:
+        raise InputError(f"the ground raster would have {grid.rows} x {grid.cols} cells of "
+                         f"{grid.cell_size} m; the points span too wide an area (far-away outliers?): "
+                         f"tile the survey ('aerialmap run') or remove stray points")
+    return grid
+
+
 def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None) -> Grid:
     g = Grid.from_bounds(float(x.min()), float(y.min()), float(x.max()), float(y.max()), cell)
     if extent is not None:
         g = g.union(Grid.from_bounds(extent.xmin, extent.ymin, extent.xmax - 1e-9 * cell,
                                      extent.ymax - 1e-9 * cell, cell))
-    return g.with_crs(extent.crs if extent is not None else None)
+    return _check_raster_size(g.with_crs(extent.crs if extent is not None else None))
 
 
 # ---------------------------------------------------------------------------------------------- smrf
@@ -448,7 +459,7 @@ def ground_surface(x, y, z, grid: Grid, config: GroundConfig | None = None) -> n
     if grid.size == 0:
         return np.zeros(grid.shape)
     if config.method == "lowest":
-        return _lowest_surface(x, y, z, grid, config)
+        return _lowest_surface(x, y, z, _check_raster_size(grid), config)
     model = _smrf(x, y, z, config, grid)
     return _resample_to(model.dtm, model.grid, grid)
 
