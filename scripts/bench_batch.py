@@ -1,0 +1,163 @@
+"""Benchmark of the batch job: throughput with 1 and 2 local workers, and peak memory for 4 vs 16 tiles.
+
+Usage::
+
+    .venv/bin/python scripts/bench_batch.py [--points 20000000] [--tiles 16] [--workers 1,2]
+                                            [--tile-points 150000] [--out /tmp/bench_batch]
+
+Throughput: a synthetic survey of ``--points`` points split into ``--tiles`` LAZ tiles is classified and
+priced by ``run_job`` (model given, so training is not timed) on a Dask LocalCluster with each worker count;
+points per second of the whole job (index, tiles, mosaics) and per stage (summed over tiles, per worker)
+are printed, with the ratio to the first worker count as the baseline of the same process.
+
+Memory: surveys of 4 and of 16 tiles of ``--tile-points`` points each are run by ``scheduler: sync`` in a
+fresh child process; its peak RSS (``ru_maxrss``) shows whether memory grows with the survey (it must not:
+a tile is read with its halo by bounding box, nothing survey-wide is held).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import resource
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+log = logging.getLogger("bench_batch")
+
+
+def make_survey_tiles(folder: Path, points: int, tiles: int, seed: int = 0) -> tuple[list[Path], int]:
+    """A square synthetic survey of about ``points`` points split into ``tiles`` (a square number) tiles."""
+    from aerialmap.synth.aerial import config_for_points, make_tiles, write_survey
+
+    n = int(round(math.sqrt(tiles)))
+    if n * n != tiles:
+        raise SystemExit(f"--tiles must be a square number, got {tiles}")
+    folder.mkdir(parents=True, exist_ok=True)
+    marker = folder / "done.json"
+    if marker.is_file():
+        d = json.loads(marker.read_text())
+        if d["points_requested"] == points and d["tiles"] == tiles:
+            return [Path(p) for p in d["paths"]], d["points"]
+    parts = make_tiles(config_for_points(points, seed=seed), n, n)
+    paths = [write_survey(t, folder / f"tile_{i:03d}.laz") for i, t in enumerate(parts)]
+    total = sum(len(t) for t in parts)
+    marker.write_text(json.dumps({"points_requested": points, "tiles": tiles, "points": total,
+                                  "paths": [str(p) for p in paths]}))
+    return paths, total
+
+
+def train_small_model(tile: Path, out: Path) -> Path:
+    from aerialmap.classify.context import ModelConfig
+    from aerialmap.classify.mlp import MLPConfig
+    from aerialmap.pipeline import PipelineConfig, train_tool
+
+    if out.is_file():
+        return out
+    cfg = PipelineConfig(classes="default", model=ModelConfig(mlp=MLPConfig(steps=400)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train_tool([tile], out, config=cfg, truth="asprs")
+    return out
+
+
+def job(tiles: Path, out: Path, model: Path, scheduler: str, workers: int | None = None):
+    from aerialmap.batch.config import JobConfig
+
+    return JobConfig.model_validate({
+        "tiles": str(tiles), "train": {"model": str(model)}, "vehicle": "ugv",
+        "output": {"dir": str(out)}, "run": {"scheduler": scheduler, "workers": workers}})
+
+
+def throughput(args) -> list[dict]:
+    from aerialmap.batch.runner import run_job
+
+    root = Path(args.out)
+    paths, total = make_survey_tiles(root / f"survey_{args.points}_{args.tiles}", args.points, args.tiles)
+    model = train_small_model(paths[len(paths) // 2], root / "model.pt")
+    rows = []
+    for w in [int(v) for v in args.workers.split(",")]:
+        t0 = time.perf_counter()
+        rep = run_job(job(paths[0].parent, root / f"out_w{w}", model, "local", w), force=True)
+        wall = time.perf_counter() - t0
+        if not rep.ok:
+            raise SystemExit(f"job failed: {rep.summary()}")
+        stages: dict[str, float] = {}
+        for t in rep.tiles:
+            for k, v in t.stages.items():
+                stages[k] = stages.get(k, 0.0) + v
+        rows.append({"workers": w, "points": total, "tiles": len(paths), "seconds": round(wall, 2),
+                     "points_per_s": round(total / wall), "job_stages_s": {k: round(v, 2) for k, v in
+                                                                           rep.stages.items()},
+                     "tile_stage_points_per_s_per_worker": {k: round(total / v) for k, v in stages.items()
+                                                            if v > 0}})
+        log.info("%d worker(s): %d points in %.1f s", w, total, wall)
+    base = rows[0]["points_per_s"]
+    for r in rows:
+        r["ratio_to_first"] = round(r["points_per_s"] / base, 2)
+    return rows
+
+
+def child_memory(cfg_path: str) -> None:
+    """Run one job in this (fresh) process with the sync scheduler; print its peak RSS as JSON."""
+    from aerialmap.batch.config import JobConfig
+    from aerialmap.batch.runner import run_job
+
+    cfg = JobConfig.model_validate(json.loads(Path(cfg_path).read_text()))
+    t0 = time.perf_counter()
+    rep = run_job(cfg, force=True)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"ok": rep.ok, "seconds": round(time.perf_counter() - t0, 2),
+                      "points": rep.points_processed(), "peak_rss_mb": round(peak_kib / 1024, 1),
+                      "largest_tile_with_halo_points": max(t.halo_points for t in rep.tiles)}))
+
+
+def memory(args) -> list[dict]:
+    root = Path(args.out)
+    rows = []
+    for n in (4, 16):
+        paths, total = make_survey_tiles(root / f"mem_{n}", args.tile_points * n, n, seed=1)
+        model = train_small_model(paths[0], root / "model_mem.pt")
+        cfg = root / f"mem_{n}.json"
+        cfg.write_text(job(paths[0].parent, root / f"mem_out_{n}", model, "sync").model_dump_json())
+        res = subprocess.run([sys.executable, __file__, "--child-memory", str(cfg)], capture_output=True,
+                             text=True, check=True)
+        d = json.loads(res.stdout.strip().splitlines()[-1])
+        d.update({"tiles": n, "points_per_tile": total // n})
+        rows.append(d)
+        log.info("%d tiles: peak RSS %.0f MB", n, d["peak_rss_mb"])
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--points", type=int, default=20_000_000)
+    p.add_argument("--tiles", type=int, default=16)
+    p.add_argument("--workers", default="1,2")
+    p.add_argument("--tile-points", type=int, default=150_000)
+    p.add_argument("--out", default="/tmp/bench_batch")
+    p.add_argument("--skip-throughput", action="store_true")
+    p.add_argument("--skip-memory", action="store_true")
+    p.add_argument("--child-memory", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("laspy").setLevel(logging.CRITICAL)
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    if args.child_memory:
+        child_memory(args.child_memory)
+        return
+    result = {}
+    if not args.skip_throughput:
+        result["throughput"] = throughput(args)
+    if not args.skip_memory:
+        result["memory"] = memory(args)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
