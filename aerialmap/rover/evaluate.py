@@ -262,8 +262,7 @@ def classify_image(model: RoverModel, image: np.ndarray) -> tuple[np.ndarray, np
     return np.argmax(proba, axis=1).reshape(rows, cols), proba.reshape(rows, cols, -1)
 
 
-def _nearest_passable(cost: np.ndarray, row: int, col: int) -> tuple[int, int] | None:
-    ok = np.isfinite(cost)
+def _nearest(ok: np.ndarray, row: int, col: int) -> tuple[int, int] | None:
     if not ok.any():
         return None
     rr, cc = np.nonzero(ok)
@@ -280,36 +279,37 @@ def plan_on_grid(
     start: tuple[int, int] | None = None,
     goal: tuple[int, int] | None = None,
 ) -> dict:
-    """Plan over a window cost grid with a planner of :mod:`aerialmap.plan` (default start: bottom-centre
-    window, the rover's position; goal: top-centre window). Start and goal move to the nearest passable
-    window.
+    """Plan over a window cost grid with a planner of :mod:`aerialmap.plan`.
+
+    The default start is the bottom-centre window (the rover), the default goal the top-centre window (ahead).
+    The start moves to the nearest passable window; the goal moves to the nearest window reachable from the
+    start (4-connected passable windows), so a goal walled off by obstacles gives the closest reachable route.
 
     Returns
     -------
     dict
-        ``path`` (list of [row, col]), ``cost``, ``start``, ``goal``, ``planner``; or ``error`` with the
-        reason.
+        ``path`` (list of [row, col]), ``cost``, ``start``, ``goal``, ``requested_goal``, ``planner``; or
+        ``error`` with the reason.
     """
+    from scipy.ndimage import label
+
     from ..plan.registry import get_planner
 
     rows, cols = cost.shape
     s0 = start if start is not None else (rows - 1, cols // 2)
     g0 = goal if goal is not None else (0, cols // 2)
-    s = _nearest_passable(cost, *s0)
-    g = _nearest_passable(cost, *g0)
-    if s is None or g is None:
+    passable = np.isfinite(cost)
+    s = _nearest(passable, *s0)
+    if s is None:
         return {"planner": planner, "error": "every window is impassable"}
+    comp, _ = label(passable)  # 4-connected: reachable by every planner, also the 4-connected wavefront
+    g = _nearest(comp == comp[s], *g0)
+    route = {"planner": planner, "start": list(s), "goal": list(g), "requested_goal": [int(v) for v in g0]}
     try:
         path, total = get_planner(planner)(cost, s, g, cell_size=cell_size)
     except NoPathFound as err:
-        return {"planner": planner, "start": list(s), "goal": list(g), "error": str(err)}
-    return {
-        "planner": planner,
-        "start": list(s),
-        "goal": list(g),
-        "cost": float(total),
-        "path": np.asarray(path).tolist(),
-    }
+        return {**route, "error": str(err)}
+    return {**route, "cost": float(total), "path": np.asarray(path).tolist()}
 
 
 def classify_tool(

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from ..errors import ConfigError, InputError
+from ._threads import single_threaded
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,7 @@ class PatchAveraged:
         P = X.shape[1] // self.pixel_dim
         return X.reshape(X.shape[0] * P, self.pixel_dim), P
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> PatchAveraged:
         px, P = self._pixels(X)
         self.base.fit(px, np.repeat(np.asarray(y), P))
@@ -168,6 +170,7 @@ class BayesianFusion:
         )
         return names, np.array([names.index(cmap[c]) for c in self.classes_])
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> BayesianFusion:
         y = np.asarray(y, dtype=np.int64)
         keep = y >= 0
@@ -227,6 +230,7 @@ class StackedFusion:
             [_log_scores(m, s.columns(X)) for s, m in zip(self.sensors, models, strict=True)], axis=1
         )
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> StackedFusion:
         from sklearn.model_selection import StratifiedKFold
 
@@ -290,6 +294,7 @@ class DataFusion:
         self.sensors = list(sensors)
         self.model = low_level(classifier, self.classes_, seed=seed)
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> DataFusion:
         self.model.fit(summarise(X, self.sensors), y)
         return self

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from ..errors import LabelError
+from ._threads import single_threaded
 
 
 def _sqdist(X: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -82,6 +83,7 @@ class SemiSupervisedKMeans:
             owner.extend([k] * m)
         return np.concatenate(cents), np.asarray(owner, dtype=np.int64)
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> SemiSupervisedKMeans:
         """Seed from the labelled rows (``y >= 0``) and refine over all rows.
 
@@ -127,6 +129,7 @@ class SemiSupervisedKMeans:
         return self
 
     # ------------------------------------------------------------------ prediction
+    @single_threaded
     def log_likelihood(self, X: np.ndarray) -> np.ndarray:
         """(n, k) log-likelihood (up to a constant) of each class under its centroids' isotropic Gaussians."""
         d = _sqdist(self._scale(X), self.centroids_)

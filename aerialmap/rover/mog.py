@@ -12,6 +12,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from ..errors import LabelError
+from ._threads import single_threaded
 
 
 class MoGClassifier:
@@ -52,6 +53,7 @@ class MoGClassifier:
         self.priors = priors
         self.seed = int(seed)
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> MoGClassifier:
         """Fit one mixture per class on the rows labelled with it (rows with ``y < 0`` are ignored)."""
         from sklearn.mixture import GaussianMixture
@@ -98,6 +100,7 @@ class MoGClassifier:
             self.log_prior_ = np.full(len(self.classes_), -np.log(len(self.classes_)))
         return self
 
+    @single_threaded
     def log_likelihood(self, X: np.ndarray) -> np.ndarray:
         """(n, k) log-density of each row under each class's mixture."""
         Z = (np.asarray(X, dtype=np.float64) - self.mean_) / self.scale_

@@ -14,6 +14,7 @@ import logging
 import numpy as np
 
 from ..errors import LabelError
+from ._threads import single_threaded
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,7 @@ class SVMClassifier:
                 grid.append({"svc__kernel": [k], "svc__C": list(self.C), "svc__gamma": list(self.gamma)})
         return grid
 
+    @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> SVMClassifier:
         """Grid search, then refit on every labelled row (rows with ``y < 0`` are ignored)."""
         from sklearn.calibration import CalibratedClassifierCV
@@ -116,6 +118,7 @@ class SVMClassifier:
         self.train_prior_ = counts[self.pipeline_.classes_] / counts[self.pipeline_.classes_].sum()
         return self
 
+    @single_threaded
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(n, k) Platt-scaled posteriors; classes absent from training get probability 0.
 
