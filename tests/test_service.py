@@ -106,7 +106,8 @@ def maps_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("maps")
     write_site(d)
     write_cost_raster(d / "small.tif", small_cost(), GRID,
-                      tags={"vehicle": "ugv", "classes_file": "classes.tif"})
+                      tags={"vehicle": "ugv", "classes_file": "classes.tif",
+                            "vehicle_profile": {"name": "ugv", "classes": {"road": 40}}})
     classes = np.random.default_rng(3).integers(-1, 4, GRID.shape)
     write_class_raster(d / "classes.tif", classes, GRID, CLASS_NAMES, CLASS_COLORS)
     big = np.random.default_rng(12).uniform(40, 180, BIG.shape)
@@ -175,6 +176,7 @@ def test_maps_lists_only_cost_maps_inside_the_folder(client):
     assert small["crs"] == CRS and small["cell_size"] == 0.5 and small["shape"] == [120, 160]
     assert small["bounds"] == pytest.approx(list(GRID.bounds))
     assert small["vehicle"] == "ugv" and small["has_classes"] is True
+    assert small["vehicle_profile"] == {"name": "ugv", "classes": {"road": 40}}
     lon0, lat0, lon1, lat1 = small["bounds_lonlat"]
     assert 2.9 < lon0 < lon1 < 3.1 and 45.0 < lat0 < lat1 < 45.2
 

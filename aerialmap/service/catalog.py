@@ -8,6 +8,7 @@ Headers are read lazily and cached by file identity (path, size, modification ti
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import threading
@@ -48,13 +49,14 @@ class MapInfo:
     bounds_lonlat: tuple[float, float, float, float] | None
     classes: MapFile | None = None
     class_names: list[str] = field(default_factory=list)
+    vehicle_profile: dict | None = None
 
     def to_json(self) -> dict:
         g = self.grid
         return {"id": self.id, "crs": self.crs_name, "bounds": list(g.bounds), "bounds_lonlat":
                 list(self.bounds_lonlat) if self.bounds_lonlat else None, "cell_size": g.cell_size,
-                "shape": [g.rows, g.cols], "vehicle": self.vehicle, "has_classes": self.classes is not None,
-                "class_names": list(self.class_names)}
+                "shape": [g.rows, g.cols], "vehicle": self.vehicle, "vehicle_profile": self.vehicle_profile,
+                "has_classes": self.classes is not None, "class_names": list(self.class_names)}
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,17 @@ class _Header:
     class_names: tuple[str, ...] = ()
     colors: tuple[str, ...] = ()
     bounds_lonlat: tuple[float, float, float, float] | None = None
+    vehicle_profile: dict | None = None
+
+
+def _profile_tag(text: str | None) -> dict | None:
+    if not text:
+        return None
+    try:
+        v = json.loads(text)
+    except ValueError:
+        return None
+    return v if isinstance(v, dict) else None
 
 
 def _lonlat_bounds(grid: Grid) -> tuple[float, float, float, float] | None:
@@ -100,7 +113,8 @@ def _read_header(path: Path) -> _Header:
             if count == 1 and dtype in ("float32", "float64") and ("impassable_value" in tags
                                                                    or src.descriptions[0] == "cost"):
                 return _Header("cost", grid, crs_name, tags.get("vehicle"), tags.get("classes_file"),
-                               bounds_lonlat=_lonlat_bounds(grid))
+                               bounds_lonlat=_lonlat_bounds(grid),
+                               vehicle_profile=_profile_tag(tags.get("vehicle_profile")))
             if count == 1 and dtype == "uint8" and tags.get("classes"):
                 names = tuple(tags["classes"].split(","))
                 try:
@@ -175,7 +189,8 @@ class MapCatalog:
                     continue
                 cls = self._pair_classes(h, classes)
                 maps[mid] = MapInfo(mid, f, h.grid, h.crs_name, h.vehicle, h.bounds_lonlat,
-                                    cls[0] if cls else None, list(cls[1].class_names) if cls else [])
+                                    cls[0] if cls else None, list(cls[1].class_names) if cls else [],
+                                    h.vehicle_profile)
             self._maps = maps
             self._classes = classes
             self._listed_at = now

@@ -95,6 +95,8 @@ class MapResponse(BaseModel):
     cell_size: float
     shape: list[int] = Field(description="[rows, cols]")
     vehicle: str | None
+    vehicle_profile: dict | None = Field(default=None, description="the profile the map was priced with "
+                                         "(when the cost raster records it)")
     has_classes: bool
     class_names: list[str]
 
