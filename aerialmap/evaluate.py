@@ -1,9 +1,10 @@
 """Accuracy of the aerial classifier on labelled data, with a spatially blocked train/test split.
 
 The map is cut into square blocks of ``block_m`` metres on the global lattice; whole blocks are picked for
-training until they hold about ``train_fraction`` of the labelled cells (a block of every class first, rarest
-class first, so each class present gets training cells); the model is trained on them and tested on every
-other labelled cell. Training cells are never test cells.
+training until they hold about ``train_fraction`` of the labelled cells; the model is trained on them and
+tested on every other labelled cell. Training cells are never test cells. Blocks are drawn per class (rarest
+first) until each class has about ``train_fraction`` of its own cells, then at random up to the overall
+fraction, so every class present gets training cells.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ from .classify.context import train_cell_model
 from .classify.metrics import metrics_dict
 from .config import StrictModel
 from .errors import InputError, LabelError
-from .pipeline import PipelineConfig, Progress, features_for, truth_labels
 from .io.pointcloud import read_points
+from .pipeline import PipelineConfig, Progress, features_for, truth_labels
 from .util import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -60,13 +61,17 @@ def block_split(labels: np.ndarray, valid: np.ndarray, cell_size: float, grid_co
     order = rng.permutation(n_blocks)
     chosen = np.zeros(n_blocks, dtype=bool)
     class_tot = per.sum(axis=0)
-    # one block for each class first, rarest first, preferring blocks rich in that class
+    # stratified by class, rarest first: random blocks holding the class until it has about
+    # ``train_fraction`` of its own cells (at least one block), so rare classes are represented too
     for k in np.argsort(class_tot):
-        if class_tot[k] == 0 or per[chosen, k].sum() > 0:
+        if class_tot[k] == 0:
             continue
-        cand = order[per[order, k] > 0]
-        frac = per[cand, k] / np.maximum(per[cand].sum(axis=1), 1)
-        chosen[cand[np.argmax(frac)]] = True
+        need = max(1.0, split.train_fraction * class_tot[k])
+        for b in order[per[order, k] > 0]:
+            if per[chosen, k].sum() >= need:
+                break
+            if not chosen[b]:
+                chosen[b] = True
     target = split.train_fraction * total
     for b in order:
         if per[chosen].sum() >= target:

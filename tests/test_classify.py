@@ -4,7 +4,7 @@ import pytest
 from aerialmap.classify.context import CellModel, ModelConfig, Scaling, train_cell_model
 from aerialmap.classify.labels import labels_from_point_classes, majority_per_cell
 from aerialmap.classify.metrics import kappa, metrics_dict, roc_curve
-from aerialmap.classify.mlp import MLPConfig, train_network, predict_proba
+from aerialmap.classify.mlp import MLPConfig, predict_proba, train_network
 from aerialmap.errors import LabelError, ModelError
 from aerialmap.features.stack import FeatureConfig, FeatureCube
 from aerialmap.grid import Grid

@@ -23,8 +23,6 @@ def test_neighbouring_grids_share_lattice():
     u = a.union(b)
     sa, sb = a.window_in(u), b.window_in(u)
     assert sa[1].stop <= sb[1].start + 1  # columns adjacent or overlapping by the shared edge cell only
-    # the same world point lands in the same union cell through either grid
-    x, y = np.array([49.95]), np.array([10.0])
     ra, ca = a.world_to_cell(np.array([30.0]), np.array([30.0]))
     ru, cu = u.world_to_cell(np.array([30.0]), np.array([30.0]))
     assert ru[0] == ra[0] + sa[0].start and cu[0] == ca[0] + sa[1].start

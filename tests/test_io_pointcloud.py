@@ -22,7 +22,8 @@ def _cloud(n=1000, seed=0, rgb=True, crs="EPSG:2154"):
 @pytest.mark.parametrize("suffix", [".las", ".laz"])
 def test_every_point_format_round_trips(tmp_path, fmt, suffix):
     c = _cloud(300, seed=fmt)
-    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else ("1.3" if fmt >= 4 else "1.2")))
+    version = "1.4" if fmt >= 6 else ("1.3" if fmt >= 4 else "1.2")
+    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version=version))
     las.header.scales = [0.001] * 3
     las.header.offsets = [700000, 6600000, 0]
     las.x, las.y, las.z = c.x, c.y, c.z

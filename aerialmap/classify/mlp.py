@@ -4,7 +4,9 @@ Two presets:
 
 * ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
   examples alternating between classes (each step sees one example of each class in turn);
-* ``default``: two hidden layers of 32 tanh units, Adam, class-balanced minibatches, weight decay.
+* ``default``: the paper's network (it measured best, see docs/accuracy.md);
+* ``wide``: two hidden layers of 32 tanh units, Adam, class-balanced minibatches, weight decay (for large
+  training sets).
 """
 
 from __future__ import annotations
@@ -37,10 +39,15 @@ class MLPConfig(StrictModel):
     seed: int = 0
 
 
+_PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
+                   batch_per_class=1)
+
 PRESETS: dict[str, MLPConfig] = {
-    "paper": MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0,
-                       steps=6000, batch_per_class=1),
-    "default": MLPConfig(),
+    "paper": _PAPER,
+    # measured best on the LiDAR HD sample tiles (docs/accuracy.md): with ~10 % of a tile labelled, the
+    # paper's tiny network generalises better than wider ones, so the default keeps it
+    "default": _PAPER,
+    "wide": MLPConfig(),
 }
 
 

@@ -24,7 +24,7 @@ FeatureGroup = Literal["height", "color", "intensity", "pca", "returns"]
 ALL_GROUPS: tuple[str, ...] = ("height", "color", "intensity", "pca", "returns")
 
 GROUP_CHANNELS: dict[str, tuple[str, ...]] = {
-    "height": ("height", "height_top"),
+    "height": ("height", "height_top", "band_0", "band_1", "band_2", "band_3"),
     "color": ("hue_sin", "hue_cos", "saturation", "value"),
     "intensity": ("intensity",),
     "pca": PCA_NAMES,
@@ -42,6 +42,9 @@ class FeatureConfig(StrictModel):
     pca_radius_m: float = Field(default=0.6, gt=0)
     window: int = Field(default=5, ge=1)
     min_valid: int = Field(default=3, ge=1)
+    height_bands_m: tuple[float, float, float] = Field(
+        default=(0.15, 0.5, 1.5), description="heights above ground splitting the points of a cell into four bands; "
+                                              "the share of each band is a feature")
     local_window: int = Field(default=1, ge=0, description="also the mean over this smaller window: 1 = the "
                               "cell's own values (0: off, window features only as in the paper)")
 
@@ -136,6 +139,9 @@ def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
         top = np.full(n_cells, -np.inf)
         np.maximum.at(top, idx, hag)
         chans.append(np.where(cnt > 0, top, np.nan).astype(np.float32))
+        band = np.searchsorted(np.asarray(config.height_bands_m), hag, side="right")
+        for b in range(4):
+            chans.append(_cell_mean(idx, (band == b).astype(np.float64), cnt, n_cells))
         names += list(GROUP_CHANNELS["height"])
         del hag
     if "color" in groups:
