@@ -40,6 +40,14 @@ def test_page_and_assets_are_served_without_token_and_without_external_urls(serv
         assert "http://" not in r.text and "https://" not in r.text  # nothing fetched from outside
     assert "http" not in html.replace("http-equiv", "")
     assert httpx.get(url + "/v1/maps/site/render.png").status_code == 401
+    for raw in (b"/static/%2e%2e/app.py", b"/static/..%2fapp.py", b"/static/%2e%2e/%2e%2e/settings.py"):
+        with socket.create_connection(("127.0.0.1", server.port)) as sock:  # the path exactly as written
+            sock.sendall(b"GET " + raw + b" HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            reply = b""
+            while chunk := sock.recv(65536):
+                reply += chunk
+        assert reply.split(b" ", 2)[1] == b"404", reply[:200]
+        assert b"import" not in reply
 
 
 def test_cost_rendering(server):  # noqa: F811 - the shared fixture
