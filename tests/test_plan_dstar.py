@@ -146,6 +146,9 @@ def test_move_along_path_and_replan():
         path, total = d.plan()
         assert total == pytest.approx(mcp_cost(cost, d.start, goal, 0.3), rel=REL)
     assert d.start == tuple(path[0])
+    view = d.cost
+    assert not view.flags.writeable
+    np.testing.assert_array_equal(view, cost)
 
 
 def test_nan_is_impassable_and_no_path_reasons():
@@ -166,6 +169,10 @@ def test_zero_costs_and_same_cell():
     cost = np.zeros((4, 6))
     path, total = dstar_plan(cost, (0, 0), (3, 5), cell_size=1.0)
     assert total == 0.0 and tuple(path[-1]) == (3, 5)
+    d = DStarLite(cost, (0, 0), (3, 5), cell_size=1.0)
+    assert np.all(d.cost == 0.0)
+    d.update_cells([0], [1], [2.0])
+    assert d.cost[0, 1] == 2.0 and d.cost[0, 2] == 0.0
     path, total = dstar_plan(np.ones((2, 2)), (1, 1), (1, 1), cell_size=1.0)
     assert path.tolist() == [[1, 1]] and total == 0.0
 

@@ -111,7 +111,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("plan")
     def plan(
-        cost: Path = typer.Argument(..., help="Cost GeoTIFF (from 'aerialmap costmap')."),
+        cost: Path = typer.Argument(..., metavar="COST.tif", help="Cost GeoTIFF (from 'aerialmap costmap')."),
         waypoints: str = typer.Option(..., "--waypoints", help='Ordered waypoints "x1,y1;x2,y2;..." .'),
         waypoint_crs: str | None = typer.Option(None, "--waypoint-crs",
                                                 help="CRS of the waypoints, e.g. EPSG:4326 (lon,lat); "

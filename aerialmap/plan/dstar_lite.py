@@ -82,7 +82,9 @@ class DStarLite:
         rows, cols = self.shape
         positive = c[np.isfinite(c) & (c > 0)]
         self._zero = _zero_stand_in(positive, rows + cols)
-        c[c == 0] = self._zero
+        zero = c == 0
+        self._has_zero = bool(zero.any())
+        c[zero] = self._zero
         self._cost = c.ravel()
         self._g = np.full(n, np.inf)
         self._rhs = np.full(n, np.inf)
@@ -127,9 +129,16 @@ class DStarLite:
 
     @property
     def cost(self) -> np.ndarray:
-        """Copy of the current cost map (``inf`` where impassable or no data)."""
+        """The current cost map (``inf`` where impassable or no data), read-only.
+
+        A view without copying, unless the map has zero-cost cells (then a copy with their true zeros).
+        """
         c = self._cost.reshape(self.shape)
-        return np.where(c == self._zero, 0.0, c)
+        if self._has_zero:
+            return np.where(c == self._zero, 0.0, c)
+        v = c.view()
+        v.flags.writeable = False
+        return v
 
     def cost_to_goal(self, cell) -> float:
         """Current ``g`` value of ``cell``: its cost to the goal if the search settled it, else ``inf``."""
@@ -193,7 +202,9 @@ class DStarLite:
         if v.shape != r.shape:
             raise InputError(f"new_costs must be a scalar or one value per cell ({r.size}), got {v.size}")
         v[np.isnan(v)] = np.inf
-        v[v == 0] = self._zero
+        if np.any(v == 0):
+            v[v == 0] = self._zero
+            self._has_zero = True
         if np.any(v < 0):
             raise InputError("new costs must be >= 0, +inf (impassable) or NaN (no data)")
         if r.size == 0:
