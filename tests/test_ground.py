@@ -122,10 +122,14 @@ def test_translation_by_lattice_multiples_changes_nothing(kx, ky):
 
 def test_tile_with_halo_equals_whole_run():
     rng = np.random.default_rng(5)
-    x, y, z = plane(40_000, 100.0, rng, slope_x=0.05)
-    # a building across the tile edge at x = 550 and trees near it
+    n = 72_000  # 3 points / m^2 over 240 m x 100 m
+    x = rng.uniform(500.0, 740.0, n)
+    y = rng.uniform(2000.0, 2100.0, n)
+    z = 10.0 + 0.05 * (x - 500.0) + 2.0 * np.sin((y - 2000.0) / 15.0) + rng.normal(0.0, 0.02, n)
+    # a building across the tile edge at x = 550, others inside and beyond the halo
     for bx0, bx1, by0, by1, h in ((543, 557, 2030, 2050, 7.0), (520, 530, 2070, 2085, 5.0),
-                                  (560, 575, 2010, 2022, 9.0)):
+                                  (560, 575, 2010, 2022, 9.0), (630, 650, 2040, 2060, 6.0),
+                                  (700, 715, 2020, 2040, 8.0)):
         sel = (x >= bx0) & (x < bx1) & (y >= by0) & (y < by1)
         z[sel] += h
     cfg = GroundConfig()
@@ -134,6 +138,7 @@ def test_tile_with_halo_equals_whole_run():
     tile = Grid.from_bounds(500.0, 2000.0, 549.9, 2099.9, 0.3)
     halo = required_halo_m(cfg)
     sel = (x >= tile.xmin - halo) & (x < tile.xmax + halo) & (y >= tile.ymin - halo) & (y < tile.ymax + halo)
+    assert not sel.all()  # the halo leaves part of the survey out
     dtm_tile = ground_surface(x[sel], y[sel], z[sel], tile, cfg)
     rs, cs = tile.window_in(whole)
     np.testing.assert_allclose(dtm_tile, dtm_whole[rs, cs], atol=1e-9)

@@ -22,7 +22,7 @@ Two methods, selected by :class:`GroundConfig` ``method``:
     5. refinement: a point is ground when within ``elevation_threshold_m + elevation_scaler * slope`` of the
        surface (bilinear, slope = local gradient of the surface); the surface is rebuilt as the mean of
        the ground points per cell (moved to the cell centre along the gradient), gaps interpolated; this
-       repeats up to ``refine_passes`` times or until the ground set stops changing. The surface grows
+       repeats ``refine_passes`` times. The surface grows
        back over terrain the openings cut off (hill tops, embankments) but not up walls;
     6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
@@ -104,7 +104,7 @@ class GroundConfig(StrictModel):
     low_outlier_window_m: float = Field(5.0, gt=0)
     opening_offset_m: float = Field(0.2, ge=0)
     relax_iterations: int = Field(30, ge=0)
-    refine_passes: int = Field(8, ge=0)
+    refine_passes: int = Field(6, ge=0)
 
 
 @dataclass(frozen=True)
@@ -152,14 +152,15 @@ def required_halo_m(config: GroundConfig) -> float:
     """Halo (metres) around a tile such that its cropped ground surface equals the whole-survey run.
 
     ``lowest`` depends on points within ``search_radius_m``; ``smrf`` on points within twice the largest
-    opening window, plus the outlier window and the reach of the relaxation. Gaps in the data wider than
-    the halo (lakes, missing strips) are interpolated from what the halo holds and may differ slightly.
+    opening window, plus the outlier window, three cells per refinement pass (bilinear surface, its
+    gradient, the cell mean) and a margin. Gaps in the data wider than the halo (lakes, missing strips)
+    are interpolated from what the halo holds and may differ slightly.
     """
     if config.method == "lowest":
         return float(config.search_radius_m + 1.0)
     c = config.cell_size_m
     reach = 2 * _cells(config.max_window_m, c) + 2 * _cells(config.low_outlier_window_m / 2, c)
-    reach += 8
+    reach += 3 * config.refine_passes + 8
     return float(reach * c)
 
 
@@ -329,15 +330,12 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     Returns ``(ground, dtm)``.
     """
     origins = _origins(grid)
-    ground = None
     for _ in range(1 + config.refine_passes):
         tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
         new, sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins)
         cnt = sums[:, 0]
         if not cnt.any():
             return new, surface
-        if ground is not None and np.array_equal(new, ground):
-            break
         ground = new
         has = cnt > 0
         n = np.where(has, cnt, 1.0)
