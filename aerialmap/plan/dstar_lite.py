@@ -60,7 +60,7 @@ class DStarLite:
 
     Notes
     -----
-    Memory is about 44 bytes per cell (cost, g, rhs, heap keys and index), 0.7 GB for 4000 x 4000.
+    Memory is 48 bytes per cell (cost, g, rhs, heap keys and cells, heap index): 0.73 GB for 4000 x 4000.
 
     Examples
     --------
@@ -79,7 +79,6 @@ class DStarLite:
         self.goal: tuple[int, int] = check_cell(goal, self.shape, "goal")
         rows, cols = self.shape
         n = rows * cols
-        rows, cols = self.shape
         positive = c[np.isfinite(c) & (c > 0)]
         self._zero = _zero_stand_in(positive, rows + cols)
         zero = c == 0
