@@ -2,9 +2,10 @@
 
 Each scene is rolling terrain with box buildings and trees (canopy returns plus some ground returns under
 them), about 18 points per square metre (1.6 points per 0.3 m cell, as in the papers' survey). For each
-method it prints points per second of ``ground_surface`` onto the 0.3 m feature grid (filter + DTM),
-the peak resident memory added during the call, and the ratio to the ``lowest`` baseline measured in the
-same process. The last line is one JSON object with all figures.
+method it prints the wall and CPU time of ``ground_surface`` onto the 0.3 m feature grid (filter + DTM),
+points per CPU second (the code is single-threaded; CPU time is steadier than wall time on a shared
+machine), the peak resident memory added during the call, and the CPU-time ratio to the ``lowest``
+baseline measured in the same process. The last line is one JSON object with all figures.
 
 Usage: ``python scripts/bench_ground.py [--sizes 1000000 10000000] [--repeat 2] [--shuffle]``
 """
@@ -60,8 +61,8 @@ def make_scene(n: int, seed: int = 0, *, shuffle: bool = False
     return x[order], y[order], z[order], is_ground[order]
 
 
-def _measure(fn, repeat: int) -> tuple[float, int]:
-    """Best wall time over ``repeat`` calls and the peak RSS increase (bytes) seen during them."""
+def _measure(fn, repeat: int) -> tuple[float, float, int]:
+    """Best wall time and best CPU time over ``repeat`` calls, and the peak RSS increase (bytes) seen."""
     proc = psutil.Process()
     base = proc.memory_info().rss
     peak = [base]
@@ -74,14 +75,15 @@ def _measure(fn, repeat: int) -> tuple[float, int]:
 
     t = threading.Thread(target=watch, daemon=True)
     t.start()
-    best = float("inf")
+    best = best_cpu = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         best = min(best, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
     done.set()
     t.join()
-    return best, max(peak[0] - base, 0)
+    return best, best_cpu, max(peak[0] - base, 0)
 
 
 def main() -> None:
@@ -91,25 +93,25 @@ def main() -> None:
     ap.add_argument("--shuffle", action="store_true", help="points in random order instead of scan order")
     args = ap.parse_args()
     results = []
-    print(f"{'points':>10} {'method':>7} {'s':>7} {'Mpts/s':>8} {'peak MB':>8} {'B/pt':>6} "
+    print(f"{'points':>10} {'method':>7} {'wall s':>7} {'cpu s':>7} {'Mpts/s':>8} {'peak MB':>8} {'B/pt':>6} "
           f"{'x lowest':>8} {'err %':>6}")
     for n in args.sizes:
         x, y, z, truth = make_scene(n, shuffle=args.shuffle)
         grid = Grid.from_points(x, y, 0.3)
         classify_ground(x[:20000], y[:20000], z[:20000])  # compile the numba kernels outside the timing
-        times = {}
+        cpu_times = {}
         for method in ("lowest", "smrf"):
             cfg = GroundConfig(method=method)
-            sec, peak = _measure(partial(ground_surface, x, y, z, grid, cfg), args.repeat)
-            times[method] = sec
+            sec, cpu, peak = _measure(partial(ground_surface, x, y, z, grid, cfg), args.repeat)
+            cpu_times[method] = cpu
             pred = classify_ground(x, y, z, cfg)
             err = 100.0 * float(np.mean(pred != truth))
-            row = {"points": n, "method": method, "seconds": round(sec, 3),
-                   "points_per_second": round(n / sec), "peak_rss_bytes": int(peak),
+            row = {"points": n, "method": method, "seconds": round(sec, 3), "cpu_seconds": round(cpu, 3),
+                   "points_per_second": round(n / cpu), "peak_rss_bytes": int(peak),
                    "bytes_per_point": round(peak / n, 1),
-                   "speed_vs_lowest": round(times["lowest"] / sec, 3), "total_error_percent": round(err, 2)}
+                   "speed_vs_lowest": round(cpu_times["lowest"] / cpu, 3), "total_error_percent": round(err, 2)}
             results.append(row)
-            print(f"{n:>10} {method:>7} {sec:>7.3f} {n / sec / 1e6:>8.2f} {peak / 1e6:>8.0f} "
+            print(f"{n:>10} {method:>7} {sec:>7.3f} {cpu:>7.3f} {n / cpu / 1e6:>8.2f} {peak / 1e6:>8.0f} "
                   f"{peak / n:>6.1f} {row['speed_vs_lowest']:>8.2f} {err:>6.2f}")
     print(json.dumps({"ground_bench": results}))
 

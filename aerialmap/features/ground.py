@@ -326,8 +326,9 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
     surface (bilinear at the point). The new surface is the mean elevation of the ground points per cell
     (moved from their mean position to the cell centre along the current surface's gradient), gaps
-    interpolated. Stops after ``refine_passes`` rebuilds or when the ground set no longer changes.
-    Returns ``(ground, dtm)``.
+    interpolated. Always ``refine_passes`` rebuilds: stopping once the ground set no longer changes would
+    be a test over the whole raster and make a tile's result depend on its extent. Returns
+    ``(ground, dtm)``.
     """
     origins = _origins(grid)
     for _ in range(1 + config.refine_passes):
