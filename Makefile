@@ -19,13 +19,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# headless Chromium + chromedriver for the operator-page browser test (Debian packages)
+$(VENV)/.browser: $(STAMP)
+	@if ! command -v chromedriver >/dev/null 2>&1; then \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver) || \
+	  echo "warning: could not install chromium (the browser test of the operator page will skip)"; fi
+	touch $(VENV)/.browser
+
 install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/aerialmap demo --out out/demo
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 tests
+test: $(STAMP) $(VENV)/.browser
+	$(BIN)/python -m pytest -q -n 2 --timeout 600 tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check aerialmap tests scripts
