@@ -11,7 +11,8 @@ matrix from per-sensor arrays.
 class
   space to the final classes: ``P(c | x) ∝ P(c) * prod_s p_s(m_s(c) | x_s)``, the low-level posteriors being
   taken as likelihoods (the low-level classifiers use equal class priors).
-* :class:`StackedFusion` -- meta-classifier: a mixture of Gaussians on the low-level log-likelihoods of every
+* :class:`StackedFusion` -- meta-classifier: a full-covariance mixture of Gaussians (the low-level outputs of one
+  sensor are strongly correlated, so no diagonal fallback) on the low-level log-likelihoods of every
   sensor (out-of-fold on the training data, so the meta level sees honest low-level outputs).
 * :class:`DataFusion` -- one classifier on the concatenated features (pixel sensors summarised by the mean and
   standard deviation over the patch's pixels).
@@ -110,9 +111,7 @@ class PatchAveraged:
     def _pixels(self, X: np.ndarray) -> tuple[np.ndarray, int]:
         X = np.asarray(X, dtype=np.float64)
         if X.shape[1] % self.pixel_dim:
-            raise InputError(
-                f"{X.shape[1]} columns are not a whole number of {self.pixel_dim}-feature pixels"
-            )
+            raise InputError(f"{X.shape[1]} columns are not a whole number of {self.pixel_dim}-feature pixels")
         P = X.shape[1] // self.pixel_dim
         return X.reshape(X.shape[0] * P, self.pixel_dim), P
 
@@ -165,9 +164,7 @@ class BayesianFusion:
         missing = [c for c in self.classes_ if c not in cmap]
         if missing:
             raise ConfigError(f"class map of sensor '{s.name}' does not map final class(es) {missing}")
-        names = sorted(
-            set(cmap[c] for c in self.classes_), key=lambda n: [cmap[c] for c in self.classes_].index(n)
-        )
+        names = sorted(set(cmap[c] for c in self.classes_), key=lambda n: [cmap[c] for c in self.classes_].index(n))
         return names, np.array([names.index(cmap[c]) for c in self.classes_])
 
     @single_threaded
@@ -214,8 +211,15 @@ class StackedFusion:
         on the (out-of-fold) training features is used.
     """
 
-    def __init__(self, classes: list[str], sensors: list[Sensor], *, folds: int = 3,
-                 meta_modes: tuple[int, ...] = (1, 2, 3), seed: int = 0) -> None:
+    def __init__(
+        self,
+        classes: list[str],
+        sensors: list[Sensor],
+        *,
+        folds: int = 3,
+        meta_modes: tuple[int, ...] = (1, 2, 3),
+        seed: int = 0,
+    ) -> None:
         self.classes_ = list(classes)
         self.sensors = list(sensors)
         self.folds = int(folds)
@@ -226,9 +230,7 @@ class StackedFusion:
         return [sensor_model(s, self.classes_, seed=self.seed).fit(s.columns(X), y) for s in self.sensors]
 
     def _meta_features(self, models: list, X: np.ndarray) -> np.ndarray:
-        return np.concatenate(
-            [_log_scores(m, s.columns(X)) for s, m in zip(self.sensors, models, strict=True)], axis=1
-        )
+        return np.concatenate([_log_scores(m, s.columns(X)) for s, m in zip(self.sensors, models, strict=True)], axis=1)
 
     @single_threaded
     def fit(self, X: np.ndarray, y: np.ndarray) -> StackedFusion:
@@ -246,7 +248,9 @@ class StackedFusion:
             meta_X[te] = self._meta_features(self._fit_low(X[tr], y[tr]), X[te])
         self.models_ = self._fit_low(X, y)
         self.meta_components_ = self._choose_modes(meta_X, y)
-        self.meta_ = MoGClassifier(self.classes_, components=(self.meta_components_,), seed=self.seed)
+        self.meta_ = MoGClassifier(
+            self.classes_, components=(self.meta_components_,), diag_fallback=False, seed=self.seed
+        )
         self.meta_.fit(meta_X, y)
         return self
 
@@ -261,7 +265,8 @@ class StackedFusion:
         for m in self.meta_modes:
             scores = []
             for tr, te in cv.split(meta_X, y):
-                clf = MoGClassifier(self.classes_, components=(m,), seed=self.seed).fit(meta_X[tr], y[tr])
+                clf = MoGClassifier(self.classes_, components=(m,), diag_fallback=False, seed=self.seed)
+                clf.fit(meta_X[tr], y[tr])
                 pred = np.argmax(clf.predict_proba(meta_X[te]), axis=1)
                 scores.append(np.mean([np.mean(pred[y[te] == k] == k) for k in np.unique(y[te])]))
             if np.mean(scores) > best_score + 1e-9:

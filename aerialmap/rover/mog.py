@@ -28,7 +28,7 @@ class MoGClassifier:
         enough training rows).
     covariance : {"full", "diag"}
         Covariance type of the modes; ``"full"`` falls back to ``"diag"`` for a class with fewer than
-        ``5 * d`` rows per mode.
+        ``5 * d`` rows per mode, unless ``diag_fallback`` is False.
     reg_covar : float
         Added to the covariance diagonals (standardised units).
     priors : {"equal", "empirical"}
@@ -44,6 +44,7 @@ class MoGClassifier:
         covariance: str = "full",
         reg_covar: float = 1e-2,
         priors: str = "equal",
+        diag_fallback: bool = True,
         seed: int = 0,
     ) -> None:
         self.classes_ = list(classes)
@@ -51,6 +52,7 @@ class MoGClassifier:
         self.covariance = covariance
         self.reg_covar = float(reg_covar)
         self.priors = priors
+        self.diag_fallback = bool(diag_fallback)
         self.seed = int(seed)
 
     @single_threaded
@@ -78,9 +80,9 @@ class MoGClassifier:
                 )
             best, best_bic = None, np.inf
             for m in self.components:
-                m_eff = max(1, min(m, len(Zk) // max(2, d)))  # at least d rows per mode
+                m_eff = max(1, min(m, len(Zk) // 10))  # at least 10 rows per mode
                 cov = self.covariance
-                if cov == "full" and len(Zk) < 5 * d * m_eff:
+                if cov == "full" and self.diag_fallback and len(Zk) < 5 * d * m_eff:
                     cov = "diag"
                 gm = GaussianMixture(
                     n_components=m_eff,
