@@ -210,6 +210,19 @@ def test_config_is_strict_and_inputs_are_checked():
         classify_ground(np.array([0.0, 1.0, 1e5]), np.array([0.0, 1.0, 1e5]), np.zeros(3))
 
 
+@pytest.mark.parametrize("n", [1, 2, 5])
+@pytest.mark.parametrize("method", ["smrf", "lowest"])
+def test_tiny_inputs_one_cell_row(n, method):
+    x = np.linspace(0.0, 0.5, n)
+    y = np.full(n, 0.2)
+    z = 1.0 + 0.01 * np.arange(n)
+    cfg = GroundConfig(method=method)
+    assert classify_ground(x, y, z, cfg).all()
+    grid = Grid.from_points(x, y, 0.3)
+    dtm = ground_surface(x, y, z, grid, cfg)
+    assert dtm.shape == grid.shape and np.isfinite(dtm).all() and np.abs(dtm - 1.0).max() < 0.05
+
+
 def test_deterministic():
     x, y, z, _ = box_and_tree_scene(seed=6)
     grid = Grid.from_points(x, y, 0.3)

@@ -252,10 +252,17 @@ def _resample_to(raster: np.ndarray, src: Grid, dst: Grid) -> np.ndarray:
     return resample_separable(np.ascontiguousarray(raster, dtype=np.float64), r0, r1, tr, c0, c1, tc)
 
 
+def _gradients(a: np.ndarray, spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(d/drow, d/dcol)`` of a raster (central differences); zero along an axis shorter than 2 cells."""
+    g_r = np.gradient(a, spacing, axis=0) if a.shape[0] > 1 else np.zeros(a.shape)
+    g_c = np.gradient(a, spacing, axis=1) if a.shape[1] > 1 else np.zeros(a.shape)
+    return g_r, g_c
+
+
 def _slope(dtm: np.ndarray, cell: float) -> np.ndarray:
     """Gradient magnitude (rise over run) of a raster."""
-    gy, gx = np.gradient(dtm, cell)
-    return np.hypot(gx, gy)
+    g_r, g_c = _gradients(dtm, cell)
+    return np.hypot(g_r, g_c)
 
 
 def _flat_index(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -341,7 +348,7 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         has = cnt > 0
         n = np.where(has, cnt, 1.0)
         # the mean of a cell's points sits at their mean position: move it to the centre along the slope
-        g_r, g_c = np.gradient(surface)
+        g_r, g_c = _gradients(surface)
         mean = (sums[:, 1] - g_r.ravel() * sums[:, 2] - g_c.ravel() * sums[:, 3]) / n
         mean = mean.reshape(grid.shape)
         surface = fill_gaps(mean, has.reshape(grid.shape), iterations=config.relax_iterations)
