@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python scripts/bench_rover.py [--data ../shared/data/images/ai4mars] [--out bench_rover]
+    .venv/bin/python scripts/bench_rover.py [--data ../shared/data/images/ai4mars] [--out out/bench_rover]
 
 * ai4mars: images sorted by name, even positions train and odd positions test (54 / 54); every feature set
   (fs1, fs2, fs3, color, texture, all; with and without 3x3 context) x every classifier (kmeans, mog, svm,
@@ -131,16 +131,21 @@ def bench_glcm(n: int = 2000) -> dict:
 
     rng = np.random.default_rng(0)
     q = quantize(rng.random((n, 32, 32)), levels=16, lo=0, hi=1)
-    t = time.perf_counter()
-    ours = glcm_props(glcm(q, levels=16, distances=(1,)))
-    t_ours = time.perf_counter() - t
-    t = time.perf_counter()
+    glcm(q[:50], levels=16)  # warm-up
+    t_ours = np.inf
+    for _ in range(3):  # best of three: the machine may be shared
+        t = time.perf_counter()
+        ours = glcm_props(glcm(q, levels=16, distances=(1,)))
+        t_ours = min(t_ours, time.perf_counter() - t)
     angles = [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4]
-    ref = []
-    for w in q.astype(np.uint8):
-        p = graycomatrix(w, [1], angles, levels=16, symmetric=True, normed=True).mean(axis=3, keepdims=True)
-        ref.append([graycoprops(p, "contrast")[0, 0]])
-    t_ref = time.perf_counter() - t
+    t_ref = np.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        ref = []
+        for w in q.astype(np.uint8):
+            p = graycomatrix(w, [1], angles, levels=16, symmetric=True, normed=True).mean(axis=3, keepdims=True)
+            ref.append([graycoprops(p, "contrast")[0, 0]])
+        t_ref = min(t_ref, time.perf_counter() - t)
     assert np.allclose(np.array(ref)[:, 0], ours[:, 0, 2])
     return {
         "windows": n,
@@ -153,7 +158,7 @@ def bench_glcm(n: int = 2000) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "images" / "ai4mars")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench_rover")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_rover")
     ap.add_argument("--skip-ai4mars", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
