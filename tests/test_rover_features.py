@@ -162,3 +162,18 @@ def test_vibration_psd_peaks_near_resonance():
     assert vibration_windows(np.zeros(1000), rate=400.0).shape == (2, 400)
     with pytest.raises(InputError, match="no vibration model"):
         synthetic_vibration("ice", n_windows=1, rng=rng)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([4, 8]))
+def test_window_labels_match_a_direct_count(seed, w):
+    rng = np.random.default_rng(seed)
+    m = rng.choice([0, 1, 2, 255], size=(2 * w, 3 * w), p=[0.3, 0.2, 0.1, 0.4])
+    y = window_labels(m, window=w, n_classes=3)
+    for i, win in enumerate(extract_windows(m, w)):
+        lab = win[win != 255]
+        if lab.size < win.size / 2:
+            assert y[i] == -1
+        else:
+            counts = np.bincount(lab, minlength=3)
+            assert y[i] == int(np.argmax(counts))

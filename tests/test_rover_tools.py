@@ -119,10 +119,7 @@ def test_evaluate_classify_cli(scene_dirs, tmp_path, capsys):
     assert rc == 2 and "--overwrite" in capsys.readouterr().err
     cls_out = tmp_path / "cls"
     img = next((te / "images").iterdir())
-    assert (
-        main(["rover", "classify", str(img), "--model", str(out / "model.joblib"), "--out", str(cls_out)])
-        == 0
-    )
+    assert main(["rover", "classify", str(img), "--model", str(out / "model.joblib"), "--out", str(cls_out)]) == 0
     from aerialmap.io.raster import read_class_raster, read_cost_raster
 
     classes, grid, names, _ = read_class_raster(cls_out / f"{img.stem}_classes.tif")
@@ -250,6 +247,41 @@ def test_demo_cli(tmp_path, capsys):
     fus = json.loads((out / "fusion_metrics.json").read_text())
     names = {r["name"] for r in fus["rows"]}
     assert {"color", "texture", "range", "vibration", "bayesian", "meta_mog", "data_mog", "data_svm"} == names
-    for f in ("texture_preview.png", "texture_navigable_roc.png", "fusion_roc_bayesian.png",
-              "fusion_confusion_data_svm.png"):
+    for f in (
+        "texture_preview.png",
+        "texture_navigable_roc.png",
+        "fusion_roc_bayesian.png",
+        "fusion_confusion_data_svm.png",
+    ):
         assert (out / f).stat().st_size > 0
+
+
+@pytest.mark.parametrize("classifier", ["mlp", "kmeans"])
+def test_saved_model_round_trip(scene_dirs, tmp_path, classifier):
+    from aerialmap.rover.evaluate import classify_image
+    from aerialmap.rover.features import FeatureConfig
+    from aerialmap.rover.labels import read_image
+    from aerialmap.rover.model import load_model
+
+    tr, te = scene_dirs / "train", scene_dirs / "test"
+    fc = FeatureConfig(features="fs3", window=32)
+    evaluate_pairs(
+        pair_images_masks(tr / "images", tr / "masks"),
+        pair_images_masks(te / "images", te / "masks"),
+        labels="texture_scene",
+        features=fc,
+        classifier=classifier,
+        out=tmp_path,
+    )
+    model = load_model(tmp_path / "model.joblib")
+    meta = json.loads((tmp_path / "model.json").read_text())
+    assert meta["classifier"] == classifier and meta["features"]["features"] == "fs3"
+    assert model.features == fc and model.class_names == ["regolith", "gravel", "brick", "grass"]
+    img = read_image(next((te / "images").iterdir()))
+    cls, proba = classify_image(model, img)
+    again, _ = classify_image(load_model(tmp_path / "model.joblib"), img)
+    assert cls.shape == (8, 8) and proba.shape == (8, 8, 4)
+    np.testing.assert_array_equal(cls, again)
+    (tmp_path / "junk.joblib").write_bytes(b"junk")
+    with pytest.raises(Exception, match="cannot read model"):
+        load_model(tmp_path / "junk.joblib")
