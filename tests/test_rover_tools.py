@@ -170,6 +170,11 @@ def test_bad_input_is_one_error_line(tmp_path, capsys, scene_dirs):
     )
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("error:") and "unknown label values [9]" in err and "\n" not in err
+    iio.imwrite(masks / "a.png", np.zeros((32, 64), np.uint8))  # a mask of the wrong size
+    ev = ["rover", "evaluate", "--train-images", str(imgs), "--train-masks", str(masks), "--test-images", str(imgs)]
+    rc = main([*ev, "--test-masks", str(masks), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "is 32x64 but its image is 64x64" in err and "\n" not in err
     rc = main(
         [
             "rover",
