@@ -15,15 +15,15 @@ from aerialmap.io.pointcloud import PointCloud, read_points
 from aerialmap.pipeline import PipelineConfig, train_tool
 from aerialmap.synth.aerial import SurveyConfig, make_tiles, write_survey
 
-# 4 x 1 tiles of 30 m x 40 m: the halo (about 27 m with this ground window) is smaller than the survey,
+# 4 x 1 tiles of 30 m x 40 m: the halo (about 31 m with this ground window) is smaller than the survey,
 # so interior tiles really depend on reading their neighbours' points by bounding box
 SURVEY = SurveyConfig(size_m=(120.0, 40.0), origin=(500000.0, 4100000.0), density_per_m2=6.0, seed=3)
 N_X, N_Y = 4, 1
 
 PIPELINE = PipelineConfig(
     classes="default",
-    # one refinement pass: with more, the ground filter is not tile-invariant (see test_batch_ground_halo)
-    features=FeatureConfig(ground=GroundConfig(max_window_m=6.0, refine_passes=1)),
+    # a small ground window and two refinement passes keep the halo (about 31 m) under the survey size
+    features=FeatureConfig(ground=GroundConfig(max_window_m=4.0, refine_passes=2)),
     model=ModelConfig(mlp=MLPConfig(hidden=(16,), steps=300, batch_per_class=32, lr=0.03),
                       context_iterations=1),
 )

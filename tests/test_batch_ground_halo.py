@@ -37,12 +37,9 @@ def _max_tile_difference(paths: list[Path], config: GroundConfig) -> float:
     return worst
 
 
-def test_ground_with_one_refinement_pass_is_tile_invariant(tiles):
-    assert _max_tile_difference(tiles, GroundConfig(max_window_m=6.0, refine_passes=1)) == 0.0
-
-
-@pytest.mark.xfail(reason="ground.required_halo_m ignores refine_passes, and _refine stops when no point of "
-                          "the whole raster changes (a global test): the east tile's DTM differs by ~6 mm",
-                   strict=False)
-def test_ground_with_default_refinement_is_tile_invariant(tiles):
-    assert _max_tile_difference(tiles, GroundConfig(max_window_m=6.0)) < 1e-9
+@pytest.mark.parametrize("config", [GroundConfig(max_window_m=6.0), GroundConfig(method="lowest")],
+                         ids=["smrf", "lowest"])
+def test_ground_on_tile_with_halo_equals_whole_survey(tiles, config):
+    # with refinement passes the halo must count them and the passes must not stop on a whole-raster
+    # test; both were found by this test and fixed in aerialmap.features.ground
+    assert _max_tile_difference(tiles, config) == 0.0

@@ -134,7 +134,8 @@ def test_rerun_skips_touched_tile_recomputes_it_and_its_neighbours(data, referen
     third = run_job(load_job(cfg))
     status = {t.name: t.status for t in third.tiles}
     # recomputed: tile_3 and the tiles whose halo reaches it; tile_0 is too far away
-    tasks = make_tasks(build_index(paths), model, d / "out", tile_dir=lambda n: d / "out" / "tiles" / n)
+    tasks = make_tasks(build_index(paths), model, d / "out", tile_dir=lambda n: d / "out" / "tiles" / n,
+                       vehicle=load_vehicle(vehicle))
     reach = {t.tile.name for t in tasks if "tile_3" in {n.name for n in t.neighbours}}
     assert "tile_2" in reach and "tile_0" not in reach
     assert status == {n: "ok" if n in reach else "skipped" for n in status}

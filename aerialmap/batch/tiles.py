@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 Bounds = tuple[float, float, float, float]
 
 COMMON_TILE_SIZES = (25.0, 50.0, 100.0, 125.0, 200.0, 250.0, 500.0, 1000.0, 2000.0, 2500.0, 5000.0, 10000.0)
-_EPS = 1e-6
+_EPS = 1e-6  # metres
 
 
 @dataclass(frozen=True)
@@ -134,10 +134,11 @@ def unique_names(paths: list[Path]) -> list[str]:
 # ---------------------------------------------------------------------------------------------- lattice
 def _lattice_cell(b: Bounds, size: float, ox: float, oy: float) -> tuple[int, int] | None:
     """The lattice cell holding the bounds, None when they straddle cells."""
-    i0 = math.floor((b[0] - ox) / size + _EPS)
-    i1 = math.floor((b[2] - ox) / size - _EPS)
-    j0 = math.floor((b[1] - oy) / size + _EPS)
-    j1 = math.floor((b[3] - oy) / size - _EPS)
+    # a tile whose points reach its east/north edge exactly still belongs to the cell west/south of it
+    i0 = math.floor((b[0] - ox + _EPS) / size)
+    i1 = math.floor((b[2] - ox - _EPS) / size)
+    j0 = math.floor((b[1] - oy + _EPS) / size)
+    j1 = math.floor((b[3] - oy - _EPS) / size)
     if i0 != i1 or j0 != j1:
         return None
     return (i0, j0)
