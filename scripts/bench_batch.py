@@ -52,14 +52,18 @@ def make_survey_tiles(folder: Path, points: int, tiles: int, seed: int = 0) -> t
     return paths, total
 
 
-def train_small_model(tile: Path, out: Path) -> Path:
+def train_small_model(tile: Path, out: Path, ground: str = "smrf") -> Path:
+    """Default features (with the ``ground`` method) and network, trained briefly: inference cost is real."""
     from aerialmap.classify.context import ModelConfig
     from aerialmap.classify.mlp import MLPConfig
+    from aerialmap.features.ground import GroundConfig
+    from aerialmap.features.stack import FeatureConfig
     from aerialmap.pipeline import PipelineConfig, train_tool
 
     if out.is_file():
         return out
-    cfg = PipelineConfig(classes="default", model=ModelConfig(mlp=MLPConfig(steps=400)))
+    cfg = PipelineConfig(classes="default", features=FeatureConfig(ground=GroundConfig(method=ground)),
+                         model=ModelConfig(mlp=MLPConfig(steps=400)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         train_tool([tile], out, config=cfg, truth="asprs")
@@ -79,7 +83,7 @@ def throughput(args) -> list[dict]:
 
     root = Path(args.out)
     paths, total = make_survey_tiles(root / f"survey_{args.points}_{args.tiles}", args.points, args.tiles)
-    model = train_small_model(paths[len(paths) // 2], root / "model.pt")
+    model = train_small_model(paths[len(paths) // 2], root / f"model_{args.ground}.pt", args.ground)
     rows = []
     for w in [int(v) for v in args.workers.split(",")]:
         t0 = time.perf_counter()
@@ -91,7 +95,9 @@ def throughput(args) -> list[dict]:
         for t in rep.tiles:
             for k, v in t.stages.items():
                 stages[k] = stages.get(k, 0.0) + v
+        halo = max(t.halo_points for t in rep.tiles)
         rows.append({"workers": w, "points": total, "tiles": len(paths), "seconds": round(wall, 2),
+                     "ground": args.ground, "largest_tile_with_halo_points": halo,
                      "points_per_s": round(total / wall), "job_stages_s": {k: round(v, 2) for k, v in
                                                                            rep.stages.items()},
                      "tile_stage_points_per_s_per_worker": {k: round(total / v) for k, v in stages.items()
@@ -122,13 +128,13 @@ def memory(args) -> list[dict]:
     rows = []
     for n in (4, 16):
         paths, total = make_survey_tiles(root / f"mem_{n}", args.tile_points * n, n, seed=1)
-        model = train_small_model(paths[0], root / "model_mem.pt")
+        model = train_small_model(paths[0], root / f"model_mem_{args.memory_ground}.pt", args.memory_ground)
         cfg = root / f"mem_{n}.json"
         cfg.write_text(job(paths[0].parent, root / f"mem_out_{n}", model, "sync").model_dump_json())
         res = subprocess.run([sys.executable, __file__, "--child-memory", str(cfg)], capture_output=True,
                              text=True, check=True)
         d = json.loads(res.stdout.strip().splitlines()[-1])
-        d.update({"tiles": n, "points_per_tile": total // n})
+        d.update({"tiles": n, "points_per_tile": total // n, "ground": args.memory_ground})
         rows.append(d)
         log.info("%d tiles: peak RSS %.0f MB", n, d["peak_rss_mb"])
     return rows
@@ -140,6 +146,10 @@ def main() -> None:
     p.add_argument("--tiles", type=int, default=16)
     p.add_argument("--workers", default="1,2")
     p.add_argument("--tile-points", type=int, default=150_000)
+    p.add_argument("--ground", choices=["smrf", "lowest"], default="smrf", help="ground method (throughput)")
+    p.add_argument("--memory-ground", choices=["smrf", "lowest"], default="lowest",
+                   help="ground method of the memory runs: 'lowest' has a 14 m halo, so tiles of a few 100 k "
+                        "points are much wider than their halo (smrf's is about 84 m)")
     p.add_argument("--out", default="/tmp/bench_batch")
     p.add_argument("--skip-throughput", action="store_true")
     p.add_argument("--skip-memory", action="store_true")
