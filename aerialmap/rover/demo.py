@@ -35,15 +35,15 @@ log = logging.getLogger(__name__)
 SENSOR_CLASSIFIERS = {"color": "mog", "texture": "mog", "range": "mog", "vibration": "linear_svm"}
 #: Hand-made map of the range sensor's class space: geometry tells rough rock from flat ground only.
 CLASS_MAPS = {"range": {"rock": "rough", "sand": "flat", "mixed": "flat"}}
+#: Region frequencies of the demo's texture scenes (regolith, gravel, brick, grass).
+DEMO_WEIGHTS = (0.4, 0.2, 0.1, 0.3)
 
 
 def _scene_set(part: str, seeds: list[int]):
     return merge_scenes([multisensor_scene(part=part, seed=s) for s in seeds])
 
 
-def fusion_benchmark(
-    *, seed: int = 0, n_train: int = 3, n_test: int = 3, out: str | Path | None = None
-) -> dict:
+def fusion_benchmark(*, seed: int = 0, n_train: int = 3, n_test: int = 3, out: str | Path | None = None) -> dict:
     """Single sensors versus Bayesian, meta-classifier and data fusion on the embedded multi-sensor scenes.
 
     Parameters
@@ -149,9 +149,11 @@ def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
 
     ls = load_label_set("texture_scene")
     fc = FeatureConfig(features="fs1+fs2+fs3", window=window)
-    labelled = texture_scene(part="train", seed=seed, regions=16)
-    unlabelled = texture_scene(part="train", seed=seed + 1, regions=16)
-    test = texture_scene(part="test", seed=seed + 2, regions=16)
+    # mostly drivable terrain with brick (impassable) obstacles, so that the route has somewhere to go
+    kw = {"regions": 16, "weights": DEMO_WEIGHTS}
+    labelled = texture_scene(part="train", seed=seed, **kw)
+    unlabelled = texture_scene(part="train", seed=seed + 1, **kw)
+    test = texture_scene(part="test", seed=seed + 2, **kw)
 
     def windows(scene):
         return (
@@ -200,9 +202,7 @@ def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
                 title="k-means classes + wavefront route",
                 path_rc=path,
             )
-            cost_preview(
-                out / "texture_cost.png", cost, title="rover cost", paths=[path] if path is not None else None
-            )
+            cost_preview(out / "texture_cost.png", cost, title="rover cost", paths=[path] if path is not None else None)
             res["route"] = route
     return res
 

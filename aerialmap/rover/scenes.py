@@ -53,16 +53,32 @@ def _crop(name: str, size: int, part: str, rng: np.random.Generator) -> np.ndarr
 
 
 def voronoi_layout(
-    size: int, n_classes: int, *, regions: int, rng: np.random.Generator, block: int = 1
+    size: int,
+    n_classes: int,
+    *,
+    regions: int,
+    rng: np.random.Generator,
+    block: int = 1,
+    weights: tuple[float, ...] | None = None,
 ) -> np.ndarray:
     """Class index per pixel of a random Voronoi partition; every class owns at least one region.
 
     With ``block > 1`` the layout is made at ``size // block`` and enlarged, so region edges follow a
-    ``block``-pixel lattice (whole windows of one class).
+    ``block``-pixel lattice (whole windows of one class). ``weights`` (one per class) sets how often a class
+    is drawn for the regions beyond the first ``n_classes`` (default: equally often).
     """
+    if regions < n_classes:
+        raise InputError(f"need at least {n_classes} regions for {n_classes} classes, got {regions}")
     n = size // block
     pts = rng.random((regions, 2)) * n
-    labels = np.concatenate([np.arange(n_classes), rng.integers(0, n_classes, regions - n_classes)])
+    if weights is None:
+        extra = rng.integers(0, n_classes, regions - n_classes)
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (n_classes,) or (w < 0).any() or w.sum() <= 0:
+            raise InputError(f"weights must be {n_classes} non-negative numbers, got {weights}")
+        extra = rng.choice(n_classes, size=regions - n_classes, p=w / w.sum())
+    labels = np.concatenate([np.arange(n_classes), extra])
     rng.shuffle(labels)
     rr, cc = np.mgrid[0:n, 0:n] + 0.5
     d = (rr[..., None] - pts[:, 0]) ** 2 + (cc[..., None] - pts[:, 1]) ** 2
@@ -85,6 +101,7 @@ def texture_scene(
     part: str = "train",
     seed: int = 0,
     block: int | None = None,
+    weights: tuple[float, ...] | None = None,
 ) -> TextureScene:
     """A mosaic of the four texture photographs with its class mask (classes: regolith, gravel, brick, grass).
 
@@ -96,12 +113,14 @@ def texture_scene(
         Region edges follow this lattice unless ``block`` is given (1 = free-form regions).
     part : {"train", "test"}
         Which half of every photograph the textures come from.
+    weights : tuple of 4 floats, optional
+        Relative frequency of the classes among the regions (see :func:`voronoi_layout`).
     """
     if part not in ("train", "test"):
         raise InputError(f"part must be 'train' or 'test', got {part!r}")
     rng = np.random.default_rng(seed)
     classes = list(TEXTURE_SOURCES)
-    mask = voronoi_layout(size, len(classes), regions=regions, rng=rng, block=block or window)
+    mask = voronoi_layout(size, len(classes), regions=regions, rng=rng, block=block or window, weights=weights)
     img = np.zeros((size, size))
     for k, name in enumerate(classes):
         tex = _crop(TEXTURE_SOURCES[name], size, part, rng)
@@ -187,9 +206,7 @@ def multisensor_scene(
     light = 0.75 + 0.25 * gaussian_filter(rng.normal(size=(size, size)), size / 6) * (size / 6)
     light = np.clip(light, 0.5, 1.1)
     tint = np.array([_TINTS[c] for c in classes])[mask]
-    rgb = np.clip(
-        gray[..., None] * 1.6 * tint * light[..., None] + rng.normal(0, 0.05, (size, size, 3)), 0, 1
-    )
+    rgb = np.clip(gray[..., None] * 1.6 * tint * light[..., None] + rng.normal(0, 0.05, (size, size, 3)), 0, 1)
     # range: relief amplitude by terrain (m), smoothed for sand; sensor noise 5 mm
     rel = _relief_crop(size, part, rng)
     smooth = gaussian_filter(rel, 4)
@@ -221,9 +238,7 @@ def multisensor_scene(
         "range": rngf[:, [3, 4]],
         "vibration": vib,
     }
-    return MultiSensorScene(
-        y=y, sensors=sensors, classes=classes, image=rgb, height=height, mask=mask, patch=patch
-    )
+    return MultiSensorScene(y=y, sensors=sensors, classes=classes, image=rgb, height=height, mask=mask, patch=patch)
 
 
 def merge_scenes(scenes: list[MultiSensorScene]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
