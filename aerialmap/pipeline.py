@@ -56,10 +56,10 @@ def grid_for(cloud: PointCloud, cell_size: float) -> Grid:
 
 
 def features_for(cloud: PointCloud, config: FeatureConfig, *, grid: Grid | None = None,
-                 groups: tuple[str, ...] | None = None) -> FeatureCube:
+                 groups: tuple[str, ...] | None = None, dtm: np.ndarray | None = None) -> FeatureCube:
     """Feature cube of a cloud on its own snapped grid (or on ``grid``)."""
     g = grid or grid_for(cloud, config.cell_size)
-    return compute_features(cloud, g, config, groups=groups)
+    return compute_features(cloud, g, config, groups=groups, dtm=dtm)
 
 
 def truth_labels(cloud: PointCloud, grid: Grid, classes: ClassList, *, truth: str | None = None,
@@ -130,11 +130,12 @@ def _common_names(cubes: list[FeatureCube]) -> list[str]:
 
 
 def classify_cloud(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
-                   timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
+                   timings: Timings | None = None, dtm: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
     """Classes ``(rows, cols)`` (-1 unknown), probabilities and the feature cube of a cloud."""
     t0 = time.perf_counter()
     groups = model.groups
-    cube = features_for(cloud, model.feature_config, grid=grid, groups=groups)
+    cube = features_for(cloud, model.feature_config, grid=grid, groups=groups, dtm=dtm)
     missing = [n for n in model.feature_names if n not in cube.names]
     if missing:
         raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
@@ -147,16 +148,22 @@ def classify_cloud(cloud: PointCloud, model: CellModel, *, grid: Grid | None = N
     return classes, probs, cube
 
 
-def model_halo_m(model: CellModel) -> float:
+def model_halo_m(model: CellModel, *, include_ground: bool = True) -> float:
     """Border (metres) a tile needs from its neighbours so its classes equal those of a whole-survey run.
 
     The feature windows and neighbourhoods (``FeatureConfig.halo_m``) plus, for every context iteration, one
     more context window (each iteration's neighbour mean reaches ``context_window // 2`` cells further).
+    With ``include_ground=False`` the ground model's own reach is left out (for a DTM computed beforehand).
     """
     fc = model.feature_config
     ctx_cells = (model.context_window // 2) * model.context_iterations
+    base = fc.halo_m()
+    if not include_ground:
+        from .features.ground import required_halo_m
+
+        base -= float(required_halo_m(fc.ground))
     # window features of the cells used by the context means must be exact too: add the feature halo once
-    return fc.halo_m() + (ctx_cells + 1) * fc.cell_size
+    return base + (ctx_cells + 1) * fc.cell_size
 
 
 def tile_grid(bounds: tuple[float, float, float, float], cell_size: float, crs: str | None) -> Grid:
@@ -183,24 +190,84 @@ def classify_tile(cloud: PointCloud, tile: Grid, model: CellModel, *, halo_m: fl
     return classes[rs, cs], probs[rs, cs], cube.crop(tile)
 
 
-def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True) -> dict:
+@dataclass
+class ClassifiedGrid:
+    """Result of classifying a whole cloud strip by strip: classes, probabilities and DTM on ``grid``."""
+
+    grid: Grid
+    classes: np.ndarray
+    probs: np.ndarray
+    dtm: np.ndarray
+
+
+def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
+                          max_cells: int = 1_500_000, progress: Progress | None = None,
+                          timings: Timings | None = None) -> ClassifiedGrid:
+    """Classify a large cloud in row strips with halos, so the feature memory is bounded by ``max_cells``.
+
+    The ground model is computed once over the whole grid (as :func:`classify_cloud` does); every strip is
+    classified on its rows padded by the feature and context halo and cropped, so the result equals
+    :func:`classify_cloud` on the whole grid.
+    """
+    from .features.ground import ground_surface
+
+    g = grid or grid_for(cloud, model.feature_config.cell_size)
+    pad = int(np.ceil(model_halo_m(model, include_ground=False) / g.cell_size))
+    t0 = time.perf_counter()
+    full = g.pad(pad)
+    dtm_g = ground_surface(cloud.x, cloud.y, cloud.z, g, model.feature_config.ground)
+    # beyond the grid there are no points; edge values match the DTM's clamped bilinear sampling
+    dtm_full = np.pad(dtm_g, pad, mode="edge")
+    if timings:
+        timings.add("ground", t0)
+    k = model.n_classes
+    classes = np.full(g.shape, -1, dtype=np.int16)
+    probs = np.full(g.shape + (k,), np.nan, dtype=np.float32)
+    rows_per = max(1, max_cells // max(1, g.cols + 2 * pad) - 2 * pad)
+    # sort the points by row once, so each strip takes a contiguous slice instead of a full-cloud mask
+    r_all, _ = full.world_to_cell(cloud.x, cloud.y)
+    order = np.argsort(r_all, kind="stable")
+    r_sorted = r_all[order]
+    n_strips = -(-g.rows // rows_per)
+    for i, r0 in enumerate(range(0, g.rows, rows_per)):
+        nr = min(rows_per, g.rows - r0)
+        tile = Grid(g.col0, g.row0 - r0, nr, g.cols, g.cell_size, g.crs)
+        work = tile.pad(pad)
+        a, b = np.searchsorted(r_sorted, [r0, r0 + nr + 2 * pad])
+        part = cloud.subset(order[a:b])
+        rs, cs = work.window_in(full)
+        c, p, _ = classify_cloud(part, model, grid=work, dtm=dtm_full[rs, cs], timings=timings)
+        ts, tc = tile.window_in(work)
+        classes[r0:r0 + nr] = c[ts, tc]
+        probs[r0:r0 + nr] = p[ts, tc]
+        if progress and n_strips > 1:
+            progress(f"classified strip {i + 1}/{n_strips}")
+    return ClassifiedGrid(g, classes, probs, dtm_g)
+
+
+def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,
+                  progress: Progress | None = None) -> dict:
     """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``."""
     from .io.preview import class_preview
     from .io.raster import write_class_raster, write_raster
 
     model = CellModel.load(model_path)
     cloud = read_points(las_path, crs=crs)
-    classes, probs, cube = classify_cloud(cloud, model)
+    res = classify_cloud_strips(cloud, model, progress=progress)
+    classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_class_raster(out / "classes.tif", classes, cube.grid, model.class_names, model.class_colors,
+    write_class_raster(out / "classes.tif", classes, res.grid, model.class_names, model.class_colors,
                        tags={"source": str(las_path), "model": str(model_path)})
-    if cube.dtm is not None:
-        write_raster(out / "dtm.tif", cube.dtm.astype(np.float32), cube.grid, nodata=None, resampling="average",
-                     description="ground elevation")
+    write_raster(out / "dtm.tif", res.dtm.astype(np.float32), res.grid, nodata=None, resampling="average",
+                 description="ground elevation")
+    if probabilities:
+        from .io.raster import write_probability_raster
+
+        write_probability_raster(out / "probabilities.tif", res.probs, res.grid, model.class_names)
     if preview:
         class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
                       title=f"classes: {Path(las_path).name}")
     counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
-    return {"classes": str(out / "classes.tif"), "points": len(cloud), "cells": cube.grid.size,
+    return {"classes": str(out / "classes.tif"), "points": len(cloud), "cells": res.grid.size,
             "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}

@@ -153,7 +153,11 @@ class CellModel:
 
 
 def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
-    """Window-neighbour mean of probabilities, scaled to [-1, 1] like every other input."""
+    """Window-neighbour mean of probabilities, scaled to [-1, 1] like every other input.
+
+    ``valid`` should be the classified cells that hold points: gap cells classified from their neighbours
+    (and cells beyond the data's edge) do not vote, so the result does not depend on the grid's extent.
+    """
     ctx = neighbour_mean(np.nan_to_num(probs), valid, size=window)
     return (2.0 * ctx - 1.0).astype(np.float32)
 
@@ -170,7 +174,7 @@ def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = Fa
         if it == 0:
             X = base
         else:
-            ctx = _context_features(probs, valid, model.context_window).reshape(-1, k)[sel]
+            ctx = _context_features(probs, valid & cube.has_points, model.context_window).reshape(-1, k)[sel]
             X = np.concatenate([base, ctx], axis=1)
         net = network_from_state(state, X.shape[1], k, model.mlp)
         p = predict_proba(net, X)
@@ -244,7 +248,7 @@ def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_n
             X = X0
         else:
             ctx = np.concatenate([
-                _context_features(p, c.valid, config.context_window).reshape(-1, k)[s]
+                _context_features(p, c.valid & c.has_points, config.context_window).reshape(-1, k)[s]
                 for p, c, s in zip(probs_per_cube, cubes, sels)])
             X = np.concatenate([X0, ctx], axis=1)
         net = train_network(X, y, k, mlp.model_copy(update={"seed": mlp.seed + it}), class_names=class_names)

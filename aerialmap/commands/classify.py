@@ -14,6 +14,8 @@ def classify(
     model: Path = typer.Option(..., "--model", "-m", help="Model file written by 'aerialmap train'."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
     crs: str = typer.Option(None, "--crs", help="CRS of the tiles if their headers have none."),
+    probabilities: bool = typer.Option(False, "--probabilities", help="Also write probabilities.tif (one band "
+                                                                       "per class) for expected-cost maps."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Classify tiles: OUT/classes.tif (one tile) or OUT/<tile>/classes.tif per tile plus a mosaic."""
@@ -22,7 +24,7 @@ def classify(
     with progress_printer(quiet) as show:
         if len(las) == 1:
             show(f"classifying {las[0].name}")
-            r = classify_tool(las[0], model, out, crs=crs)
+            r = classify_tool(las[0], model, out, crs=crs, probabilities=probabilities, progress=show)
             typer.echo(f"wrote {r['classes']}: {r['points']} points, {r['cells']} cells, "
                        f"{r['unclassified_cells']} unclassified")
             return

@@ -170,7 +170,7 @@ def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
 
 
 def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
-                     groups: tuple[str, ...] | None = None) -> FeatureCube:
+                     groups: tuple[str, ...] | None = None, dtm: np.ndarray | None = None) -> FeatureCube:
     """Window features (mean and std over ``config.window``) of a point cloud on ``grid``.
 
     Parameters
@@ -183,6 +183,8 @@ def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
         Feature settings.
     groups : tuple of str, optional
         Feature groups to compute instead of ``config.groups`` (a model asks for exactly its own).
+    dtm : (rows, cols) array, optional
+        Ground elevation at the cell centres of ``grid``, when already known (else estimated here).
 
     Returns
     -------
@@ -190,7 +192,7 @@ def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
     """
     if abs(grid.cell_size - config.cell_size) > 1e-9:
         raise InputError(f"grid cell size {grid.cell_size} differs from the configured {config.cell_size}")
-    raw, names, cnt, dtm = raw_cell_features(cloud, grid, config, groups=groups)
+    raw, names, cnt, dtm = raw_cell_features(cloud, grid, config, groups=groups, dtm=dtm)
     mean, std, valid = window_mean_std(raw, size=config.window, min_valid=config.min_valid)
     parts = [mean, std]
     all_names = [f"{n}_mean" for n in names] + [f"{n}_std" for n in names]

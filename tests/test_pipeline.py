@@ -1,0 +1,49 @@
+"""The classify tool chain on a synthetic survey: strips equal the whole-grid run."""
+
+import numpy as np
+import pytest
+
+from aerialmap.classify.context import ModelConfig, train_cell_model
+from aerialmap.classify.labels import labels_from_point_classes
+from aerialmap.classify.mlp import MLPConfig
+from aerialmap.features.stack import FeatureConfig, compute_features
+from aerialmap.grid import Grid
+from aerialmap.pipeline import classify_cloud, classify_cloud_strips, model_halo_m
+from aerialmap.synth.aerial import SurveyConfig, make_survey
+
+
+@pytest.fixture(scope="module")
+def survey_and_model():
+    s = make_survey(SurveyConfig(size_m=(60.0, 60.0), seed=0))
+    c = s.cloud
+    fc = FeatureConfig()
+    g = Grid.from_points(c.x, c.y, fc.cell_size, c.crs)
+    cube = compute_features(c, g, fc)
+    truth = labels_from_point_classes(c.x, c.y, s.point_class, g, 4)
+    model = train_cell_model([cube], [truth], s.class_names, feature_config=fc,
+                             config=ModelConfig(mlp=MLPConfig(hidden=(8,), steps=300, batch_per_class=16),
+                                                context_iterations=2))
+    return s, g, model
+
+
+def test_strips_equal_whole_grid(survey_and_model):
+    s, g, model = survey_and_model
+    whole_c, whole_p, cube = classify_cloud(s.cloud, model, grid=g)
+    pad = int(np.ceil(model_halo_m(model) / g.cell_size))
+    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=(g.cols + 2 * pad) * (2 * pad + 20))
+    assert res.grid == g and res.classes.shape == g.shape
+    n_strips = -(-g.rows // 20)
+    assert n_strips >= 5
+    same = res.classes == whole_c
+    assert same.mean() > 0.999
+    ok = ~np.isnan(whole_p)
+    assert np.array_equal(ok, ~np.isnan(res.probs))
+    assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
+
+
+def test_classified_map_matches_truth(survey_and_model):
+    s, g, model = survey_and_model
+    res = classify_cloud_strips(s.cloud, model, grid=g)
+    truth = labels_from_point_classes(s.cloud.x, s.cloud.y, s.point_class, g, 4)
+    m = truth >= 0
+    assert (res.classes[m] == truth[m]).mean() > 0.9  # trained on all cells: a sanity bound, not accuracy
