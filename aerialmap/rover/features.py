@@ -16,7 +16,7 @@ edges are replicated), the rover counterpart of the aerial path's neighbourhood 
 from __future__ import annotations
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 from scipy.ndimage import uniform_filter
 
 from ..config import StrictModel
@@ -39,6 +39,12 @@ class FeatureConfig(StrictModel):
     glcm_levels: int = Field(default=16, ge=2, le=64)
     fs3_distances: tuple[int, ...] = (1, 2)
     fractal_sizes: tuple[int, ...] = (7, 9, 11)
+
+    @field_validator("features")
+    @classmethod
+    def _known_sets(cls, v: str) -> str:
+        parse_features(v)
+        return v
 
     def sets(self) -> list[str]:
         """The feature sets named by ``features`` (``all`` or a ``+``-joined list such as ``fs1+color``)."""
