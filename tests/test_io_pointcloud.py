@@ -95,3 +95,22 @@ def test_bad_files_give_clear_errors(tmp_path):
         x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs="EPSG:2154"))
     with pytest.raises(PointCloudError, match="holds no points"):
         read_points(zero)
+
+
+def test_streaming_binning_keeps_every_point_whatever_the_chunks(tmp_path):
+    from aerialmap.binning import accumulate_cells, bin_file
+    from aerialmap.grid import Grid
+
+    c = _cloud(7000, seed=5)
+    p = write_las(tmp_path / "a.laz", c)
+    s1 = bin_file(p, cell_size=0.5, chunk_size=999)
+    s2 = bin_file(p, cell_size=0.5, chunk_size=10**6)
+    assert s1.count.sum() == 7000 == read_info(p).count
+    assert np.array_equal(s1.count, s2.count) and np.allclose(s1.zmean, s2.zmean, equal_nan=True)
+    g = Grid.from_points(c.x, c.y, 0.5)
+    full = accumulate_cells([c], g)
+    assert full.count.sum() == 7000
+    i = np.argmax(full.count)
+    r, col = np.unravel_index(i, g.shape)
+    inside = g.flat_index(c.x, c.y) == i
+    assert full.zmax[r, col] == c.z[inside].max() and full.zmin[r, col] == c.z[inside].min()
