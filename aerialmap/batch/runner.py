@@ -462,9 +462,11 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
         vehicle = load_vehicle(cfg.vehicle)
         las = None
         if write_las:
+            from ..classes import load_class_list
             from ..classify.context import CellModel
 
-            codes = tile_codes(CellModel.load(model_path).class_names, cfg.pipeline_config().class_list())
+            lists = [cfg.pipeline_config().class_list(), load_class_list("asprs"), load_class_list("default")]
+            codes = tile_codes(CellModel.load(model_path).class_names, lists)
             o = cfg.output
 
             def las(name: str) -> LasSpec:

@@ -246,8 +246,21 @@ def _run(task: TileTask, rec: TileRecord) -> None:
     write_json_atomic(Path(task.out_dir) / SIDECAR, {"key": task.key, "record": rec.to_dict()})
 
 
-def tile_codes(class_names: list[str], class_list) -> tuple[int, ...]:
-    """ASPRS code of each model class through the job's class list (1 when the list has no code for it)."""
-    names = class_list.names
-    return tuple(class_list.asprs_code(names.index(n)) if n in names else 1 for n in class_names)
+def tile_codes(class_names: list[str], class_lists: list) -> tuple[int, ...]:
+    """ASPRS code of each model class: from the first class list that names it and gives it codes.
+
+    A class no list maps gets 1 (unclassified), with a warning.
+    """
+    codes = []
+    for n in class_names:
+        code = None
+        for cl in class_lists:
+            if n in cl.names and cl.classes[cl.names.index(n)].asprs:
+                code = cl.asprs_code(cl.names.index(n))
+                break
+        if code is None:
+            log.warning("class '%s' has no ASPRS code in the class lists; its points are written as 1", n)
+            code = 1
+        codes.append(code)
+    return tuple(codes)
 
