@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -46,6 +47,8 @@ log = logging.getLogger(__name__)
 TileFunction = Callable[[TileTask], dict]
 
 SCHEDULER_ENV = "AERIALMAP_SCHEDULER"
+# temporary names of aerialmap.util.atomic_path: ".<name>.<8 random chars>.part<suffix>"
+_PARTIAL = re.compile(r"\..+\.[A-Za-z0-9_]{8}\.part(\.[A-Za-z0-9]+)?")
 
 
 def default_scheduler(configured: str | None = None) -> str:
@@ -99,7 +102,7 @@ def remove_partial_files(root: Path) -> int:
     if not root.is_dir():
         return 0
     for p in root.rglob(".*.part*"):
-        if p.is_file():
+        if p.is_file() and _PARTIAL.fullmatch(p.name):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
                 n += 1
