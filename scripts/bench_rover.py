@@ -66,7 +66,9 @@ def bench_ai4mars(data: Path) -> dict:
                     if target == "navigable" and clf != "kmeans":
                         continue
                     t = time.perf_counter()
-                    model = fit_classifier(tr.X[:, cols], ytr, classifier=clf, classes=tgt.names, seed=0)
+                    model = fit_classifier(
+                        tr.X[:, cols], ytr, classifier=clf, classes=tgt.names, seed=0, groups=tr.image
+                    )
                     m, _ = evaluate_windows(model, te.X[:, cols], yte, tgt)
                     rows.append(
                         {
@@ -87,9 +89,7 @@ def bench_ai4mars(data: Path) -> dict:
         "train_images": len(train),
         "test_images": len(test),
         "feature_seconds": round(t_feat, 2),
-        "train_windows": int(
-            (map_truth(tr.y, make_target(ls, classes=["soil", "bedrock", "sand"])) >= 0).sum()
-        ),
+        "train_windows": int((map_truth(tr.y, make_target(ls, classes=["soil", "bedrock", "sand"])) >= 0).sum()),
         "test_counts": {n: int((te.y == i).sum()) for i, n in enumerate(ls.names)},
         "rows": rows,
     }

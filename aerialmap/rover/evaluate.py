@@ -102,12 +102,27 @@ def load_windows(pairs: list[tuple[Path, Path]], labels: LabelSet, features: Fea
     return WindowData(np.concatenate(Xs), np.concatenate(ys), np.concatenate(ids), names)
 
 
-def fit_classifier(X: np.ndarray, y: np.ndarray, *, classifier: str, classes: list[str], seed: int = 0):
-    """Fit a classifier on target-index labels (``-1`` rows are unlabelled: only k-means uses them)."""
+def fit_classifier(
+    X: np.ndarray,
+    y: np.ndarray,
+    *,
+    classifier: str,
+    classes: list[str],
+    seed: int = 0,
+    groups: np.ndarray | None = None,
+):
+    """Fit a classifier on target-index labels (``-1`` rows are unlabelled: only k-means uses them).
+
+    ``groups`` (the image of each window) makes the SVM's cross-validation folds image-wise.
+    """
     keep = y != EXCLUDED
+    if groups is not None:
+        groups = np.asarray(groups)[keep]
     Xf, yf = X[keep], y[keep]
     if classifier != "kmeans":
-        Xf, yf = Xf[yf >= 0], yf[yf >= 0]
+        lab = yf >= 0
+        Xf, yf = Xf[lab], yf[lab]
+        groups = None if groups is None else groups[lab]
     present = np.unique(yf[yf >= 0])
     if present.size < 2:
         raise LabelError(
@@ -115,6 +130,8 @@ def fit_classifier(X: np.ndarray, y: np.ndarray, *, classifier: str, classes: li
             f"classes (check the masks, --classes and --window)"
         )
     model = make_classifier(classifier, classes, seed=seed)
+    if classifier == "svm" and groups is not None:
+        return model.fit(Xf, yf, groups=groups)
     return model.fit(Xf, yf)
 
 
@@ -190,7 +207,7 @@ def evaluate_pairs(
         int((ytr >= 0).sum()),
         int((yte >= 0).sum()),
     )
-    model = fit_classifier(train.X, ytr, classifier=classifier, classes=tgt.names, seed=seed)
+    model = fit_classifier(train.X, ytr, classifier=classifier, classes=tgt.names, seed=seed, groups=train.image)
     metrics, proba = evaluate_windows(model, test.X, yte, tgt)
     metrics.update(
         {
@@ -387,7 +404,5 @@ def classify_tool(
         )
         frac = {n: round(float(np.mean(cls == i)), 4) for i, n in enumerate(rm.class_names)}
         results.append({"image": str(p), "grid": grid.to_dict(), "class_fractions": frac, "route": route})
-    write_json_atomic(
-        outp / "summary.json", {"model": str(model), "vehicle": profile.name, "images": results}
-    )
+    write_json_atomic(outp / "summary.json", {"model": str(model), "vehicle": profile.name, "images": results})
     return results

@@ -74,7 +74,7 @@ class RoverModel:
         from .. import __version__
 
         params = {}
-        for key in ("best_params_", "cv_score_", "n_iter_"):
+        for key in ("best_params_", "cv_score_", "grouped_cv_", "n_iter_"):
             if hasattr(self.classifier, key):
                 params[key.rstrip("_")] = getattr(self.classifier, key)
         return {

@@ -79,10 +79,25 @@ class SVMClassifier:
         return grid
 
     @single_threaded
-    def fit(self, X: np.ndarray, y: np.ndarray) -> SVMClassifier:
-        """Grid search, then refit on every labelled row (rows with ``y < 0`` are ignored)."""
+    def fit(self, X: np.ndarray, y: np.ndarray, *, groups: np.ndarray | None = None) -> SVMClassifier:
+        """Grid search, then refit on every labelled row (rows with ``y < 0`` are ignored).
+
+        Parameters
+        ----------
+        X : (n, d) array
+        y : (n,) int array
+        groups : (n,) array, optional
+            Group of each row (e.g. the image a window comes from). With at least ``folds`` groups the grid
+            search folds keep groups together (``StratifiedGroupKFold``), so that neighbouring windows of one
+            image never sit on both sides of a fold and the cross-validated score is not optimistic.
+        """
         from sklearn.calibration import CalibratedClassifierCV
-        from sklearn.model_selection import GridSearchCV, StratifiedKFold, train_test_split
+        from sklearn.model_selection import (
+            GridSearchCV,
+            StratifiedGroupKFold,
+            StratifiedKFold,
+            train_test_split,
+        )
         from sklearn.pipeline import Pipeline
         from sklearn.preprocessing import StandardScaler
         from sklearn.svm import SVC
@@ -91,6 +106,7 @@ class SVMClassifier:
         y = np.asarray(y, dtype=np.int64)
         keep = y >= 0
         X, y = X[keep], y[keep]
+        g = None if groups is None else np.asarray(groups)[keep]
         counts = np.bincount(y, minlength=len(self.classes_))
         if (counts[np.unique(y)] < self.folds).any() or len(np.unique(y)) < 2:
             raise LabelError(
@@ -98,16 +114,20 @@ class SVMClassifier:
                 f"counts per class: {dict(zip(self.classes_, counts.tolist(), strict=True))}"
             )
         self.present_ = np.unique(y)
-        Xs, ys = X, y
+        Xs, ys, gs = X, y, g
         if len(X) > self.max_search_rows:
-            Xs, _, ys, _ = train_test_split(
-                X, y, train_size=self.max_search_rows, stratify=y, random_state=self.seed
+            sub, _ = train_test_split(
+                np.arange(len(y)), train_size=self.max_search_rows, stratify=y, random_state=self.seed
             )
-        pipe = Pipeline(
-            [("scale", StandardScaler()), ("svc", SVC(class_weight=self.class_weight, cache_size=500))]
-        )
-        cv = StratifiedKFold(n_splits=self.folds, shuffle=True, random_state=self.seed)
-        search = GridSearchCV(pipe, self._grid(), cv=cv, scoring="balanced_accuracy", n_jobs=1).fit(Xs, ys)
+            Xs, ys, gs = X[sub], y[sub], (None if g is None else g[sub])
+        pipe = Pipeline([("scale", StandardScaler()), ("svc", SVC(class_weight=self.class_weight, cache_size=500))])
+        self.grouped_cv_ = gs is not None and len(np.unique(gs)) >= self.folds
+        if self.grouped_cv_:
+            cv = StratifiedGroupKFold(n_splits=self.folds, shuffle=True, random_state=self.seed)
+        else:
+            cv = StratifiedKFold(n_splits=self.folds, shuffle=True, random_state=self.seed)
+        search = GridSearchCV(pipe, self._grid(), cv=cv, scoring="balanced_accuracy", n_jobs=1)
+        search.fit(Xs, ys, groups=gs if self.grouped_cv_ else None)
         self.best_params_ = {k.removeprefix("svc__"): v for k, v in search.best_params_.items()}
         self.cv_score_ = float(search.best_score_)
         log.info("SVM: best %s (cv balanced accuracy %.3f)", self.best_params_, self.cv_score_)
