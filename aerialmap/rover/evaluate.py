@@ -310,7 +310,10 @@ def plan_on_grid(
     """
     from scipy.ndimage import label
 
-    from ..plan.registry import get_planner
+    try:
+        from ..plan.registry import get_planner
+    except ImportError:  # the planning package is optional for classification
+        return {"planner": planner, "error": "aerialmap.plan is not installed; no route planned"}
 
     rows, cols = cost.shape
     s0 = start if start is not None else (rows - 1, cols // 2)
