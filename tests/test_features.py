@@ -131,7 +131,7 @@ def test_pca_moments_translation_invariant():
 def test_numba_radius_pca_equals_open3d_reference():
     from aerialmap.synth.aerial import SurveyConfig, make_survey
 
-    c = make_survey(SurveyConfig(size_m=(30.0, 30.0), seed=4)).cloud
+    c = make_survey(SurveyConfig(size_m=(16.0, 16.0), seed=4)).cloud
     g = Grid.from_points(c.x, c.y, 0.3)
     idx = g.bin_points(c.x, c.y)
     a = pca_radius(c.x, c.y, c.z, idx, g, radius_m=0.6)

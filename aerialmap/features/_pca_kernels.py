@@ -7,6 +7,11 @@ import math
 import numba as nb
 import numpy as np
 
+# numba tries TBB first and warns when the installed TBB is too old; OpenMP and workqueue need no extra
+# library. Only the order of preference changes (a user's NUMBA_THREADING_LAYER still wins).
+if nb.config.THREADING_LAYER == "default":
+    nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
 
 @nb.njit(cache=True)
 def counting_sort(idx: np.ndarray, n_cells: int):

@@ -64,8 +64,7 @@ def cost_preview(path, cost: np.ndarray, *, title: str = "cost", paths: list[np.
     import matplotlib.colors as mcolors
 
     finite = np.where(np.isfinite(cost), cost, np.nan)
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_bad("white")
+    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
     fig, ax = plt.subplots(figsize=(7, 6))
     vmax = np.nanmax(finite) if np.isfinite(finite).any() else 1.0
     im = ax.imshow(finite, cmap=cmap, interpolation="nearest", vmin=0, vmax=vmax)
