@@ -11,8 +11,9 @@ points per second of the whole job (index, tiles, mosaics) and per stage (summed
 are printed, with the ratio to the first worker count as the baseline of the same process.
 
 Memory: surveys of 4 and of 16 tiles of ``--tile-points`` points each are run by ``scheduler: sync`` in a
-fresh child process; its peak RSS (``ru_maxrss``) shows whether memory grows with the survey (it must not:
-a tile is read with its halo by bounding box, nothing survey-wide is held).
+fresh child process; its peak RSS (``VmHWM``), against the peak of a warm-up job on a small cut (imports,
+model, numba compilation), shows whether memory grows with the survey (it must not: a tile is read with its
+halo by bounding box, nothing survey-wide is held).
 """
 
 from __future__ import annotations
@@ -109,17 +110,41 @@ def throughput(args) -> list[dict]:
     return rows
 
 
+def peak_rss_kib() -> int:
+    """Peak resident memory of this process (``VmHWM``: reset by exec, unlike ``ru_maxrss``, which a child
+    inherits from the parent that forked it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def child_memory(cfg_path: str) -> None:
     """Run one job in this (fresh) process with the sync scheduler; print its peak RSS as JSON."""
     from aerialmap.batch.config import JobConfig
     from aerialmap.batch.runner import run_job
 
     cfg = JobConfig.model_validate(json.loads(Path(cfg_path).read_text()))
+    # warm-up on a small cut of the first tile: imports, model, numba compilation (a fixed cost, not a
+    # per-tile one); its peak is the baseline the real job's peak is compared with
+    from aerialmap.io.pointcloud import read_info, read_points, write_las
+
+    first = cfg.tile_paths()[0]
+    b = read_info(first).bounds
+    small = write_las(Path(cfg.output.dir) / "warmup" / "small.laz",
+                      read_points(first, bbox=(b[0], b[1], b[0] + 20.0, b[1] + 20.0)), point_format=7)
+    run_job(cfg.model_copy(update={"tiles": str(small), "output": cfg.output.model_copy(
+        update={"dir": Path(cfg.output.dir) / "warmup" / "out"})}), force=True)
+    base_kib = peak_rss_kib()
     t0 = time.perf_counter()
     rep = run_job(cfg, force=True)
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kib = peak_rss_kib()
     print(json.dumps({"ok": rep.ok, "seconds": round(time.perf_counter() - t0, 2),
-                      "points": rep.points_processed(), "peak_rss_mb": round(peak_kib / 1024, 1),
+                      "points": rep.points_processed(), "baseline_rss_mb": round(base_kib / 1024, 1),
+                      "peak_rss_mb": round(peak_kib / 1024, 1),
                       "largest_tile_with_halo_points": max(t.halo_points for t in rep.tiles)}))
 
 
