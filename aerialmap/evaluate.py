@@ -61,6 +61,7 @@ def block_split(labels: np.ndarray, valid: np.ndarray, cell_size: float, grid_co
     order = rng.permutation(n_blocks)
     chosen = np.zeros(n_blocks, dtype=bool)
     class_tot = per.sum(axis=0)
+    target = split.train_fraction * total
     # stratified by class, rarest first: random blocks holding the class until it has about
     # ``train_fraction`` of its own cells (at least one block), so rare classes are represented too
     for k in np.argsort(class_tot):
@@ -68,11 +69,11 @@ def block_split(labels: np.ndarray, valid: np.ndarray, cell_size: float, grid_co
             continue
         need = max(1.0, split.train_fraction * class_tot[k])
         for b in order[per[order, k] > 0]:
-            if per[chosen, k].sum() >= need:
+            have = per[chosen, k].sum()
+            if have >= need or (have > 0 and per[chosen].sum() >= target):
                 break
             if not chosen[b]:
                 chosen[b] = True
-    target = split.train_fraction * total
     for b in order:
         if per[chosen].sum() >= target:
             break

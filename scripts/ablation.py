@@ -21,9 +21,9 @@ VARIANTS = {
     "elevation only": {"features": "height"},
     "colour only": {"features": "color"},
     "reflectance only": {"features": "intensity"},
-    "wide preset (2x32 tanh, Adam)": {"preset": "wide"},
-    "paper features (window stats only, no returns)": {"features": "height,color,intensity,pca", "local_window": 0},
-    "PCA by cell moments (fast, 2.5-D)": {"pca_method": "moments"},
+    "wide preset (2x32 tanh; Adam)": {"preset": "wide"},
+    "paper features (window stats only; no returns)": {"features": "height,color,intensity,pca", "local_window": 0},
+    "PCA by cell moments (fast; 2.5-D)": {"pca_method": "moments"},
 }
 
 
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="../shared/data/lidar")
     ap.add_argument("--out", default="out/ablation")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variant names")
     a = ap.parse_args(argv)
     data = Path(a.data)
     files = sorted((data / "ign_tiles").glob("*.laz")) + [data / "other" / "870000_6618000.subset.50mx100m.las"]
