@@ -56,9 +56,18 @@ class Scaling:
         hi = np.where(flat, lo + 1.0, hi)
         return cls(lo.astype(np.float64), hi.astype(np.float64))
 
-    def apply(self, X: np.ndarray) -> np.ndarray:
-        out = (2.0 * (X - self.lo) / (self.hi - self.lo) - 1.0).astype(np.float32)
-        return np.clip(out, -1.0, 1.0, out=out)
+    def apply(self, X: np.ndarray, *, chunk: int = 65536) -> np.ndarray:
+        """Scaled copy of ``X`` (float32), computed in row chunks: small temporaries stay in cache and in
+        already-mapped memory, which matters more than the arithmetic for large maps."""
+        out = np.empty(X.shape, dtype=np.float32)
+        scale = (2.0 / (self.hi - self.lo)).astype(np.float32)
+        shift = (-2.0 * self.lo / (self.hi - self.lo) - 1.0).astype(np.float32)
+        for s in range(0, X.shape[0], chunk):
+            o = out[s:s + chunk]
+            np.multiply(X[s:s + chunk], scale, out=o, casting="unsafe")
+            o += shift
+            np.clip(o, -1.0, 1.0, out=o)
+        return out
 
 
 @dataclass
@@ -162,22 +171,30 @@ def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.n
     return (2.0 * ctx - 1.0).astype(np.float32)
 
 
-def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = False):
+def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = False, chunk: int = 65536):
+    """Run every network of the chain over the valid cells, chunk by chunk (bounded temporaries)."""
     valid = cube.valid
     sel = np.nonzero(valid.ravel())[0]
-    base = model.scaling.apply(cube.values.reshape(-1, cube.n_features)[sel])
+    flat = cube.values.reshape(-1, cube.n_features)
     k = model.n_classes
     rows, cols = cube.grid.shape
+    nf = cube.n_features
     results = []
     probs = None
     for it, state in enumerate(model.networks):
-        if it == 0:
-            X = base
-        else:
-            ctx = _context_features(probs, valid & cube.has_points, model.context_window).reshape(-1, k)[sel]
-            X = np.concatenate([base, ctx], axis=1)
-        net = network_from_state(state, X.shape[1], k, model.mlp)
-        p = predict_proba(net, X)
+        ctx = None
+        if it > 0:
+            ctx = _context_features(probs, valid & cube.has_points, model.context_window).reshape(-1, k)
+        net = network_from_state(state, nf + (k if it else 0), k, model.mlp)
+        p = np.empty((sel.size, k), dtype=np.float32)
+        xb = np.empty((min(chunk, sel.size), nf + (k if it else 0)), dtype=np.float32)
+        for s in range(0, sel.size, chunk):
+            idx = sel[s:s + chunk]
+            x = xb[:idx.size]
+            x[:, :nf] = model.scaling.apply(flat[idx])
+            if ctx is not None:
+                x[:, nf:] = ctx[idx]
+            p[s:s + idx.size] = predict_proba(net, x)
         probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
         probs[sel] = p
         probs = probs.reshape(rows, cols, k)
