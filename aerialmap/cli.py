@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     warnings.showwarning = _showwarning
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, standalone_mode=False)
     except AerialmapError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
             err.show()
             return err.exit_code
         raise
-    return 0
+    # outside standalone mode click returns a typer.Exit's code instead of raising it
+    return int(rv) if isinstance(rv, int) else 0
 
 
 if __name__ == "__main__":

@@ -22,6 +22,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp = Path(tmp_name)
     try:
         yield tmp
+        # mkstemp creates 0600 files; give the result the usual permissions of a new file
+        os.chmod(tmp, 0o644)
         os.replace(tmp, final)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
