@@ -63,17 +63,15 @@ def measure(path: str, model_path: str) -> dict:
     """Run every stage on one file in this process; returns the per-stage table and the classify figures."""
     import numpy as np
 
-    from aerialmap.classify.context import CellModel, train_cell_model
-    from aerialmap.classify.labels import labels_from_asprs
     from aerialmap.classes import load_class_list
+    from aerialmap.classify.context import train_cell_model
+    from aerialmap.classify.labels import labels_from_asprs
     from aerialmap.features import ground as gr
     from aerialmap.features.geometry import pca_radius
     from aerialmap.features.stack import FeatureConfig, compute_features, raw_cell_features
     from aerialmap.features.window import window_mean_std
     from aerialmap.grid import Grid
     from aerialmap.io.pointcloud import read_points
-    from aerialmap.pipeline import classify_tool
-
     sampler = PeakSampler()
     rows = []
 
@@ -93,7 +91,6 @@ def measure(path: str, model_path: str) -> dict:
     stage("pca", lambda: pca_radius(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m))
     raw, names, _, _ = raw_cell_features(cloud, grid, cfg, dtm=dtm)
     stage("windows", lambda: window_mean_std(raw, size=cfg.window, min_valid=cfg.min_valid))
-    del raw
     cube = compute_features(cloud, grid, cfg)
     classes = load_class_list("asprs")
     lab = labels_from_asprs(cloud.x, cloud.y, cloud.classification, grid, classes)
@@ -109,7 +106,6 @@ def measure(path: str, model_path: str) -> dict:
                                                     feature_config=cfg))
     stage("classify", lambda: model.predict_cube(cube))
     model.save(model_path)
-    del cube, cloud, idx, dtm
     sampler.stop()
     return {"points": n, "rows": [(name, dt, peak) for name, dt, peak in rows]}
 
