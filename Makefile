@@ -32,6 +32,7 @@ demo: $(STAMP)
 	$(BIN)/aerialmap demo --out out/demo
 
 test: $(STAMP) $(VENV)/.browser
+	$(BIN)/ruff check aerialmap tests scripts
 	$(BIN)/python -m pytest -q -n 2 --timeout 600 tests
 
 lint: $(STAMP)
