@@ -83,8 +83,11 @@ def check_time_limit_stops_the_plan_and_the_service_recovers(url: str) -> None:
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     before = httpx.get(f"{url}/healthz").json()["restarts"]
+    # OMPL's anytime planners use their whole 1 s per leg: two legs always overrun the 1 s request limit,
+    # however fast the machine is
     r = httpx.post(f"{url}/v1/plan", headers=auth(), timeout=120, json={
-        "map": "large", "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 999, 999), xy(LARGE, 0, 999)]})
+        "map": "large", "planner": "ompl",
+        "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 999, 999), xy(LARGE, 0, 999)]})
     assert r.status_code == 503, r.text
     assert r.json()["error"] == "plan_timeout" and "1 s limit" in r.json()["message"]
     # the session lived on the worker that was replaced
