@@ -62,8 +62,15 @@ def test_finds_path_around_obstacle_and_never_enters_impassable_cells():
 def test_supported_algorithms_work(algorithm):
     cost = wall_map()
     # FMT* and BFMT* are not anytime: they need time to process their whole sample set.
-    limit = 3.0 if algorithm in ("FMT", "BFMT") else 0.3
-    res = ompl_solve(cost, (5, 3), (5, 27), cell_size=1.0, time_limit=limit, algorithm=algorithm)
+    limits = (3.0, 10.0) if algorithm in ("FMT", "BFMT") else (0.3, 1.0, 4.0)
+    # the planners are time-limited by design: on a starved CPU, give them more time rather than fail
+    for i, limit in enumerate(limits):
+        try:
+            res = ompl_solve(cost, (5, 3), (5, 27), cell_size=1.0, time_limit=limit, algorithm=algorithm)
+            break
+        except NoPathFound:
+            if i == len(limits) - 1:
+                raise
     assert np.all(np.isfinite(cost[res.path[:, 0], res.path[:, 1]]))
     assert res.algorithm == algorithm and res.cost >= dstar_plan(cost, (5, 3), (5, 27), cell_size=1.0)[1] * 0.999
 

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NoPathFound
 from . import _kernels
 
 __all__ = ["prepare_cost", "check_cell", "check_cell_size", "path_cost", "path_length", "is_passable"]
@@ -56,6 +56,17 @@ def check_cell(cell, shape: tuple[int, int], what: str) -> tuple[int, int]:
     if not (0 <= r < shape[0] and 0 <= c < shape[1]):
         raise InputError(f"{what} {(r, c)} is outside the {shape[0]}x{shape[1]} cost map")
     return r, c
+
+
+def check_endpoints(cost: np.ndarray, start, goal) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Validated ``(start, goal)`` cells of a prepared cost array; NoPathFound if either is impassable."""
+    sr, sc = check_cell(start, cost.shape, "start")
+    gr, gc = check_cell(goal, cost.shape, "goal")
+    if not np.isfinite(cost[sr, sc]):
+        raise NoPathFound(f"start cell {(sr, sc)} is impassable; start from a passable cell")
+    if not np.isfinite(cost[gr, gc]):
+        raise NoPathFound(f"goal cell {(gr, gc)} is impassable; choose a passable goal")
+    return (sr, sc), (gr, gc)
 
 
 def is_passable(cost: np.ndarray, cell: tuple[int, int]) -> bool:

@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import ConfigError, NoPathFound
-from .graph import check_cell, check_cell_size, path_cost, prepare_cost
+from .graph import check_cell_size, check_endpoints, path_cost, prepare_cost
 
 log = logging.getLogger(__name__)
 
@@ -261,12 +261,7 @@ def ompl_solve(cost: np.ndarray, start, goal, *, cell_size: float, time_limit: f
     c = prepare_cost(cost)
     s = check_cell_size(cell_size)
     rows, cols = c.shape
-    sr, sc = check_cell(start, c.shape, "start")
-    gr, gc = check_cell(goal, c.shape, "goal")
-    if not np.isfinite(c[sr, sc]):
-        raise NoPathFound(f"start cell {(sr, sc)} is impassable; start from a passable cell")
-    if not np.isfinite(c[gr, gc]):
-        raise NoPathFound(f"goal cell {(gr, gc)} is impassable; choose a passable goal")
+    (sr, sc), (gr, gc) = check_endpoints(c, start, goal)
     finite = c[np.isfinite(c)]
     cmin = float(finite.min())
     ou.setLogLevel(ou.LOG_WARN if log.isEnabledFor(logging.DEBUG) else ou.LOG_NONE)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import NoPathFound
 from . import _kernels
-from .graph import check_cell, check_cell_size, prepare_cost
+from .graph import check_cell, check_cell_size, check_endpoints, prepare_cost
 
 __all__ = ["wavefront_plan", "wavefront_values"]
 
@@ -74,12 +74,7 @@ def wavefront_plan(cost: np.ndarray, start, goal, *, cell_size: float,
     c = prepare_cost(cost)
     s = check_cell_size(cell_size)
     rows, cols = c.shape
-    sr, sc = check_cell(start, c.shape, "start")
-    gr, gc = check_cell(goal, c.shape, "goal")
-    if not np.isfinite(c[sr, sc]):
-        raise NoPathFound(f"start cell {(sr, sc)} is impassable; start from a passable cell")
-    if not np.isfinite(c[gr, gc]):
-        raise NoPathFound(f"goal cell {(gr, gc)} is impassable; choose a passable goal")
+    (sr, sc), (gr, gc) = check_endpoints(c, start, goal)
     flat_c = c.ravel()
     dist, hops = _kernels.wavefront_fill(flat_c, rows, cols, s, gr * cols + gc, weighted)
     flat = _kernels.wavefront_descend(rows, cols, dist, hops, sr * cols + sc, gr * cols + gc)
