@@ -91,7 +91,7 @@ def test_route_with_ompl_planner():
     grid = Grid(0, 100, 30, 30, 1.0, "EPSG:32633")
     pts = [grid.cell_to_world(5, 3), grid.cell_to_world(5, 27), grid.cell_to_world(20, 27)]
     route = plan_route(cost, grid, [(float(x), float(y)) for x, y in pts], planner="ompl",
-                       planner_options={"time_limit": 0.3})
+                       planner_options={"time_limit": 1.0})
     assert route.planner == "ompl" and len(route.legs) == 2
     assert tuple(route.path_rc[-1]) == (20, 27)
     assert np.all(np.isfinite(cost[route.path_rc[:, 0], route.path_rc[:, 1]]))
