@@ -78,6 +78,8 @@ class FeatureCube:
 
     def select(self, names: list[str]) -> FeatureCube:
         """The cube with only the named features, in that order."""
+        if list(names) == self.names:
+            return self
         missing = [n for n in names if n not in self.names]
         if missing:
             raise InputError(f"features {missing} are not available in this data (it has {self.names})")
@@ -193,17 +195,22 @@ def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
     if abs(grid.cell_size - config.cell_size) > 1e-9:
         raise InputError(f"grid cell size {grid.cell_size} differs from the configured {config.cell_size}")
     raw, names, cnt, dtm = raw_cell_features(cloud, grid, config, groups=groups, dtm=dtm)
-    mean, std, valid = window_mean_std(raw, size=config.window, min_valid=config.min_valid)
-    parts = [mean, std]
+    nf = len(names)
+    local = bool(config.local_window) and config.local_window < config.window
+    values = np.empty(raw.shape[:2] + ((3 if local else 2) * nf,), dtype=np.float32)
+    mean, _, valid = window_mean_std(raw, size=config.window, min_valid=config.min_valid,
+                                     out_mean=values[:, :, :nf], out_std=values[:, :, nf:2 * nf])
     all_names = [f"{n}_mean" for n in names] + [f"{n}_std" for n in names]
-    if config.local_window and config.local_window < config.window:
+    if local:
         # a finer scale keeps class edges sharp; where its window is empty it falls back to the wide mean
-        local, _, _ = window_mean_std(raw, size=config.local_window, min_valid=1)
-        parts.append(np.where(np.isnan(local), mean, local))
+        if config.local_window == 1:
+            # the cell's own values (no filtering needed), where the cell has every channel
+            fine = np.where(np.isnan(raw).any(axis=2, keepdims=True), np.float32(np.nan), raw)
+        else:
+            fine, _, _ = window_mean_std(raw, size=config.local_window, min_valid=1)
+        np.copyto(values[:, :, 2 * nf:], np.where(np.isnan(fine), mean, fine))
         suffix = "cell" if config.local_window == 1 else f"mean{config.local_window}"
         all_names += [f"{n}_{suffix}" for n in names]
     del raw
-    values = np.concatenate(parts, axis=2)
-    del parts, mean, std
     used = tuple(g for g in ALL_GROUPS if any(c in names for c in GROUP_CHANNELS[g]))
     return FeatureCube(grid, values, valid, all_names, cnt > 0, dtm, used)

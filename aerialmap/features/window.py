@@ -8,7 +8,8 @@ from scipy import ndimage
 from ..errors import InputError
 
 
-def window_mean_std(raw: np.ndarray, *, size: int = 5, min_valid: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def window_mean_std(raw: np.ndarray, *, size: int = 5, min_valid: int = 3, out_mean: np.ndarray | None = None,
+                    out_std: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean and standard deviation of each feature over the ``size`` x ``size`` window of valid cells.
 
     Parameters
@@ -35,8 +36,9 @@ def window_mean_std(raw: np.ndarray, *, size: int = 5, min_valid: int = 3) -> tu
     cell_ok = have.all(axis=2)
     cnt_all = ndimage.uniform_filter(cell_ok.astype(np.float64), size=size, mode="constant") * (size * size)
     valid = np.rint(cnt_all) >= min_valid
-    mean = np.full(raw.shape, np.nan, dtype=np.float32)
-    std = np.full(raw.shape, np.nan, dtype=np.float32)
+    # outputs may be views into a larger feature cube (no copy when assembling it)
+    mean = np.empty(raw.shape, dtype=np.float32) if out_mean is None else out_mean
+    std = np.empty(raw.shape, dtype=np.float32) if out_std is None else out_std
     area = float(size * size)
     for f in range(nf):
         h = have[:, :, f]
