@@ -32,6 +32,10 @@ def _root(verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="Mo
     if verbose < 2:
         # laspy logs decoding failures that aerialmap reports itself as one clear error line
         logging.getLogger("laspy").setLevel(logging.CRITICAL)
+        # dask's scheduler and workers log every start and stop at INFO through their own handlers
+        for name in ("distributed", "distributed.scheduler", "distributed.worker", "distributed.nanny",
+                     "distributed.core", "distributed.http.proxy"):
+            logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def _register_all() -> None:
