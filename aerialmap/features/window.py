@@ -40,15 +40,24 @@ def window_mean_std(raw: np.ndarray, *, size: int = 5, min_valid: int = 3, out_m
     mean = np.empty(raw.shape, dtype=np.float32) if out_mean is None else out_mean
     std = np.empty(raw.shape, dtype=np.float32) if out_std is None else out_std
     area = float(size * size)
+    counts: list[tuple[np.ndarray, np.ndarray]] = []  # window counts per distinct data mask (usually 1-2)
     for f in range(nf):
         h = have[:, :, f]
+        c = next((cc for hh, cc in counts if np.array_equal(hh, h)), None)
+        if c is None:
+            cnt = np.rint(ndimage.uniform_filter(h.astype(np.float64), size=size, mode="constant") * area)
+            c = np.where(cnt > 0, cnt, 1.0)
+            counts.append((h, c))
         v = np.where(h, raw[:, :, f], 0.0).astype(np.float64)
-        cnt = np.rint(ndimage.uniform_filter(h.astype(np.float64), size=size, mode="constant") * area)
-        s1 = ndimage.uniform_filter(v, size=size, mode="constant") * area
-        s2 = ndimage.uniform_filter(v * v, size=size, mode="constant") * area
-        c = np.where(cnt > 0, cnt, 1.0)
-        mu = s1 / c
-        var = np.clip(s2 / c - mu * mu, 0.0, None)
+        mu = ndimage.uniform_filter(v, size=size, mode="constant")
+        mu *= area
+        mu /= c
+        np.multiply(v, v, out=v)
+        var = ndimage.uniform_filter(v, size=size, mode="constant")
+        var *= area
+        var /= c
+        var -= mu * mu
+        np.clip(var, 0.0, None, out=var)
         mean[:, :, f] = np.where(valid, mu, np.nan)
         std[:, :, f] = np.where(valid, np.sqrt(var), np.nan)
     return mean, std, valid
