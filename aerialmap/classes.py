@@ -17,7 +17,32 @@ class ClassDef(StrictModel):
     asprs: list[int] = Field(default_factory=list)
 
 
-class ClassList(StrictModel):
+class NamedClasses:
+    """Mixin of class lists (aerial ``ClassList``, rover ``LabelSet``): names, colours, name -> index."""
+
+    name: str
+    classes: list
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    @property
+    def colors(self) -> list[str]:
+        return [c.color for c in self.classes]
+
+    def _where(self) -> str:
+        return ""
+
+    def index(self, name: str) -> int:
+        """Index of a class, or :class:`ConfigError` listing the classes."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise ConfigError(f"unknown class '{name}'{self._where()}; classes are: {', '.join(self.names)}") from None
+
+
+class ClassList(NamedClasses, StrictModel):
     """An ordered class list; a class's index in it is its code in class rasters and models."""
 
     name: str = "custom"
@@ -37,20 +62,6 @@ class ClassList(StrictModel):
         if any(not 0 <= a <= 255 for a in codes):
             raise ValueError("ASPRS codes must be 0..255")
         return v
-
-    @property
-    def names(self) -> list[str]:
-        return [c.name for c in self.classes]
-
-    @property
-    def colors(self) -> list[str]:
-        return [c.color for c in self.classes]
-
-    def index(self, name: str) -> int:
-        try:
-            return self.names.index(name)
-        except ValueError:
-            raise ConfigError(f"unknown class '{name}'; classes are: {', '.join(self.names)}") from None
 
     @cached_property
     def asprs_lut(self) -> np.ndarray:

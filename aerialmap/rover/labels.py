@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
+from ..classes import NamedClasses
 from ..config import PACKAGE_CONFIGS, StrictModel, load_yaml
 from ..errors import ConfigError, InputError, LabelError, MissingPathError
 
@@ -33,7 +34,7 @@ class RoverClass(StrictModel):
     rgb: tuple[int, int, int] | None = Field(default=None, description="colour in an RGB mask")
 
 
-class LabelSet(StrictModel):
+class LabelSet(NamedClasses, StrictModel):
     """Class list of a rover data set and how its masks encode the classes."""
 
     name: str
@@ -42,24 +43,12 @@ class LabelSet(StrictModel):
     classes: list[RoverClass] = Field(min_length=2)
 
     @property
-    def names(self) -> list[str]:
-        return [c.name for c in self.classes]
-
-    @property
-    def colors(self) -> list[str]:
-        return [c.color for c in self.classes]
-
-    @property
     def navigable(self) -> np.ndarray:
         """Boolean per class: can the rover drive on it."""
         return np.array([c.navigable for c in self.classes], dtype=bool)
 
-    def index(self, name: str) -> int:
-        if name not in self.names:
-            raise ConfigError(
-                f"unknown class '{name}' in label set '{self.name}'; classes are: {', '.join(self.names)}"
-            )
-        return self.names.index(name)
+    def _where(self) -> str:
+        return f" in label set '{self.name}'"
 
 
 def load_label_set(name_or_path: str = "ai4mars") -> LabelSet:
