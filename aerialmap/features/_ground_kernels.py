@@ -102,7 +102,7 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
 @numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
-                      inv_cell: float) -> tuple[np.ndarray, np.ndarray]:
+                      inv_cell: float, below: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
 
     Parameters
@@ -113,6 +113,8 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
         Points, which of them may be ground, and their flat cell index.
     col_origin, row_origin, inv_cell : float
         Fractional cell position of a point: ``(row_origin - y * inv_cell, x * inv_cell - col_origin)``.
+    below : float
+        A point is accepted from ``below`` times the tolerance under the surface to the tolerance above it.
 
     Returns
     -------
@@ -144,7 +146,8 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
              + w11 * surface_tol[r1, c1, 0])
         t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
              + w11 * surface_tol[r1, c1, 1])
-        if abs(z[i] - s) <= t:
+        d = z[i] - s
+        if d <= t and d >= -below * t:
             j = idx[i]
             out[i] = True
             sums[j, 0] += 1.0

@@ -88,6 +88,9 @@ class GroundConfig(StrictModel):
         ``smrf``: harmonic relaxation sweeps when interpolating gaps.
     refine_passes : int
         ``smrf``: at most this many rebuilds of the surface from the ground points.
+    below_factor : float
+        ``smrf``: the final classification accepts points from this many times the tolerance below the
+        refined surface to the tolerance above it (1 is symmetric).
 
     The defaults are one set for every site (no per-site tuning), chosen on the ISPRS filter test.
     """
@@ -105,6 +108,7 @@ class GroundConfig(StrictModel):
     opening_offset_m: float = Field(0.2, ge=0)
     relax_iterations: int = Field(30, ge=0)
     refine_passes: int = Field(6, ge=0)
+    below_factor: float = Field(2.0, ge=0)
 
 
 @dataclass(frozen=True)
@@ -338,9 +342,13 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     ``(ground, dtm)``.
     """
     origins = _origins(grid)
-    for _ in range(1 + config.refine_passes):
+    for it in range(1 + config.refine_passes):
+        # the final classification also accepts points further below the refined surface: nothing but
+        # noise lies under the ground, and the low-outlier test has removed that
+        below = config.below_factor if it == config.refine_passes else 1.0
         tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
-        new, sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins)
+        new, sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins,
+                                      below)
         cnt = sums[:, 0]
         if not cnt.any():
             return new, surface
