@@ -23,7 +23,8 @@ Two methods, selected by :class:`GroundConfig` ``method``:
        surface (bilinear, slope = local gradient of the surface); the surface is rebuilt as the mean of
        the ground points per cell (moved to the cell centre along the gradient), gaps interpolated; this
        repeats ``refine_passes`` times. The surface grows
-       back over terrain the openings cut off (hill tops, embankments) but not up walls;
+       back over terrain the openings cut off (hill tops, embankments) but not up walls; the final
+       classification accepts points from ``below_factor`` times the tolerance below the surface;
     6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
 Everything runs on rasters (scipy.ndimage); per-point work is vectorised binning and bilinear sampling.
