@@ -20,7 +20,7 @@ from .classes import ClassList, load_class_list
 from .classify.context import CellModel, ModelConfig, train_cell_model
 from .classify.labels import labels_from_asprs, labels_from_polygons, labels_from_raster
 from .config import StrictModel
-from .errors import ConfigError, LabelError, ModelError
+from .errors import ConfigError, InputError, LabelError, ModelError
 from .features.stack import FeatureConfig, FeatureCube, compute_features
 from .grid import Grid
 from .io.pointcloud import PointCloud, read_points
@@ -201,48 +201,81 @@ class ClassifiedGrid:
 
 
 def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
-                          max_cells: int = 1_500_000, progress: Progress | None = None,
-                          timings: Timings | None = None) -> ClassifiedGrid:
-    """Classify a large cloud in row strips with halos, so the feature memory is bounded by ``max_cells``.
+                          max_cells: int = 262_144, progress: Progress | None = None,
+                          timings: Timings | None = None, release: bool = False) -> ClassifiedGrid:
+    """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
-    The ground model is computed once over the whole grid (as :func:`classify_cloud` does); every strip is
-    classified on its rows padded by the feature and context halo and cropped, so the result equals
-    :func:`classify_cloud` on the whole grid.
+    The ground model is computed once over the whole grid, and the points are sorted by cell once. Each
+    strip of rows then gets its per-cell channels, window features and the first-layer projections of
+    every network of the chain (:func:`~aerialmap.classify.context.project_features`); the feature cube
+    itself never exists for the whole grid. The context chain finally runs on the projections. The result
+    equals :func:`classify_cloud` on the whole grid. With ``release`` the cloud's arrays are dropped once
+    sorted (the caller's cloud is emptied), which saves a copy of the points.
     """
+    from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
+    from .features._cell_kernels import window_project
     from .features.ground import ground_surface
+    from .features.stack import available_groups, channel_layout, raw_rows, sort_points, window_names, window_rows
 
-    g = grid or grid_for(cloud, model.feature_config.cell_size)
-    pad = int(np.ceil(model_halo_m(model, include_ground=False) / g.cell_size))
+    fc = model.feature_config
+    g = grid or grid_for(cloud, fc.cell_size)
     t0 = time.perf_counter()
-    full = g.pad(pad)
-    dtm_g = ground_surface(cloud.x, cloud.y, cloud.z, g, model.feature_config.ground)
-    # beyond the grid there are no points; edge values match the DTM's clamped bilinear sampling
-    dtm_full = np.pad(dtm_g, pad, mode="edge")
+    groups = available_groups(cloud, model.groups)
+    names = window_names(fc, channel_layout(groups)[0])
+    missing = [n for n in model.feature_names if n not in names]
+    if missing:
+        raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
+                         f"trained with colour needs coloured points: retrain without those feature groups")
+    take = np.array([names.index(n) for n in model.feature_names], dtype=np.int64)
+    inside = g.contains_point(cloud.x, cloud.y)
+    if not inside.all():
+        cloud = cloud.subset(inside)
+        release = True
+    if len(cloud) == 0:
+        raise InputError("no points inside the grid")
+    dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, fc.ground)
     if timings:
-        timings.add("ground", t0)
-    k = model.n_classes
-    classes = np.full(g.shape, -1, dtype=np.int16)
-    probs = np.full(g.shape + (k,), np.nan, dtype=np.float32)
-    rows_per = max(1, max_cells // max(1, g.cols + 2 * pad) - 2 * pad)
-    # sort the points by row once, so each strip takes a contiguous slice instead of a full-cloud mask
-    r_all, _ = full.world_to_cell(cloud.x, cloud.y)
-    order = np.argsort(r_all, kind="stable")
-    r_sorted = r_all[order]
+        t0 = timings.add("ground", t0)
+    sp = sort_points(cloud, g, fc, groups, dtm, release=release)
+    has_points = np.diff(sp.start).reshape(g.shape) > 0
+    if timings:
+        t0 = timings.add("sort", t0)
+    stages = chain_stages(model)
+    proj = np.zeros(g.shape + (sum(st.b.size for st in stages),), dtype=np.float32)
+    valid = np.zeros(g.shape, dtype=bool)
+    half = max(fc.window, fc.local_window) // 2
+    rows_per = max(1, min(g.rows, max_cells // max(1, g.cols)))
     n_strips = -(-g.rows // rows_per)
-    for i, r0 in enumerate(range(0, g.rows, rows_per)):
-        nr = min(rows_per, g.rows - r0)
-        tile = Grid(g.col0, g.row0 - r0, nr, g.cols, g.cell_size, g.crs)
-        work = tile.pad(pad)
-        a, b = np.searchsorted(r_sorted, [r0, r0 + nr + 2 * pad])
-        part = cloud.subset(order[a:b])
-        rs, cs = work.window_in(full)
-        c, p, _ = classify_cloud(part, model, grid=work, dtm=dtm_full[rs, cs], timings=timings)
-        ts, tc = tile.window_in(work)
-        classes[r0:r0 + nr] = c[ts, tc]
-        probs[r0:r0 + nr] = p[ts, tc]
-        if progress and n_strips > 1:
-            progress(f"classified strip {i + 1}/{n_strips}")
-    return ClassifiedGrid(g, classes, probs, dtm_g)
+    identity = np.array_equal(take, np.arange(len(names)))
+    fused = fc.local_window in (0, 1) or fc.local_window >= fc.window  # else: the cube path
+    scale, shift, w, b = projection_weights(model, stages)
+    # buffers reused by every strip: fresh large allocations cost more than the arithmetic
+    raw_buf = np.empty((rows_per + 2 * half, g.cols, len(channel_layout(groups)[0])), dtype=np.float32)
+    val_buf = None if fused else np.empty((rows_per, g.cols, len(names)), dtype=np.float32)
+    for i, lo in enumerate(range(0, g.rows, rows_per)):
+        hi = min(g.rows, lo + rows_per)
+        lo2, hi2 = max(0, lo - half), min(g.rows, hi + half)
+        raw = raw_rows(sp, fc, lo2, hi2, out=raw_buf[:hi2 - lo2])
+        if fused:
+            # window features, scaling and first layers in one pass: H numbers per cell are written
+            window_project(raw, fc.window // 2, float(fc.min_valid), lo - lo2, hi - lo2, len(names) > 2 * raw.shape[2],
+                           take, scale, shift, w, b, proj[lo:hi], valid[lo:hi])
+        else:
+            values, _ = window_rows(raw, fc, lo - lo2, hi - lo2, out=val_buf[:hi - lo], valid=valid[lo:hi])
+            flat = values.reshape(-1, values.shape[2])
+            project_features(model, flat if identity else flat[:, take], stages=stages,
+                             out=proj[lo:hi].reshape(-1, proj.shape[2]))
+        if progress and n_strips > 1 and (i + 1) % max(1, n_strips // 10) == 0:
+            progress(f"features of strip {i + 1}/{n_strips}")
+    del raw_buf, val_buf, raw
+    valid &= np.isfinite(proj).all(axis=2)
+    del sp
+    if timings:
+        t0 = timings.add("features", t0)
+    classes, probs = run_chain_projected(model, proj, valid, valid & has_points, stages=stages)
+    if timings:
+        timings.add("classify", t0)
+    return ClassifiedGrid(g, classes, probs, dtm)
 
 
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,
@@ -253,7 +286,9 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
 
     model = CellModel.load(model_path)
     cloud = read_points(las_path, crs=crs)
-    res = classify_cloud_strips(cloud, model, progress=progress)
+    n_points = len(cloud)
+    res = classify_cloud_strips(cloud, model, progress=progress, release=True)
+    del cloud
     classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -269,5 +304,5 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
                       title=f"classes: {Path(las_path).name}")
     counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
-    return {"classes": str(out / "classes.tif"), "points": len(cloud), "cells": res.grid.size,
+    return {"classes": str(out / "classes.tif"), "points": n_points, "cells": res.grid.size,
             "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}

@@ -8,7 +8,7 @@ from aerialmap.classify.labels import labels_from_point_classes
 from aerialmap.classify.mlp import MLPConfig
 from aerialmap.features.stack import FeatureConfig, compute_features
 from aerialmap.grid import Grid
-from aerialmap.pipeline import classify_cloud, classify_cloud_strips, model_halo_m
+from aerialmap.pipeline import classify_cloud, classify_cloud_strips
 from aerialmap.synth.aerial import SurveyConfig, make_survey
 
 
@@ -29,11 +29,9 @@ def survey_and_model():
 def test_strips_equal_whole_grid(survey_and_model):
     s, g, model = survey_and_model
     whole_c, whole_p, cube = classify_cloud(s.cloud, model, grid=g)
-    pad = int(np.ceil(model_halo_m(model) / g.cell_size))
-    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=(g.cols + 2 * pad) * (2 * pad + 20))
+    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=g.cols * 20)  # strips of 20 rows
     assert res.grid == g and res.classes.shape == g.shape
-    n_strips = -(-g.rows // 20)
-    assert n_strips >= 5
+    assert -(-g.rows // 20) >= 5
     same = res.classes == whole_c
     assert same.mean() > 0.999
     ok = ~np.isnan(whole_p)

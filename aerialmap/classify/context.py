@@ -20,7 +20,7 @@ from ..errors import LabelError, ModelError
 from ..features.stack import FeatureConfig, FeatureCube
 from ..features.window import neighbour_mean
 from ..util import atomic_path
-from .mlp import MLPConfig, network_from_state, network_state, predict_proba, preset, train_network
+from .mlp import MLPConfig, network_from_state, network_state, preset, train_network
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +56,10 @@ class Scaling:
         hi = np.where(flat, lo + 1.0, hi)
         return cls(lo.astype(np.float64), hi.astype(np.float64))
 
-    def apply(self, X: np.ndarray, *, chunk: int = 65536) -> np.ndarray:
+    def apply(self, X: np.ndarray, *, chunk: int = 65536, out: np.ndarray | None = None) -> np.ndarray:
         """Scaled copy of ``X`` (float32), computed in row chunks: small temporaries stay in cache and in
-        already-mapped memory, which matters more than the arithmetic for large maps."""
-        out = np.empty(X.shape, dtype=np.float32)
+        already-mapped memory, which matters more than the arithmetic for large maps. ``out``: a buffer."""
+        out = np.empty(X.shape, dtype=np.float32) if out is None else out
         scale = (2.0 / (self.hi - self.lo)).astype(np.float32)
         shift = (-2.0 * self.lo / (self.hi - self.lo) - 1.0).astype(np.float32)
         for s in range(0, X.shape[0], chunk):
@@ -168,41 +168,190 @@ def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.n
     (and cells beyond the data's edge) do not vote, so the result does not depend on the grid's extent.
     """
     ctx = neighbour_mean(np.nan_to_num(probs), valid, size=window)
-    return (2.0 * ctx - 1.0).astype(np.float32)
+    ctx *= 2.0
+    ctx -= 1.0
+    return ctx
 
 
-def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = False, chunk: int = 65536):
-    """Run every network of the chain over the valid cells, chunk by chunk (bounded temporaries)."""
-    valid = cube.valid
-    sel = np.nonzero(valid.ravel())[0]
-    flat = cube.values.reshape(-1, cube.n_features)
+@dataclass
+class _Stage:
+    """One network of the chain split at its first layer: ``pre = x @ w_in + ctx @ w_ctx + b``, then ``tail``."""
+
+    w_in: np.ndarray  # (n_features, hidden) float32
+    b: np.ndarray  # (hidden,) float32
+    w_ctx: np.ndarray | None  # (n_classes, hidden) float32, None for the first network
+    tail: object  # torch module: activation and the remaining layers
+
+
+def chain_stages(model: CellModel) -> list[_Stage]:
+    """The model's networks split at their first linear layer (the only place the features enter)."""
+    nf, k = len(model.feature_names), model.n_classes
+    stages = []
+    for it, state in enumerate(model.networks):
+        net = network_from_state(state, nf + (k if it else 0), k, model.mlp)
+        w = net[0].weight.detach().numpy().astype(np.float32)  # (hidden, inputs)
+        stages.append(_Stage(np.ascontiguousarray(w[:, :nf].T), net[0].bias.detach().numpy().astype(np.float32),
+                             np.ascontiguousarray(w[:, nf:].T) if it else None, net[1:]))
+    return stages
+
+
+def projection_width(model: CellModel) -> int:
+    """Numbers per cell that :func:`project_features` keeps (the first-layer widths of all networks)."""
+    return sum(_first_width(s) for s in model.networks)
+
+
+def _first_width(state: dict) -> int:
+    return int(state["0.bias"].shape[0])
+
+
+def projection_weights(model: CellModel, stages: list[_Stage] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(scale, shift, w, b)`` (float64) such that the projections are ``clip(X * scale + shift, -1, 1) @ w + b``
+    (feature scaling and every network's first layer without its context inputs)."""
+    stages = stages or chain_stages(model)
+    lo, hi = model.scaling.lo, model.scaling.hi
+    scale = 2.0 / (hi - lo)
+    shift = -2.0 * lo / (hi - lo) - 1.0
+    w = np.concatenate([s.w_in for s in stages], axis=1).astype(np.float64)
+    b = np.concatenate([s.b for s in stages]).astype(np.float64)
+    return scale.astype(np.float64), shift.astype(np.float64), w, b
+
+
+def project_features(model: CellModel, X: np.ndarray, *, stages: list[_Stage] | None = None,
+                     out: np.ndarray | None = None, chunk: int = 65536) -> np.ndarray:
+    """First-layer pre-activations of every network (without context) for raw features ``X`` (n, F).
+
+    Scaling and the first layer are both affine in the features, so the features of a cell are needed
+    once: applying the whole chain later needs only these few numbers per cell (and the context).
+    """
+    stages = stages or chain_stages(model)
+    w = np.concatenate([s.w_in for s in stages], axis=1)
+    b = np.concatenate([s.b for s in stages])
+    res = np.empty((X.shape[0], w.shape[1]), dtype=np.float32) if out is None else out
+    buf = np.empty((min(chunk, X.shape[0]), X.shape[1]), dtype=np.float32)
+    for s in range(0, X.shape[0], chunk):
+        xs = model.scaling.apply(X[s:s + chunk], out=buf[:min(chunk, X.shape[0] - s)])
+        np.matmul(xs, w, out=res[s:s + chunk])
+        res[s:s + chunk] += b
+    return res
+
+
+def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, voter: np.ndarray, *,
+                        stages: list[_Stage] | None = None, all_iterations: bool = False, chunk: int = 65536):
+    """Apply every network of the chain to a grid, from the first-layer projections of its cells.
+
+    Parameters
+    ----------
+    proj : (rows, cols, H) float32
+        :func:`project_features` of the grid's cells (anything where not ``valid``).
+    valid : (rows, cols) bool
+        Cells to classify.
+    voter : (rows, cols) bool
+        Cells whose probabilities feed their neighbours' context (valid cells that hold points).
+
+    Returns ``(classes (rows, cols) int16 with -1 where invalid, probs (rows, cols, k) float32 NaN where
+    invalid)``, or a list of those per iteration with ``all_iterations``.
+    """
+    stages = stages or chain_stages(model)
+    if all(_simple_head(st) is not None for st in stages):
+        return _chain_compiled(model, stages, proj, valid, voter, all_iterations)
+    return _chain_torch(model, stages, proj, valid, voter, all_iterations, chunk)
+
+
+_ACT_CODE = {"Sigmoid": 0, "Tanh": 1, "ReLU": 2}
+
+
+def _simple_head(st: _Stage):
+    """(activation code, w_out (h, k), b_out) when the tail is one activation and one linear layer."""
+    tail = list(st.tail)
+    if len(tail) != 2 or type(tail[0]).__name__ not in _ACT_CODE or type(tail[1]).__name__ != "Linear":
+        return None
+    lin = tail[1]
+    return (_ACT_CODE[type(tail[0]).__name__], np.ascontiguousarray(lin.weight.detach().numpy().T, dtype=np.float64),
+            lin.bias.detach().numpy().astype(np.float64))
+
+
+def _chain_compiled(model: CellModel, stages: list[_Stage], proj, valid, voter, all_iterations: bool):
+    """The chain for one-hidden-layer networks, in a compiled kernel (no per-chunk framework calls)."""
+    from ..features._cell_kernels import mlp_head
+    from ..features._cell_kernels import neighbour_mean as nm_kernel
+
+    rows, cols = valid.shape
     k = model.n_classes
-    rows, cols = cube.grid.shape
-    nf = cube.n_features
+    half = model.context_window // 2
+    valid = np.ascontiguousarray(valid)
+    voter = np.ascontiguousarray(voter)
+    probs = np.empty((rows, cols, k), dtype=np.float32)
+    ctx = np.empty((rows, cols, k), dtype=np.float32)
+    no_ctx = np.zeros((0, 0, k), dtype=np.float32)
+    no_w = np.zeros((k, 1), dtype=np.float64)
+    results = []
+    offset = 0
+    for it, st in enumerate(stages):
+        act, w_out, b_out = _simple_head(st)
+        if it > 0:
+            nm_kernel(probs, voter, half, False, 0, rows, ctx)
+        w_ctx = st.w_ctx.astype(np.float64) if it > 0 else no_w
+        mlp_head(proj, offset, valid, ctx if it > 0 else no_ctx, w_ctx, w_out, b_out, act, probs)
+        offset += st.b.size
+        if all_iterations or it == len(stages) - 1:
+            cls = np.where(valid, np.argmax(probs, axis=2), -1).astype(np.int16)
+            out = probs.copy() if all_iterations and it < len(stages) - 1 else probs
+            out[~valid] = np.nan
+            results.append((cls, out))
+    return results if all_iterations else results[-1]
+
+
+def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all_iterations: bool, chunk: int):
+    """The chain for any network shape, through torch, chunk by chunk."""
+    import torch
+
+    from .mlp import torch_threads
+
+    rows, cols = valid.shape
+    k = model.n_classes
+    sel = np.nonzero(valid.ravel())[0]
+    flat = proj.reshape(-1, proj.shape[-1])
     results = []
     probs = None
-    for it, state in enumerate(model.networks):
+    offset = 0
+    for it, st in enumerate(stages):
+        h = st.b.size
         ctx = None
         if it > 0:
-            ctx = _context_features(probs, valid & cube.has_points, model.context_window).reshape(-1, k)
-        net = network_from_state(state, nf + (k if it else 0), k, model.mlp)
+            ctx = _context_features(probs, voter, model.context_window).reshape(-1, k)
         p = np.empty((sel.size, k), dtype=np.float32)
-        xb = np.empty((min(chunk, sel.size), nf + (k if it else 0)), dtype=np.float32)
-        for s in range(0, sel.size, chunk):
-            idx = sel[s:s + chunk]
-            x = xb[:idx.size]
-            x[:, :nf] = model.scaling.apply(flat[idx])
-            if ctx is not None:
-                x[:, nf:] = ctx[idx]
-            p[s:s + idx.size] = predict_proba(net, x)
+        with torch.inference_mode(), torch_threads(1):
+            for s in range(0, sel.size, chunk):
+                idx = sel[s:s + chunk]
+                pre = flat[idx, offset:offset + h]
+                if ctx is not None:
+                    pre = pre + ctx[idx] @ st.w_ctx
+                p[s:s + idx.size] = torch.softmax(st.tail(torch.from_numpy(np.ascontiguousarray(pre))), dim=1).numpy()
+        offset += h
         probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
         probs[sel] = p
         probs = probs.reshape(rows, cols, k)
-        if all_iterations or it == len(model.networks) - 1:
+        if all_iterations or it == len(stages) - 1:
             cls = np.full(rows * cols, -1, dtype=np.int16)
             cls[sel] = np.argmax(p, axis=1)
             results.append((cls.reshape(rows, cols), probs))
     return results if all_iterations else results[-1]
+
+
+def _run_chain(model: CellModel, cube: FeatureCube, *, all_iterations: bool = False, chunk: int = 65536):
+    """Run every network of the chain over the valid cells of a feature cube."""
+    stages = chain_stages(model)
+    valid = cube.valid
+    rows, cols = cube.grid.shape
+    proj = np.zeros((rows * cols, sum(s.b.size for s in stages)), dtype=np.float32)
+    sel = np.nonzero(valid.ravel())[0]
+    flat = cube.values.reshape(-1, cube.n_features)
+    for s in range(0, sel.size, chunk):
+        idx = sel[s:s + chunk]
+        proj[idx] = project_features(model, flat[idx], stages=stages)
+    return run_chain_projected(model, proj.reshape(rows, cols, -1), valid, valid & cube.has_points,
+                               stages=stages, all_iterations=all_iterations, chunk=chunk)
 
 
 def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_names: list[str], *,

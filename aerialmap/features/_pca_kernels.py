@@ -123,3 +123,76 @@ def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_p
             out[cell, 0] = acc0 / used
             out[cell, 1] = acc1 / used
             out[cell, 2] = acc2 / used
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca):
+    """:func:`radius_features_per_cell` for grid rows ``row_lo .. row_hi - 1``, written into ``out``
+    (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.
+
+    The candidate points of a cell's neighbourhood are, per neighbouring row, one contiguous run of the
+    sorted points (the cells ``col - reach .. col + reach`` of that row), so the inner loop streams through
+    memory without branching on cells.
+    """
+    r2 = radius * radius
+    for rr in nb.prange(row_hi - row_lo):
+        row = row_lo + rr
+        r_a = max(0, row - reach)
+        r_b = min(rows, row + reach + 1)
+        for col in range(cols):
+            cell = row * cols + col
+            a, b = start[cell], start[cell + 1]
+            c_a = max(0, col - reach)
+            c_b = min(cols, col + reach + 1)
+            acc0 = 0.0
+            acc1 = 0.0
+            acc2 = 0.0
+            used = 0
+            for i in range(a, b):
+                px, py, pz = xs[i], ys[i], zs[i]
+                n = 0
+                sx = sy = sz = 0.0
+                sxx = sxy = sxz = syy = syz = szz = 0.0
+                for r in range(r_a, r_b):
+                    j0 = start[r * cols + c_a]
+                    j1 = start[r * cols + c_b]
+                    for j in range(j0, j1):
+                        dx = xs[j] - px
+                        dy = ys[j] - py
+                        dz = zs[j] - pz
+                        inside = dx * dx + dy * dy + dz * dz <= r2
+                        if inside:
+                            n += 1
+                            sx += dx
+                            sy += dy
+                            sz += dz
+                            sxx += dx * dx
+                            sxy += dx * dy
+                            sxz += dx * dz
+                            syy += dy * dy
+                            syz += dy * dz
+                            szz += dz * dz
+                if n < min_points:
+                    continue
+                inv = 1.0 / n
+                mx, my, mz = sx * inv, sy * inv, sz * inv
+                e0, e1, e2 = _eig3(sxx * inv - mx * mx, sxy * inv - mx * my, sxz * inv - mx * mz,
+                                   syy * inv - my * my, syz * inv - my * mz, szz * inv - mz * mz)
+                e0 = max(e0, 0.0)
+                e1 = max(e1, 0.0)
+                e2 = max(e2, 0.0)
+                tot = e0 + e1 + e2
+                if tot <= 0.0:
+                    continue
+                acc0 += e2 / tot
+                acc1 += (e0 - e1) / tot
+                acc2 += (e1 - e2) / tot
+                used += 1
+            if used == 0:
+                out[rr, col, o_pca] = np.nan
+                out[rr, col, o_pca + 1] = np.nan
+                out[rr, col, o_pca + 2] = np.nan
+            else:
+                out[rr, col, o_pca] = acc0 / used
+                out[rr, col, o_pca + 1] = acc1 / used
+                out[rr, col, o_pca + 2] = acc2 / used

@@ -13,10 +13,9 @@ from ..config import StrictModel
 from ..errors import InputError
 from ..grid import Grid
 from ..io.pointcloud import PointCloud
-from .color import has_colour, intensity_feature, rgb_to_hsv_features
-from .geometry import PCA_NAMES, pca_moments, pca_open3d, pca_radius
+from .color import has_colour, rgb_scale
+from .geometry import PCA_NAMES, pca_moments, pca_open3d
 from .ground import GroundConfig, ground_surface, height_above_ground, required_halo_m
-from .window import window_mean_std
 
 log = logging.getLogger(__name__)
 
@@ -106,10 +105,144 @@ def available_groups(cloud: PointCloud, groups: tuple[str, ...]) -> tuple[str, .
     return tuple(out)
 
 
-def _cell_mean(idx: np.ndarray, values: np.ndarray, cnt: np.ndarray, n_cells: int) -> np.ndarray:
-    s = np.bincount(idx, weights=values, minlength=n_cells)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(cnt > 0, s / np.where(cnt > 0, cnt, 1.0), np.nan).astype(np.float32)
+@dataclass
+class SortedPoints:
+    """The points of a cloud sorted by cell of a grid, holding what the per-cell kernels read.
+
+    Coordinates are relative to the grid's lower-left corner (float64, so differences stay exact at mm
+    scale); attributes a feature group does not need are None.
+    """
+
+    grid: Grid
+    start: np.ndarray  # (grid.size + 1,) int64: the points of cell i are start[i] .. start[i + 1] - 1
+    xs: np.ndarray
+    ys: np.ndarray
+    zs: np.ndarray
+    groups: tuple[str, ...]
+    hag: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    rgb_scale: float = 255.0
+    intensity: np.ndarray | None = None
+    return_number: np.ndarray | None = None
+    number_of_returns: np.ndarray | None = None
+    pca_cache: np.ndarray | None = None  # whole-grid PCA of the non-kernel methods, computed once
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Points per cell, (rows, cols) float64."""
+        return np.diff(self.start).astype(np.float64).reshape(self.grid.shape)
+
+
+def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tuple[str, ...], dtm: np.ndarray,
+                *, release: bool = False) -> SortedPoints:
+    """Sort the points inside ``grid`` by cell and derive the per-point values of the feature groups.
+
+    With ``release`` the cloud's arrays are dropped as soon as their sorted copies exist (the caller's cloud
+    is emptied), so sorting a large cloud needs one extra array at a time instead of a second cloud.
+    """
+    from ._pca_kernels import counting_sort
+
+    idx = grid.flat_index(cloud.x, cloud.y)
+    inside = idx >= 0
+    if not inside.any():
+        raise InputError("no points inside the grid")
+    if not inside.all():
+        cloud = cloud.subset(inside)
+        idx = idx[inside]
+        release = True  # the subset is ours
+    order, start = counting_sort(idx.astype(np.int64, copy=False), grid.size)
+    del idx
+
+    def take(name: str, shift: float = 0.0, dtype=None) -> np.ndarray | None:
+        a = getattr(cloud, name)
+        if a is None:
+            return None
+        out = a[order]
+        if shift:
+            out -= shift
+        if dtype is not None:
+            out = out.astype(dtype, copy=False)
+        if release:
+            setattr(cloud, name, None)
+        return np.ascontiguousarray(out)
+
+    hag = None
+    if "height" in groups:
+        hag = np.ascontiguousarray(height_above_ground(cloud.x, cloud.y, cloud.z, dtm, grid)[order])
+    sp = SortedPoints(grid, start, take("x", grid.xmin, np.float64), take("y", grid.ymin, np.float64),
+                      take("z", 0.0, np.float64), tuple(groups), hag=hag)
+    if "color" in groups:
+        sp.rgb_scale = rgb_scale(cloud.rgb)
+        sp.rgb = take("rgb")
+    if "intensity" in groups:
+        sp.intensity = take("intensity")
+    if "returns" in groups:
+        nr = take("number_of_returns")
+        rn = take("return_number")
+        sp.number_of_returns = nr
+        sp.return_number = rn if rn is not None else np.ones_like(nr)
+    if release:
+        for name in cloud._array_fields():
+            setattr(cloud, name, None)
+    return sp
+
+
+def channel_layout(groups: tuple[str, ...]) -> tuple[list[str], dict[str, int]]:
+    """Channel names of the raw per-cell features of ``groups`` and the offset of each group (-1 = absent)."""
+    names: list[str] = []
+    offsets: dict[str, int] = {}
+    for g in ALL_GROUPS:
+        if g in groups:
+            offsets[g] = len(names)
+            names += list(GROUP_CHANNELS[g])
+        else:
+            offsets[g] = -1
+    return names, offsets
+
+
+_EMPTY_U16 = np.zeros(0, dtype=np.uint16)
+_EMPTY_U8 = np.zeros(0, dtype=np.uint8)
+
+
+def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, *,
+             out: np.ndarray | None = None) -> np.ndarray:
+    """Raw per-cell channels of grid rows ``row_lo .. row_hi - 1``: (rows, cols, channels) float32, NaN where
+    a cell has no value (no point; for PCA also no point with enough neighbours). ``out``: a buffer to fill."""
+    from ._cell_kernels import cell_channels
+    from ._pca_kernels import radius_features_rows
+
+    names, off = channel_layout(sp.groups)
+    g = sp.grid
+    shape = (row_hi - row_lo, g.cols, len(names))
+    out = np.empty(shape, dtype=np.float32) if out is None else out
+    if out.shape != shape:
+        raise InputError(f"raw feature buffer has shape {out.shape}, expected {shape}")
+    hag = sp.hag if sp.hag is not None else np.zeros(0)
+    rgb = sp.rgb if sp.rgb is not None else np.zeros((0, 3), dtype=np.uint16)
+    inten = sp.intensity if sp.intensity is not None else _EMPTY_U16
+    rn = sp.return_number if sp.return_number is not None else _EMPTY_U8
+    nr = sp.number_of_returns if sp.number_of_returns is not None else _EMPTY_U8
+    cell_channels(sp.start, row_lo, row_hi, g.cols, hag, np.asarray(config.height_bands_m, dtype=np.float64),
+                  rgb, float(sp.rgb_scale), inten, rn, nr, out, off["height"], off["color"], off["intensity"],
+                  off["returns"])
+    if off["pca"] >= 0:
+        if config.pca_method == "radius":
+            reach = int(np.ceil(config.pca_radius_m / g.cell_size))
+            radius_features_rows(sp.xs, sp.ys, sp.zs, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
+                                 float(config.pca_radius_m), 3, out, off["pca"])
+        else:
+            out[:, :, off["pca"]:off["pca"] + 3] = _pca_other(sp, config)[row_lo:row_hi]
+    return out
+
+
+def _pca_other(sp: SortedPoints, config: FeatureConfig) -> np.ndarray:
+    """PCA features of the whole grid by the ``moments`` or ``open3d`` method (cached on ``sp``)."""
+    if sp.pca_cache is None:
+        fn = {"moments": pca_moments, "open3d": pca_open3d}[config.pca_method]
+        g = sp.grid
+        idx = np.repeat(np.arange(g.size, dtype=np.int64), np.diff(sp.start))
+        sp.pca_cache = fn(sp.xs + g.xmin, sp.ys + g.ymin, sp.zs, idx, g, radius_m=config.pca_radius_m)
+    return sp.pca_cache
 
 
 def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
@@ -117,58 +250,62 @@ def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
                       ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
     """Per-cell (not yet windowed) features: ``(raw (rows, cols, F), names, counts, dtm)``.
 
-    Points outside ``grid`` are used for neighbourhoods (ground, PCA) only where they fall in the grid;
-    pass a grid that covers the cloud (the tile plus its halo).
+    Points outside ``grid`` are left out; pass a grid that covers the cloud (the tile plus its halo).
     """
+    sp, dtm = prepare_points(cloud, grid, config, groups=groups, dtm=dtm)
+    raw = raw_rows(sp, config, 0, grid.rows)
+    return raw, channel_layout(sp.groups)[0], sp.counts, dtm
+
+
+def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, groups: tuple[str, ...] | None = None,
+                   dtm: np.ndarray | None = None, release: bool = False) -> tuple[SortedPoints, np.ndarray]:
+    """The ground model (unless ``dtm`` is given) and the points sorted by cell, ready for the kernels."""
     groups = available_groups(cloud, config.groups if groups is None else groups)
     if not groups:
         raise InputError("no feature group can be computed from this data; check the 'groups' setting")
-    inside = grid.contains_point(cloud.x, cloud.y)
-    if not inside.all():
-        cloud = cloud.subset(inside)
     if len(cloud) == 0:
         raise InputError("no points inside the grid")
-    idx = grid.bin_points(cloud.x, cloud.y)
-    n_cells = grid.size
-    cnt = np.bincount(idx, minlength=n_cells).astype(np.float64)
-    chans: list[np.ndarray] = []
-    names: list[str] = []
     if dtm is None:
-        dtm = ground_surface(cloud.x, cloud.y, cloud.z, grid, config.ground)
-    if "height" in groups:
-        hag = height_above_ground(cloud.x, cloud.y, cloud.z, dtm, grid).astype(np.float64)
-        chans.append(_cell_mean(idx, hag, cnt, n_cells))
-        top = np.full(n_cells, -np.inf)
-        np.maximum.at(top, idx, hag)
-        chans.append(np.where(cnt > 0, top, np.nan).astype(np.float32))
-        band = np.searchsorted(np.asarray(config.height_bands_m), hag, side="right")
-        for b in range(4):
-            chans.append(_cell_mean(idx, (band == b).astype(np.float64), cnt, n_cells))
-        names += list(GROUP_CHANNELS["height"])
-        del hag
-    if "color" in groups:
-        hsv = rgb_to_hsv_features(cloud.rgb)
-        for j in range(4):
-            chans.append(_cell_mean(idx, hsv[:, j].astype(np.float64), cnt, n_cells))
-        names += list(GROUP_CHANNELS["color"])
-        del hsv
-    if "intensity" in groups:
-        chans.append(_cell_mean(idx, intensity_feature(cloud.intensity).astype(np.float64), cnt, n_cells))
-        names += list(GROUP_CHANNELS["intensity"])
-    if "pca" in groups:
-        fn = {"radius": pca_radius, "moments": pca_moments, "open3d": pca_open3d}[config.pca_method]
-        pca = fn(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=config.pca_radius_m).reshape(n_cells, 3)
-        for j in range(3):
-            chans.append(pca[:, j])
-        names += list(GROUP_CHANNELS["pca"])
-    if "returns" in groups:
-        nr = cloud.number_of_returns.astype(np.float64)
-        rn = cloud.return_number.astype(np.float64) if cloud.return_number is not None else np.ones_like(nr)
-        chans.append(_cell_mean(idx, (nr > 1).astype(np.float64), cnt, n_cells))
-        chans.append(_cell_mean(idx, np.where(nr > 0, rn / np.maximum(nr, 1), 1.0), cnt, n_cells))
-        names += list(GROUP_CHANNELS["returns"])
-    raw = np.stack([c.reshape(n_cells) for c in chans], axis=1).reshape(grid.rows, grid.cols, len(chans))
-    return raw, names, cnt.reshape(grid.shape), dtm
+        inside = grid.contains_point(cloud.x, cloud.y)
+        part = cloud if inside.all() else cloud.subset(inside)
+        if len(part) == 0:
+            raise InputError("no points inside the grid")
+        dtm = ground_surface(part.x, part.y, part.z, grid, config.ground)
+    return sort_points(cloud, grid, config, groups, dtm, release=release), dtm
+
+
+def window_rows(raw: np.ndarray, config: FeatureConfig, row_lo: int, row_hi: int, *,
+                out: np.ndarray | None = None, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Window features of rows ``row_lo .. row_hi - 1`` of ``raw`` (which holds the rows around them).
+
+    Returns ``(values (rows, cols, F') float32, valid (rows, cols) bool)``: the window mean and std of every
+    channel and, with ``local_window``, the finer-scale values (the cell's own where it has every channel,
+    else the window mean); names from :func:`window_names`. ``out`` and ``valid``: buffers to fill.
+    """
+    from ._cell_kernels import window_features
+
+    nf = raw.shape[2]
+    local = bool(config.local_window) and config.local_window < config.window
+    n_out = (3 if local else 2) * nf
+    values = np.empty((row_hi - row_lo, raw.shape[1], n_out), dtype=np.float32) if out is None else out
+    valid = np.empty((row_hi - row_lo, raw.shape[1]), dtype=np.bool_) if valid is None else valid
+    cell_at = 2 * nf if local and config.local_window == 1 else -1
+    window_features(raw, config.window // 2, float(config.min_valid), row_lo, row_hi, values, 0, nf, cell_at, valid)
+    if local and config.local_window > 1:
+        fine = np.empty((row_hi - row_lo, raw.shape[1], nf), dtype=np.float32)
+        fine_ok = np.empty_like(valid)
+        window_features(raw, config.local_window // 2, 1.0, row_lo, row_hi, fine, 0, -1, -1, fine_ok)
+        np.copyto(values[:, :, 2 * nf:], np.where(np.isnan(fine), values[:, :, :nf], fine))
+    return values, valid
+
+
+def window_names(config: FeatureConfig, channels: list[str]) -> list[str]:
+    """Feature names of the window features of raw ``channels`` (see :func:`window_rows`)."""
+    out = [f"{n}_mean" for n in channels] + [f"{n}_std" for n in channels]
+    if bool(config.local_window) and config.local_window < config.window:
+        suffix = "cell" if config.local_window == 1 else f"mean{config.local_window}"
+        out += [f"{n}_{suffix}" for n in channels]
+    return out
 
 
 def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
@@ -194,23 +331,11 @@ def compute_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
     """
     if abs(grid.cell_size - config.cell_size) > 1e-9:
         raise InputError(f"grid cell size {grid.cell_size} differs from the configured {config.cell_size}")
-    raw, names, cnt, dtm = raw_cell_features(cloud, grid, config, groups=groups, dtm=dtm)
-    nf = len(names)
-    local = bool(config.local_window) and config.local_window < config.window
-    values = np.empty(raw.shape[:2] + ((3 if local else 2) * nf,), dtype=np.float32)
-    mean, _, valid = window_mean_std(raw, size=config.window, min_valid=config.min_valid,
-                                     out_mean=values[:, :, :nf], out_std=values[:, :, nf:2 * nf])
-    all_names = [f"{n}_mean" for n in names] + [f"{n}_std" for n in names]
-    if local:
-        # a finer scale keeps class edges sharp; where its window is empty it falls back to the wide mean
-        if config.local_window == 1:
-            # the cell's own values (no filtering needed), where the cell has every channel
-            fine = np.where(np.isnan(raw).any(axis=2, keepdims=True), np.float32(np.nan), raw)
-        else:
-            fine, _, _ = window_mean_std(raw, size=config.local_window, min_valid=1)
-        np.copyto(values[:, :, 2 * nf:], np.where(np.isnan(fine), mean, fine))
-        suffix = "cell" if config.local_window == 1 else f"mean{config.local_window}"
-        all_names += [f"{n}_{suffix}" for n in names]
-    del raw
+    sp, dtm = prepare_points(cloud, grid, config, groups=groups, dtm=dtm)
+    raw = raw_rows(sp, config, 0, grid.rows)
+    values, valid = window_rows(raw, config, 0, grid.rows)
+    names = channel_layout(sp.groups)[0]
+    cnt = sp.counts
+    del raw, sp
     used = tuple(g for g in ALL_GROUPS if any(c in names for c in GROUP_CHANNELS[g]))
-    return FeatureCube(grid, values, valid, all_names, cnt > 0, dtm, used)
+    return FeatureCube(grid, values, valid, window_names(config, names), cnt > 0, dtm, used)

@@ -176,6 +176,40 @@ def _chunk_to_cloud(pts, dims: set[str], crs: str | None) -> PointCloud:
     )
 
 
+def _laz_backend():
+    """lazrs decoding on all cores when the parallel decoder is available (it is with the lazrs wheel)."""
+    if laspy.LazBackend.LazrsParallel.is_available():
+        return laspy.LazBackend.LazrsParallel
+    return None
+
+
+def _selection(classification: bool):
+    """Layers of a LAS 1.4 (point formats 6-10) LAZ file the project reads; the others (GPS time, scan
+    angle, user data, point source, NIR, waveform, extra bytes) are skipped by the decoder."""
+    ds = laspy.DecompressionSelection
+    sel = ds.XY_RETURNS_CHANNEL | ds.Z | ds.INTENSITY | ds.RGB
+    return sel | ds.CLASSIFICATION if classification else sel
+
+
+def _open(p: Path, classification: bool = True):
+    try:
+        return laspy.open(p, laz_backend=_laz_backend(), decompression_selection=_selection(classification))
+    except _READ_ERRORS as err:
+        raise _open_error(p, err) from None
+
+
+def _chunks(reader, chunk_size: int):
+    """Decoded point records, ``chunk_size`` at a time (``read_points`` lets the parallel decoder work on
+    many LAZ chunks at once, unlike laspy's chunk iterator)."""
+    remaining = int(reader.header.point_count)
+    while remaining > 0:
+        pts = reader.read_points(min(chunk_size, remaining))
+        if len(pts) == 0:
+            break
+        remaining -= len(pts)
+        yield pts
+
+
 def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, crs=None,
                 chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
     """Yield the points of a LAS/LAZ file chunk by chunk, optionally only those inside ``bbox``.
@@ -193,10 +227,7 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
     """
     p = _check_path(path)
     override = normalise_crs(crs)
-    try:
-        reader = laspy.open(p)
-    except _READ_ERRORS as err:
-        raise _open_error(p, err) from None
+    reader = _open(p)
     with reader:
         h = reader.header
         file_crs = override or _header_crs(h, p)
@@ -205,7 +236,7 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
             if h.maxs[0] < bbox[0] or h.mins[0] >= bbox[2] or h.maxs[1] < bbox[1] or h.mins[1] >= bbox[3]:
                 return
         try:
-            for pts in reader.chunk_iterator(chunk_size):
+            for pts in _chunks(reader, chunk_size):
                 cloud = _chunk_to_cloud(pts, dims, file_crs)
                 if bbox is not None:
                     keep = (cloud.x >= bbox[0]) & (cloud.x < bbox[2]) & (cloud.y >= bbox[1]) & (cloud.y < bbox[3])
@@ -216,6 +247,43 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
             raise _open_error(p, err) from None
 
 
+def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
+    """All points of a file into arrays allocated once from the header's count (no concatenation copy)."""
+    override = normalise_crs(crs)
+    reader = _open(p)
+    with reader:
+        h = reader.header
+        file_crs = override or _header_crs(h, p)
+        dims = set(h.point_format.dimension_names)
+        total = int(h.point_count)
+        cloud: PointCloud | None = None
+        n = 0
+        try:
+            for pts in _chunks(reader, chunk_size):
+                part = _chunk_to_cloud(pts, dims, file_crs)
+                del pts
+                if cloud is None:
+                    cloud = PointCloud(crs=file_crs, **{
+                        f: None if getattr(part, f) is None else
+                        np.empty((total,) + getattr(part, f).shape[1:], dtype=getattr(part, f).dtype)
+                        for f in part._array_fields()})
+                m = len(part)
+                if n + m > total:
+                    raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
+                                          f"header is corrupt (re-export the file)")
+                for f in part._array_fields():
+                    a = getattr(part, f)
+                    if a is not None:
+                        getattr(cloud, f)[n:n + m] = a
+                n += m
+        except _READ_ERRORS as err:
+            raise _open_error(p, err) from None
+    if cloud is None:
+        empty = np.zeros(0)
+        return PointCloud(x=empty, y=empty.copy(), z=empty.copy(), crs=file_crs)
+    return cloud if n == total else cloud.subset(slice(0, n))
+
+
 def read_points(path, *, bbox=None, crs=None, chunk_size: int = DEFAULT_CHUNK, allow_empty: bool = False,
                 warn_missing_crs: bool = True) -> PointCloud:
     """Read a LAS/LAZ file (or the part of it inside ``bbox``) into a :class:`PointCloud`.
@@ -224,17 +292,18 @@ def read_points(path, *, bbox=None, crs=None, chunk_size: int = DEFAULT_CHUNK, a
     ``allow_empty``). Warns when the file has no CRS and none was given.
     """
     p = _check_path(path)
-    parts = list(iter_points(p, bbox=bbox, crs=crs, chunk_size=chunk_size))
-    if not parts:
-        if not allow_empty:
-            where = " inside the requested bounds" if bbox is not None else ""
-            raise PointCloudError(f"{p} holds no points{where}; remove it from the inputs")
-        info = read_info(p)
-        empty = np.zeros(0)
-        return PointCloud(x=empty, y=empty.copy(), z=empty.copy(), crs=normalise_crs(crs) or info.crs)
-    cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+    if bbox is None:
+        cloud = _read_whole(p, crs, chunk_size)
+    else:
+        parts = list(iter_points(p, bbox=bbox, crs=crs, chunk_size=chunk_size))
+        if parts:
+            cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+        else:
+            empty = np.zeros(0)
+            cloud = PointCloud(x=empty, y=empty.copy(), z=empty.copy(), crs=normalise_crs(crs) or read_info(p).crs)
     if len(cloud) == 0 and not allow_empty:
-        raise PointCloudError(f"{p} holds no points; remove it from the inputs")
+        where = " inside the requested bounds" if bbox is not None else ""
+        raise PointCloudError(f"{p} holds no points{where}; remove it from the inputs")
     if cloud.rgb is not None and len(cloud) and not cloud.rgb.any():
         log.info("%s: colour channels are all zero; colour features are dropped", p)
         cloud.rgb = None

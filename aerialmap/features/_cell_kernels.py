@@ -1,0 +1,361 @@
+"""numba kernels of the per-cell features: cell channels, window statistics and context means.
+
+Every kernel works on a range of grid rows and reads its neighbourhood from arrays that cover the rows
+around it, so a strip of rows computes exactly (bit for bit) what the whole grid computes for those rows:
+sums run in a fixed order that does not depend on where a strip starts. Points are sorted by cell
+(``start`` offsets from :func:`aerialmap.features._pca_kernels.counting_sort`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from . import _pca_kernels  # noqa: F401  (sets numba's threading layer preference)
+
+NAN32 = np.float32(np.nan)
+
+
+@nb.njit(cache=True, inline="always")
+def _hsv(r, g, b):
+    """(hue_sin, hue_cos, saturation, value) of a colour in [0, 1] (grey: hue components 0)."""
+    mx = max(r, g, b)
+    mn = min(r, g, b)
+    delta = mx - mn
+    sat = delta / mx if mx > 0 else 0.0
+    if delta <= 0:
+        return 0.0, 0.0, sat, mx
+    if mx == r:
+        h = ((g - b) / delta) % 6.0
+    elif mx == g:
+        h = (b - r) / delta + 2.0
+    else:
+        h = (r - g) / delta + 4.0
+    a = h * (math.pi / 3.0)
+    return math.sin(a), math.cos(a), sat, mx
+
+
+@nb.njit(parallel=True, cache=True)
+def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, intensity, ret_num, n_ret,
+                  out, o_height, o_color, o_intensity, o_returns):
+    """Per-cell means of the point channels for grid rows ``row_lo .. row_hi - 1`` into ``out``.
+
+    ``out`` is (row_hi - row_lo, cols, channels) float32; a channel group is written at its offset
+    (``o_*``, -1 = not computed). Cells without points get NaN in every computed group. Groups:
+    height (mean and max height above ground, shares of the four height bands), colour (mean HSV
+    features), intensity (mean log1p), returns (share of multi-return points, mean return ratio).
+    """
+    inv_scale = 1.0 / rgb_scale
+    for rr in nb.prange(row_hi - row_lo):
+        row = row_lo + rr
+        for c in range(cols):
+            cell = row * cols + c
+            a, b = start[cell], start[cell + 1]
+            n = b - a
+            if n == 0:
+                if o_height >= 0:
+                    for k in range(6):
+                        out[rr, c, o_height + k] = NAN32
+                if o_color >= 0:
+                    for k in range(4):
+                        out[rr, c, o_color + k] = NAN32
+                if o_intensity >= 0:
+                    out[rr, c, o_intensity] = NAN32
+                if o_returns >= 0:
+                    out[rr, c, o_returns] = NAN32
+                    out[rr, c, o_returns + 1] = NAN32
+                continue
+            inv = 1.0 / n
+            if o_height >= 0:
+                s = 0.0
+                top = -np.inf
+                b0 = 0
+                b1 = 0
+                b2 = 0
+                b3 = 0
+                for i in range(a, b):
+                    h = hag[i]
+                    s += h
+                    top = max(top, h)
+                    if h < bands[0]:
+                        b0 += 1
+                    elif h < bands[1]:
+                        b1 += 1
+                    elif h < bands[2]:
+                        b2 += 1
+                    else:
+                        b3 += 1
+                out[rr, c, o_height] = s * inv
+                out[rr, c, o_height + 1] = top
+                out[rr, c, o_height + 2] = b0 * inv
+                out[rr, c, o_height + 3] = b1 * inv
+                out[rr, c, o_height + 4] = b2 * inv
+                out[rr, c, o_height + 5] = b3 * inv
+            if o_color >= 0:
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                s3 = 0.0
+                for i in range(a, b):
+                    h0, h1, h2, h3 = _hsv(rgb[i, 0] * inv_scale, rgb[i, 1] * inv_scale, rgb[i, 2] * inv_scale)
+                    s0 += h0
+                    s1 += h1
+                    s2 += h2
+                    s3 += h3
+                out[rr, c, o_color] = s0 * inv
+                out[rr, c, o_color + 1] = s1 * inv
+                out[rr, c, o_color + 2] = s2 * inv
+                out[rr, c, o_color + 3] = s3 * inv
+            if o_intensity >= 0:
+                s = 0.0
+                for i in range(a, b):
+                    s += math.log1p(intensity[i])
+                out[rr, c, o_intensity] = s * inv
+            if o_returns >= 0:
+                multi = 0
+                ratio = 0.0
+                for i in range(a, b):
+                    nr = n_ret[i]
+                    if nr > 1:
+                        multi += 1
+                    ratio += ret_num[i] / nr if nr > 0 else 1.0
+                out[rr, c, o_returns] = multi * inv
+                out[rr, c, o_returns + 1] = ratio * inv
+
+
+@nb.njit(parallel=True, cache=True)
+def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_cell, valid):
+    """Mean and standard deviation of every channel over the ``2 half + 1`` square window of cells.
+
+    Computes rows ``row_lo .. row_hi - 1`` of ``raw`` (rows, cols, F) float32 (NaN = no value) into
+    ``out`` (row_hi - row_lo, cols, *) at channel offsets ``o_mean``, ``o_std`` and ``o_cell`` (the cell's
+    own values where it has all channels, else the window mean; -1 = not written). ``valid``
+    (row_hi - row_lo, cols) is set where at least ``min_valid`` cells of the window have every channel;
+    elsewhere the outputs are NaN. Each channel's statistics use the window cells that have that channel
+    (zero padding beyond the grid). Sums are float64: column sums of the window's rows first, then the
+    window's columns, so a cell's result does not depend on the strip it is computed in.
+    """
+    rows, cols, nf = raw.shape
+    for rr in nb.prange(row_hi - row_lo):
+        row = row_lo + rr
+        s1 = np.zeros((cols, nf))
+        s2 = np.zeros((cols, nf))
+        cn = np.zeros((cols, nf))
+        ok = np.zeros(cols)
+        for wr in range(max(0, row - half), min(rows, row + half + 1)):
+            for c in range(cols):
+                full = True
+                for f in range(nf):
+                    v = raw[wr, c, f]
+                    if v == v:
+                        s1[c, f] += v
+                        s2[c, f] += v * v
+                        cn[c, f] += 1.0
+                    else:
+                        full = False
+                if full:
+                    ok[c] += 1.0
+        for c in range(cols):
+            c_lo = max(0, c - half)
+            c_hi = min(cols, c + half + 1)
+            n_ok = 0.0
+            for wc in range(c_lo, c_hi):
+                n_ok += ok[wc]
+            if n_ok < min_valid:
+                valid[rr, c] = False
+                for f in range(nf):
+                    if o_mean >= 0:
+                        out[rr, c, o_mean + f] = NAN32
+                    if o_std >= 0:
+                        out[rr, c, o_std + f] = NAN32
+                    if o_cell >= 0:
+                        out[rr, c, o_cell + f] = NAN32
+                continue
+            valid[rr, c] = True
+            own_full = True
+            for f in range(nf):
+                if raw[row, c, f] != raw[row, c, f]:
+                    own_full = False
+            for f in range(nf):
+                a = 0.0
+                q = 0.0
+                n = 0.0
+                for wc in range(c_lo, c_hi):
+                    a += s1[wc, f]
+                    q += s2[wc, f]
+                    n += cn[wc, f]
+                mu = a / n
+                var = q / n - mu * mu
+                if var < 0.0:
+                    var = 0.0
+                if o_mean >= 0:
+                    out[rr, c, o_mean + f] = mu
+                if o_std >= 0:
+                    out[rr, c, o_std + f] = math.sqrt(var)
+                if o_cell >= 0:
+                    out[rr, c, o_cell + f] = raw[row, c, f] if own_full else mu
+
+
+@nb.njit(parallel=True, cache=True)
+def neighbour_mean(values, voter, half, include_centre, row_lo, row_hi, out):
+    """Mean of ``values`` (rows, cols, K) over the voting cells of each cell's window (context features).
+
+    ``voter`` (rows, cols) bool marks the cells that vote. A cell whose window holds no (other) voting cell
+    gets its own value. Rows ``row_lo .. row_hi - 1`` are written to ``out`` (row_hi - row_lo, cols, K).
+    """
+    rows, cols, k = values.shape
+    for rr in nb.prange(row_hi - row_lo):
+        row = row_lo + rr
+        s = np.zeros((cols, k))
+        cn = np.zeros(cols)
+        for wr in range(max(0, row - half), min(rows, row + half + 1)):
+            for c in range(cols):
+                if voter[wr, c]:
+                    cn[c] += 1.0
+                    for j in range(k):
+                        s[c, j] += values[wr, c, j]
+        for c in range(cols):
+            n = 0.0
+            for wc in range(max(0, c - half), min(cols, c + half + 1)):
+                n += cn[wc]
+            own = voter[row, c] and not include_centre
+            if own:
+                n -= 1.0
+            if n < 0.5:
+                for j in range(k):
+                    out[rr, c, j] = values[row, c, j]
+                continue
+            for j in range(k):
+                a = 0.0
+                for wc in range(max(0, c - half), min(cols, c + half + 1)):
+                    a += s[wc, j]
+                if own:
+                    a -= values[row, c, j]
+                out[rr, c, j] = a / n
+
+
+@nb.njit(parallel=True, cache=True)
+def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
+    """Class probabilities of a one-hidden-layer network from first-layer projections, per valid cell.
+
+    ``pre = proj[..., off:off + h] + 2 * ctx - 1 @ w_ctx`` (ctx: (rows, cols, k) neighbour means of the
+    previous probabilities, or an empty array for the first network), hidden = act(pre) (0 sigmoid,
+    1 tanh, 2 relu), probabilities = softmax(hidden @ w_out + b_out). Invalid cells get 0.
+    """
+    rows, cols = valid.shape
+    h = w_out.shape[0]
+    k = w_out.shape[1]
+    use_ctx = ctx.shape[0] > 0
+    for r in nb.prange(rows):
+        hid = np.empty(h)
+        logit = np.empty(k)
+        for c in range(cols):
+            if not valid[r, c]:
+                for j in range(k):
+                    out[r, c, j] = 0.0
+                continue
+            for u in range(h):
+                v = proj[r, c, off + u]
+                if use_ctx:
+                    for j in range(k):
+                        v += (2.0 * ctx[r, c, j] - 1.0) * w_ctx[j, u]
+                if act == 0:
+                    v = 1.0 / (1.0 + math.exp(-v))
+                elif act == 1:
+                    v = math.tanh(v)
+                else:
+                    v = max(v, 0.0)
+                hid[u] = v
+            top = -np.inf
+            for j in range(k):
+                s = b_out[j]
+                for u in range(h):
+                    s += hid[u] * w_out[u, j]
+                logit[j] = s
+                top = max(top, s)
+            tot = 0.0
+            for j in range(k):
+                e = math.exp(logit[j] - top)
+                logit[j] = e
+                tot += e
+            for j in range(k):
+                out[r, c, j] = logit[j] / tot
+
+
+@nb.njit(parallel=True, cache=True)
+def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale, shift, w, b, out, valid):
+    """Window features of rows ``row_lo .. row_hi - 1`` of ``raw``, scaled and projected in one pass.
+
+    The features are those of :func:`window_features` (index ``q``: the window mean of channel ``q`` for
+    ``q < F``, the std of channel ``q - F`` for ``q < 2F``, the cell value of channel ``q - 2F`` when
+    ``with_cell``). Model feature ``j`` is feature ``take[j]``, scaled as ``clip(v * scale[j] + shift[j],
+    -1, 1)``; ``out`` (row_hi - row_lo, cols, H) receives ``x @ w + b`` per cell, so only H numbers per cell
+    are written instead of every feature. Invalid cells (see :func:`window_features`) get NaN.
+    """
+    rows, cols, nf = raw.shape
+    n_out = w.shape[1]
+    n_in = take.shape[0]
+    for rr in nb.prange(row_hi - row_lo):
+        row = row_lo + rr
+        s1 = np.zeros((cols, nf))
+        s2 = np.zeros((cols, nf))
+        cn = np.zeros((cols, nf))
+        ok = np.zeros(cols)
+        feat = np.empty(3 * nf)
+        acc = np.empty(n_out)
+        for wr in range(max(0, row - half), min(rows, row + half + 1)):
+            for c in range(cols):
+                full = True
+                for f in range(nf):
+                    v = raw[wr, c, f]
+                    if v == v:
+                        s1[c, f] += v
+                        s2[c, f] += v * v
+                        cn[c, f] += 1.0
+                    else:
+                        full = False
+                if full:
+                    ok[c] += 1.0
+        for c in range(cols):
+            c_lo = max(0, c - half)
+            c_hi = min(cols, c + half + 1)
+            n_ok = 0.0
+            for wc in range(c_lo, c_hi):
+                n_ok += ok[wc]
+            if n_ok < min_valid:
+                valid[rr, c] = False
+                for u in range(n_out):
+                    out[rr, c, u] = NAN32
+                continue
+            valid[rr, c] = True
+            own_full = True
+            for f in range(nf):
+                if raw[row, c, f] != raw[row, c, f]:
+                    own_full = False
+            for f in range(nf):
+                a = 0.0
+                q = 0.0
+                n = 0.0
+                for wc in range(c_lo, c_hi):
+                    a += s1[wc, f]
+                    q += s2[wc, f]
+                    n += cn[wc, f]
+                mu = a / n
+                var = q / n - mu * mu
+                if var < 0.0:
+                    var = 0.0
+                feat[f] = mu
+                feat[nf + f] = math.sqrt(var)
+                if with_cell:
+                    feat[2 * nf + f] = raw[row, c, f] if own_full else mu
+            for u in range(n_out):
+                acc[u] = b[u]
+            for j in range(n_in):
+                x = feat[take[j]] * scale[j] + shift[j]
+                x = min(max(x, -1.0), 1.0)
+                for u in range(n_out):
+                    acc[u] += x * w[j, u]
+            for u in range(n_out):
+                out[rr, c, u] = acc[u]
