@@ -25,7 +25,7 @@ from .mlp import MLPConfig, network_from_state, network_state, preset, train_net
 log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "aerialmap-cell-model"
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: zip of JSON + weight arrays (no torch needed to read); 1: torch.save
 
 
 class ModelConfig(StrictModel):
@@ -107,8 +107,7 @@ class CellModel:
 
     # ------------------------------------------------------------------ persistence
     def to_state(self) -> dict:
-        import torch
-
+        """Everything of the model as plain data (networks as numpy arrays)."""
         import aerialmap
 
         return {
@@ -119,33 +118,33 @@ class CellModel:
             "scaling_lo": self.scaling.lo.tolist(), "scaling_hi": self.scaling.hi.tolist(),
             "mlp": self.mlp.model_dump(mode="json"),
             "context_iterations": self.context_iterations, "context_window": self.context_window,
-            "networks": self.networks,
+            "networks": [{k: np.asarray(v) for k, v in net.items()} for net in self.networks],
             "info": dict(self.info),
-            "versions": {"aerialmap": aerialmap.__version__, "torch": str(torch.__version__),
+            "versions": {"aerialmap": aerialmap.__version__, "torch": _package_version("torch"),
                          "numpy": str(np.__version__)},
         }
 
     def save(self, path) -> Path:
-        import torch
+        """Write the model (a zip of one JSON record and the weight arrays; no pickle), atomically."""
+        import json
 
+        st = self.to_state()
+        arrays = {f"net{i}/{k}": np.asarray(v, dtype=np.float32) for i, net in enumerate(st.pop("networks"))
+                  for k, v in net.items()}
+        st["n_networks"] = len(self.networks)
+        meta = np.frombuffer(json.dumps(st, default=str).encode(), dtype=np.uint8)
         p = Path(path)
-        with atomic_path(p) as tmp:
-            torch.save(self.to_state(), tmp)
+        with atomic_path(p) as tmp, open(tmp, "wb") as f:
+            np.savez(f, meta=meta, **arrays)
         return p
 
     @classmethod
     def load(cls, path) -> CellModel:
-        import pickle
-
-        import torch
-
+        """Read a model written by :meth:`save` (or by aerialmap 0.x with torch, format 1)."""
         p = Path(path)
         if not p.is_file():
             raise ModelError(f"model file not found: {p} (train one with 'aerialmap train')")
-        try:
-            st = torch.load(p, map_location="cpu", weights_only=True)
-        except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError) as err:
-            raise ModelError(f"cannot read model {p}: {str(err).splitlines()[0][:120]}; retrain it") from None
+        st = _read_model_file(p)
         if not isinstance(st, dict) or st.get("format") != MODEL_FORMAT:
             raise ModelError(f"{p} is not an aerialmap cell model; train one with 'aerialmap train'")
         if st.get("format_version", 0) > MODEL_VERSION:
@@ -156,9 +155,51 @@ class CellModel:
             feature_names=list(st["feature_names"]),
             scaling=Scaling(np.asarray(st["scaling_lo"]), np.asarray(st["scaling_hi"])),
             mlp=MLPConfig.model_validate(st["mlp"]), context_iterations=int(st["context_iterations"]),
-            context_window=int(st["context_window"]), networks=list(st["networks"]),
+            context_window=int(st["context_window"]),
+            networks=[{k: np.asarray(v) for k, v in net.items()} for net in st["networks"]],
             info={**st.get("info", {}), "versions": st.get("versions", {})},
         )
+
+
+def _package_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "absent"
+
+
+def _read_model_file(p: Path) -> dict:
+    """The plain-data record of a model file: format 2 (zip of JSON + arrays) or format 1 (torch.save)."""
+    import json
+    import zipfile
+
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if "meta" in z.files:
+                st = json.loads(bytes(z["meta"]).decode())
+                st["networks"] = [{k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"net{i}/")}
+                                  for i in range(int(st.pop("n_networks")))]
+                return st
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError):
+        pass  # not format 2 (or damaged): the format-1 reader says what is wrong
+    return _read_torch_model(p)
+
+
+def _read_torch_model(p: Path) -> dict:
+    """Format 1: a ``torch.save`` of the record with tensors (read with ``weights_only``: no code runs)."""
+    import pickle
+
+    import torch
+
+    try:
+        st = torch.load(p, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError) as err:
+        raise ModelError(f"cannot read model {p}: {str(err).splitlines()[0][:120]}; retrain it") from None
+    if isinstance(st, dict) and "networks" in st:
+        st["networks"] = [{k: v.numpy() for k, v in net.items()} for net in st["networks"]]
+    return st
 
 
 def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
@@ -175,33 +216,37 @@ def _context_features(probs: np.ndarray, valid: np.ndarray, window: int) -> np.n
 
 @dataclass
 class _Stage:
-    """One network of the chain split at its first layer: ``pre = x @ w_in + ctx @ w_ctx + b``, then ``tail``."""
+    """One network of the chain split at its first layer: ``pre = x @ w_in + ctx @ w_ctx + b``, then the rest.
+
+    ``head`` is ``(activation code, w_out (h, k), b_out)`` when the rest is one activation and the output
+    layer (every preset), applied by a compiled kernel; otherwise the torch network is rebuilt from ``state``.
+    """
 
     w_in: np.ndarray  # (n_features, hidden) float32
     b: np.ndarray  # (hidden,) float32
     w_ctx: np.ndarray | None  # (n_classes, hidden) float32, None for the first network
-    tail: object  # torch module: activation and the remaining layers
+    head: tuple | None
+    state: dict
+    n_in: int
+
+
+_ACT_CODE = {"sigmoid": 0, "tanh": 1, "relu": 2}
 
 
 def chain_stages(model: CellModel) -> list[_Stage]:
     """The model's networks split at their first linear layer (the only place the features enter)."""
     nf, k = len(model.feature_names), model.n_classes
     stages = []
+    simple = len(model.mlp.hidden) == 1
     for it, state in enumerate(model.networks):
-        net = network_from_state(state, nf + (k if it else 0), k, model.mlp)
-        w = net[0].weight.detach().numpy().astype(np.float32)  # (hidden, inputs)
-        stages.append(_Stage(np.ascontiguousarray(w[:, :nf].T), net[0].bias.detach().numpy().astype(np.float32),
-                             np.ascontiguousarray(w[:, nf:].T) if it else None, net[1:]))
+        w = np.asarray(state["0.weight"], dtype=np.float32)  # (hidden, inputs)
+        head = None
+        if simple:
+            w_out = np.ascontiguousarray(np.asarray(state["2.weight"]).T, dtype=np.float64)
+            head = (_ACT_CODE[model.mlp.activation], w_out, np.asarray(state["2.bias"], dtype=np.float64))
+        stages.append(_Stage(np.ascontiguousarray(w[:, :nf].T), np.asarray(state["0.bias"], dtype=np.float32),
+                             np.ascontiguousarray(w[:, nf:].T) if it else None, head, state, nf + (k if it else 0)))
     return stages
-
-
-def projection_width(model: CellModel) -> int:
-    """Numbers per cell that :func:`project_features` keeps (the first-layer widths of all networks)."""
-    return sum(_first_width(s) for s in model.networks)
-
-
-def _first_width(state: dict) -> int:
-    return int(state["0.bias"].shape[0])
 
 
 def projection_weights(model: CellModel, stages: list[_Stage] | None = None
@@ -253,22 +298,9 @@ def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, v
     invalid)``, or a list of those per iteration with ``all_iterations``.
     """
     stages = stages or chain_stages(model)
-    if all(_simple_head(st) is not None for st in stages):
+    if all(st.head is not None for st in stages):
         return _chain_compiled(model, stages, proj, valid, voter, all_iterations)
     return _chain_torch(model, stages, proj, valid, voter, all_iterations, chunk)
-
-
-_ACT_CODE = {"Sigmoid": 0, "Tanh": 1, "ReLU": 2}
-
-
-def _simple_head(st: _Stage):
-    """(activation code, w_out (h, k), b_out) when the tail is one activation and one linear layer."""
-    tail = list(st.tail)
-    if len(tail) != 2 or type(tail[0]).__name__ not in _ACT_CODE or type(tail[1]).__name__ != "Linear":
-        return None
-    lin = tail[1]
-    return (_ACT_CODE[type(tail[0]).__name__], np.ascontiguousarray(lin.weight.detach().numpy().T, dtype=np.float64),
-            lin.bias.detach().numpy().astype(np.float64))
 
 
 def _chain_compiled(model: CellModel, stages: list[_Stage], proj, valid, voter, all_iterations: bool):
@@ -288,7 +320,7 @@ def _chain_compiled(model: CellModel, stages: list[_Stage], proj, valid, voter, 
     results = []
     offset = 0
     for it, st in enumerate(stages):
-        act, w_out, b_out = _simple_head(st)
+        act, w_out, b_out = st.head
         if it > 0:
             nm_kernel(probs, voter, half, False, 0, rows, ctx)
         w_ctx = st.w_ctx.astype(np.float64) if it > 0 else no_w
@@ -310,6 +342,7 @@ def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all
 
     rows, cols = valid.shape
     k = model.n_classes
+    tails = [network_from_state(st.state, st.n_in, k, model.mlp)[1:] for st in stages]
     sel = np.nonzero(valid.ravel())[0]
     flat = proj.reshape(-1, proj.shape[-1])
     results = []
@@ -327,7 +360,7 @@ def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all
                 pre = flat[idx, offset:offset + h]
                 if ctx is not None:
                     pre = pre + ctx[idx] @ st.w_ctx
-                p[s:s + idx.size] = torch.softmax(st.tail(torch.from_numpy(np.ascontiguousarray(pre))), dim=1).numpy()
+                p[s:s + idx.size] = torch.softmax(tails[it](torch.from_numpy(np.ascontiguousarray(pre))), dim=1).numpy()
         offset += h
         probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
         probs[sel] = p

@@ -1,5 +1,9 @@
 """A small torch MLP for cell classification, trained class-balanced.
 
+torch is imported only where a network is trained or built: applying a saved one-hidden-layer model (the
+presets) runs in compiled numpy kernels (:mod:`aerialmap.classify.context`), so classifying a tile does not
+load torch at all.
+
 Two presets:
 
 * ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
@@ -13,15 +17,16 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import torch
 from pydantic import Field
-from torch import nn
 
 from ..config import StrictModel
 from ..errors import LabelError
+
+if TYPE_CHECKING:
+    from torch import nn
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +64,10 @@ def preset(name: str) -> MLPConfig:
     return PRESETS[name]
 
 
-_ACT = {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU}
+def _activation(name: str):
+    from torch import nn  # noqa: F811
+
+    return {"tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "relu": nn.ReLU}[name]()
 
 
 @contextlib.contextmanager
@@ -68,6 +76,8 @@ def torch_threads(n: int = 1):
 
     The networks are tiny: one thread is fastest, and avoids contention with parallel tile workers.
     """
+    import torch
+
     prev = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
@@ -77,10 +87,12 @@ def torch_threads(n: int = 1):
 
 
 def build_network(n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
+    from torch import nn  # noqa: F811
+
     layers: list[nn.Module] = []
     prev = n_in
     for h in config.hidden:
-        layers += [nn.Linear(prev, h), _ACT[config.activation]()]
+        layers += [nn.Linear(prev, h), _activation(config.activation)]
         prev = h
     layers.append(nn.Linear(prev, n_out))
     return nn.Sequential(*layers)
@@ -94,6 +106,9 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
     classes weigh as much as common ones, as in the paper's alternating presentation. Deterministic for a
     given seed.
     """
+    import torch
+    from torch import nn  # noqa: F811
+
     X = np.ascontiguousarray(X, dtype=np.float32)
     y = np.asarray(y, dtype=np.int64)
     present = np.unique(y)
@@ -142,6 +157,8 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
 
 def predict_proba(net: nn.Sequential, X: np.ndarray, *, batch: int = 262144) -> np.ndarray:
     """Softmax class probabilities (n, k) as float32."""
+    import torch
+
     out = []
     with torch.inference_mode(), torch_threads(1):
         for s in range(0, X.shape[0], batch):
@@ -152,12 +169,16 @@ def predict_proba(net: nn.Sequential, X: np.ndarray, *, batch: int = 262144) -> 
     return np.concatenate(out).astype(np.float32, copy=False)
 
 
-def network_state(net: nn.Sequential) -> dict:
-    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+def network_state(net: nn.Sequential) -> dict[str, np.ndarray]:
+    """The network's parameters as numpy arrays (``"0.weight"``, ``"0.bias"``, ...; torch's names)."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in net.state_dict().items()}
 
 
 def network_from_state(state: dict, n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
+    """A torch network from :func:`network_state` (numpy arrays or tensors)."""
+    import torch
+
     net = build_network(n_in, n_out, config)
-    net.load_state_dict(state)
+    net.load_state_dict({k: torch.as_tensor(np.asarray(v)) for k, v in state.items()})
     net.eval()
     return net
