@@ -185,3 +185,144 @@ def resample_separable(raster: np.ndarray, r0: np.ndarray, r1: np.ndarray, tr: n
             bot = b[c0[j]] + (b[c1[j]] - b[c0[j]]) * tc[j]
             out[i, j] = top + (bot - top) * t
     return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _lap_row(k: int, rows: int, cols: int, cell: np.ndarray, coef: np.ndarray) -> int:
+    """Row ``k`` of the 5-point Laplacian with edge replication, duplicates merged; returns its length."""
+    r = k // cols
+    c = k % cols
+    cell[0] = k
+    coef[0] = -4.0
+    m = 1
+    for t in range(4):
+        if t == 0:
+            j = (r - 1) * cols + c if r > 0 else k
+        elif t == 1:
+            j = (r + 1) * cols + c if r < rows - 1 else k
+        elif t == 2:
+            j = k - 1 if c > 0 else k
+        else:
+            j = k + 1 if c < cols - 1 else k
+        found = False
+        for q in range(m):
+            if cell[q] == j:
+                coef[q] += 1.0
+                found = True
+                break
+        if not found:
+            cell[m] = j
+            coef[m] = 1.0
+            m += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray) -> None:
+    """In place: each block of cells takes the thin-plate (biharmonic) fill, the other cells held fixed.
+
+    The cells of block ``b`` are ``cells[block_ptr[b]:block_ptr[b + 1]]`` (flat indices into ``values``),
+    in the order they are eliminated. They minimise the sum of squared 5-point Laplacians of the raster
+    (edge replication) with every other cell held at its value before the call: ``(L^T L) u = 0`` on the
+    block, solved by a banded Cholesky factorisation in the given order. Blocks read only the input
+    values, so the result depends neither on the order of the blocks nor on the raster beyond them; two
+    parts of a block that share no stencil get exactly the values they would get apart.
+    """
+    rows, cols = values.shape
+    flat_src = values.copy().ravel()
+    flat_out = values.ravel()
+    local = np.full(values.size, -1, dtype=np.int64)
+    cell_k = np.empty(5, dtype=np.int64)
+    coef_k = np.empty(5)
+    cand = np.empty(5, dtype=np.int64)
+    for b in range(block_ptr.shape[0] - 1):
+        lo = block_ptr[b]
+        n = block_ptr[b + 1] - lo
+        if n == 0:
+            continue
+        for li in range(n):
+            local[cells[lo + li]] = li
+        # bandwidth: the largest distance in elimination order between two cells of one stencil
+        bw = 0
+        for li in range(n):
+            i = cells[lo + li]
+            r = i // cols
+            c = i % cols
+            for dr in range(-2, 3):
+                for dc in range(-2, 3):
+                    if abs(dr) + abs(dc) > 2:
+                        continue
+                    rr = r + dr
+                    cc = c + dc
+                    if 0 <= rr < rows and 0 <= cc < cols:
+                        lj = local[rr * cols + cc]
+                        if lj >= 0 and abs(lj - li) > bw:
+                            bw = abs(lj - li)
+        ab = np.zeros((n, bw + 1))
+        rhs = np.zeros(n)
+        for li in range(n):
+            i = cells[lo + li]
+            r = i // cols
+            c = i % cols
+            # the Laplacian rows that hold cell i: its own and its neighbours' (distinct)
+            nc = 0
+            for t in range(5):
+                if t == 0:
+                    k = i
+                elif t == 1:
+                    k = i - cols if r > 0 else i
+                elif t == 2:
+                    k = i + cols if r < rows - 1 else i
+                elif t == 3:
+                    k = i - 1 if c > 0 else i
+                else:
+                    k = i + 1 if c < cols - 1 else i
+                dup = False
+                for q in range(nc):
+                    if cand[q] == k:
+                        dup = True
+                        break
+                if not dup:
+                    cand[nc] = k
+                    nc += 1
+            for q in range(nc):
+                m = _lap_row(cand[q], rows, cols, cell_k, coef_k)
+                a_ki = 0.0
+                for p in range(m):
+                    if cell_k[p] == i:
+                        a_ki = coef_k[p]
+                if a_ki == 0.0:
+                    continue
+                for p in range(m):
+                    j = cell_k[p]
+                    lj = local[j]
+                    if lj >= 0:
+                        if lj <= li:
+                            ab[li, li - lj] += a_ki * coef_k[p]
+                    else:
+                        rhs[li] -= a_ki * coef_k[p] * flat_src[j]
+        # banded Cholesky, ab[i, k] = L[i, i - k]; then L y = rhs, L^T u = y
+        for i in range(n):
+            for k in range(min(i, bw), 0, -1):
+                j = i - k
+                s = ab[i, k]
+                for p in range(max(i - bw, 0), j):
+                    s -= ab[i, i - p] * ab[j, j - p]
+                ab[i, k] = s / ab[j, 0]
+            s = ab[i, 0]
+            for p in range(max(i - bw, 0), i):
+                s -= ab[i, i - p] * ab[i, i - p]
+            ab[i, 0] = np.sqrt(s)
+        for i in range(n):
+            s = rhs[i]
+            for p in range(max(i - bw, 0), i):
+                s -= ab[i, i - p] * rhs[p]
+            rhs[i] = s / ab[i, 0]
+        for i in range(n - 1, -1, -1):
+            s = rhs[i]
+            for p in range(i + 1, min(i + bw, n - 1) + 1):
+                s -= ab[p, p - i] * rhs[p]
+            rhs[i] = s / ab[i, 0]
+        for li in range(n):
+            flat_out[cells[lo + li]] = rhs[li]
+            local[cells[lo + li]] = -1

@@ -52,6 +52,7 @@ from ._ground_kernels import (
     jacobi_relax,
     near_surface_sums,
     resample_separable,
+    thin_plate_blocks,
     third_lowest,
 )
 
@@ -92,6 +93,10 @@ class GroundConfig(StrictModel):
     below_factor : float
         ``smrf``: the final classification accepts points from this many times the tolerance below the
         refined surface to the tolerance above it (1 is symmetric).
+    biharmonic_fill_m, biharmonic_from_pass : float, int
+        ``smrf``: from rebuild ``biharmonic_from_pass`` (0 is the first) on, the gaps of the rebuilt surface
+        within ``biharmonic_fill_m`` of a ground cell are filled with the biharmonic (thin-plate)
+        interpolant, which continues the slopes around a gap instead of flattening it (0 m: harmonic only).
 
     The defaults are one set for every site (no per-site tuning), chosen on the ISPRS filter test.
     """
@@ -103,13 +108,15 @@ class GroundConfig(StrictModel):
     max_window_m: float = Field(18.0, gt=0)
     slope: float = Field(0.15, ge=0)
     elevation_threshold_m: float = Field(0.3, ge=0)
-    elevation_scaler: float = Field(1.25, ge=0)
+    elevation_scaler: float = Field(1.0, ge=0)
     low_outlier_m: float = Field(2.5, gt=0)
     low_outlier_window_m: float = Field(5.0, gt=0)
     opening_offset_m: float = Field(0.2, ge=0)
     relax_iterations: int = Field(30, ge=0)
     refine_passes: int = Field(6, ge=0)
     below_factor: float = Field(2.0, ge=0)
+    biharmonic_fill_m: float = Field(12.0, ge=0)
+    biharmonic_from_pass: int = Field(1, ge=0)
 
 
 @dataclass(frozen=True)
@@ -207,6 +214,77 @@ def fill_gaps(values: np.ndarray, known: np.ndarray, *, iterations: int = 30) ->
     out = values[ri, ci]
     if iterations > 0:
         jacobi_relax(out, np.argwhere(~known).astype(np.int64), int(iterations))
+    return out
+
+
+BIHARMONIC_BLOCK_CELLS = 4096  # gaps up to this many cells (and 64 cells across) are solved whole
+BIHARMONIC_BLOCK_SPAN = 64
+BIHARMONIC_WINDOW = 32  # larger gaps are solved in windows of the global lattice, this many cells wide
+
+
+def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,
+                         origin: tuple[int, int] = (0, 0), shift: int = 0) -> np.ndarray:
+    """Refill the unknown cells near known ones with the biharmonic (thin-plate) interpolant.
+
+    The unknown cells within ``reach`` cells (chessboard distance) of a known cell take the values that
+    minimise the sum of the squared 5-point Laplacians of the raster (edge replication): a discrete
+    thin-plate surface through the known cells. Unlike the harmonic fill it continues the slopes on either
+    side of a gap, so a ridge that the openings cut off is filled as a ridge, not as a flat valley; on a
+    plane both are exact. Cells further than ``reach`` from known ones keep their value in ``filled``.
+
+    Each gap (the cells to solve for, grouped when within 2 cells of each other) is one sparse system,
+    solved exactly by a banded Cholesky factorisation along its shorter side. A gap larger than
+    ``BIHARMONIC_BLOCK_CELLS`` cells or ``BIHARMONIC_BLOCK_SPAN`` cells across (sparse data, where almost
+    every cell is a gap) is solved in square windows of ``BIHARMONIC_WINDOW`` cells on the global lattice,
+    offset by ``shift`` cells, each with the cells outside it held fixed. Either way a cell's value depends
+    only on its gap and the cells around it, bit for bit, so tiles agree with the whole-survey run, and
+    translating the raster by whole cells changes nothing in gaps solved whole.
+
+    Parameters
+    ----------
+    filled : (rows, cols) float64
+        Raster with every cell filled (e.g. by :func:`fill_gaps`); known cells are kept.
+    known : (rows, cols) bool
+        Cells whose value is data.
+    reach : int
+        Unknown cells up to this many cells from a known cell are solved for; 0 returns ``filled``.
+    origin : (int, int)
+        Global lattice ``(row0, col0)`` of the raster (rows count down from ``row0``, as in :class:`Grid`).
+    shift : int
+        Offset of the windows of large gaps, in cells.
+
+    Returns
+    -------
+    (rows, cols) float64
+    """
+    out = np.array(filled, dtype=np.float64)
+    unknown = ~np.asarray(known, dtype=bool)
+    if reach <= 0 or not unknown.any() or unknown.all():
+        return out
+    band = unknown & (ndimage.distance_transform_cdt(unknown, metric="chessboard") <= reach)
+    square = np.ones((3, 3), dtype=bool)
+    labels, _ = ndimage.label(ndimage.binary_dilation(band, structure=square), structure=square)
+    cells = np.flatnonzero(band)
+    lab = labels.ravel()[cells]
+    r, c = np.divmod(cells, out.shape[1])
+    spans = ndimage.find_objects(labels)
+    height = np.array([0] + [s[0].stop - s[0].start for s in spans])
+    width = np.array([0] + [s[1].stop - s[1].start for s in spans])
+    size = np.bincount(lab, minlength=height.size)
+    large = ((size > BIHARMONIC_BLOCK_CELLS) | (np.minimum(height, width) > BIHARMONIC_BLOCK_SPAN))[lab]
+    # small gaps: row-major when narrower than tall, else column-major (bandwidth ~ twice the short side)
+    by_rows = (width <= height)[lab]
+    major = np.where(by_rows, r, c)
+    minor = np.where(by_rows, c, r)
+    w = BIHARMONIC_WINDOW
+    window = np.where(large, np.floor_divide(origin[0] - r + shift, w) * 1_000_003
+                      + np.floor_divide(origin[1] + c + shift, w), -1)
+    major = np.where(large, r, major)
+    minor = np.where(large, c, minor)
+    order = np.lexsort((minor, major, window, lab))
+    cells, lab, window = cells[order], lab[order], window[order]
+    starts = np.flatnonzero(np.r_[True, (lab[1:] != lab[:-1]) | (window[1:] != window[:-1])])
+    thin_plate_blocks(out, cells, np.r_[starts, cells.size].astype(np.int64))
     return out
 
 
@@ -361,6 +439,11 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         mean = (sums[:, 1] - g_r.ravel() * sums[:, 2] - g_c.ravel() * sums[:, 3]) / n
         mean = mean.reshape(grid.shape)
         surface = fill_gaps(mean, has.reshape(grid.shape), iterations=config.relax_iterations)
+        if it >= config.biharmonic_from_pass:
+            surface = fill_gaps_biharmonic(surface, has.reshape(grid.shape),
+                                           reach=_cells(config.biharmonic_fill_m, grid.cell_size),
+                                           origin=(grid.row0, grid.col0),
+                                           shift=BIHARMONIC_WINDOW // 2 * (it % 2))
     return ground, surface
 
 
