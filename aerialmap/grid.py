@@ -142,11 +142,19 @@ class Grid:
         return (row >= 0) & (row < self.rows) & (col >= 0) & (col < self.cols)
 
     def contains_point(self, x, y) -> np.ndarray:
+        if np.size(x) >= 65536:
+            return self.flat_index(x, y) >= 0
         r, c = self.world_to_cell(x, y)
         return self.contains_cell(r, c)
 
     def flat_index(self, x, y) -> np.ndarray:
         """Flat (row-major) cell index of each point, ``-1`` for points outside the grid."""
+        if np.size(x) >= 65536:  # large clouds: one compiled pass instead of ten point-sized temporaries
+            from .features._cell_kernels import flat_cell_index
+
+            return flat_cell_index(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                                   float(self.cell_size), int(self.row0), int(self.col0), int(self.rows),
+                                   int(self.cols))
         r, c = self.world_to_cell(x, y)
         inside = self.contains_cell(r, c)
         return np.where(inside, r * self.cols + c, -1)

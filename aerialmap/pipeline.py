@@ -10,6 +10,7 @@ import logging
 import time
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from .classes import ClassList, load_class_list
 from .classify.context import CellModel, ModelConfig, train_cell_model
 from .classify.labels import labels_from_asprs, labels_from_polygons, labels_from_raster
 from .config import StrictModel
-from .errors import ConfigError, InputError, LabelError, ModelError
+from .errors import ConfigError, LabelError, ModelError
 from .features.stack import FeatureConfig, FeatureCube, compute_features
 from .grid import Grid
 from .io.pointcloud import PointCloud, read_points
@@ -43,12 +44,17 @@ class PipelineConfig(StrictModel):
 
 @dataclass
 class Timings:
+    """Seconds per named stage; ``hook(name)`` is called as each stage ends (e.g. to sample memory)."""
+
     stages: dict[str, float] = field(default_factory=dict)
+    hook: Callable[[str], None] | None = None
 
     def add(self, name: str, t0: float) -> float:
         t = time.perf_counter()
         self.stages[name] = self.stages.get(name, 0.0) + (t - t0)
-        return t
+        if self.hook:
+            self.hook(name)
+        return time.perf_counter()
 
 
 def grid_for(cloud: PointCloud, cell_size: float) -> Grid:
@@ -214,8 +220,16 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features._cell_kernels import window_project
-    from .features.ground import ground_surface
-    from .features.stack import available_groups, channel_layout, raw_rows, sort_points, window_names, window_rows
+    from .features.stack import (
+        available_groups,
+        cell_order,
+        channel_layout,
+        pca_rows,
+        raw_rows,
+        sort_points,
+        window_names,
+        window_rows,
+    )
 
     fc = model.feature_config
     g = grid or grid_for(cloud, fc.cell_size)
@@ -227,19 +241,27 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
                          f"trained with colour needs coloured points: retrain without those feature groups")
     take = np.array([names.index(n) for n in model.feature_names], dtype=np.int64)
-    inside = g.contains_point(cloud.x, cloud.y)
-    if not inside.all():
-        cloud = cloud.subset(inside)
-        release = True
-    if len(cloud) == 0:
-        raise InputError("no points inside the grid")
-    dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, fc.ground)
+    part, order, start = cell_order(cloud, g)
+    release = release or part is not cloud  # a subset (points outside the grid dropped) is ours
+    cloud = part
+    # the ground model runs in a thread meanwhile the points are sorted and the PCA computed (compiled
+    # kernels without the GIL), so the two cores share the serial ground filter's time
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ground = pool.submit(_ground_and_hag, cloud.x, cloud.y, cloud.z, g, fc.ground, order, "height" in groups)
+        sp = sort_points(cloud, g, fc, groups, None, release=release, order=(order, start))
+        del order
+        has_points = np.diff(sp.start).reshape(g.shape) > 0
+        if timings:
+            t0 = timings.add("sort", t0)
+        pca = None
+        if "pca" in groups:
+            pca = np.empty(g.shape + (3,), dtype=np.float32)
+            pca_rows(sp, fc, 0, g.rows, pca, 0)
+            if timings:
+                t0 = timings.add("pca", t0)
+        dtm, sp.hag = ground.result()
     if timings:
-        t0 = timings.add("ground", t0)
-    sp = sort_points(cloud, g, fc, groups, dtm, release=release)
-    has_points = np.diff(sp.start).reshape(g.shape) > 0
-    if timings:
-        t0 = timings.add("sort", t0)
+        t0 = timings.add("ground (rest)", t0)
     stages = chain_stages(model)
     proj = np.zeros(g.shape + (sum(st.b.size for st in stages),), dtype=np.float32)
     valid = np.zeros(g.shape, dtype=bool)
@@ -255,7 +277,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     for i, lo in enumerate(range(0, g.rows, rows_per)):
         hi = min(g.rows, lo + rows_per)
         lo2, hi2 = max(0, lo - half), min(g.rows, hi + half)
-        raw = raw_rows(sp, fc, lo2, hi2, out=raw_buf[:hi2 - lo2])
+        raw = raw_rows(sp, fc, lo2, hi2, out=raw_buf[:hi2 - lo2], pca=pca)
         if fused:
             # window features, scaling and first layers in one pass: H numbers per cell are written
             window_project(raw, fc.window // 2, float(fc.min_valid), lo - lo2, hi - lo2, len(names) > 2 * raw.shape[2],
@@ -269,7 +291,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
             progress(f"features of strip {i + 1}/{n_strips}")
     del raw_buf, val_buf, raw
     valid &= np.isfinite(proj).all(axis=2)
-    del sp
+    del sp, pca
     if timings:
         t0 = timings.add("features", t0)
     classes, probs = run_chain_projected(model, proj, valid, valid & has_points, stages=stages)
@@ -278,17 +300,35 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     return ClassifiedGrid(g, classes, probs, dtm)
 
 
+def _ground_and_hag(x, y, z, grid: Grid, config, order: np.ndarray, need_hag: bool):
+    """The DTM of the grid and, if needed, the height above it of every point in cell order."""
+    from .features.ground import ground_surface, height_above_ground
+
+    dtm = ground_surface(x, y, z, grid, config)
+    hag = np.ascontiguousarray(height_above_ground(x, y, z, dtm, grid)[order]) if need_hag else None
+    return dtm, hag
+
+
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,
-                  progress: Progress | None = None) -> dict:
-    """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``."""
+                  progress: Progress | None = None, timings: Timings | None = None) -> dict:
+    """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``.
+
+    ``timings`` collects the seconds of every stage (read, sort, pca, ground, features, classify, write).
+    """
     from .io.preview import class_preview
     from .io.raster import write_class_raster, write_raster
 
+    t0 = time.perf_counter()
     model = CellModel.load(model_path)
     cloud = read_points(las_path, crs=crs)
     n_points = len(cloud)
-    res = classify_cloud_strips(cloud, model, progress=progress, release=True)
+    if progress:
+        progress(f"read {n_points:,} points")
+    if timings:
+        timings.add("read", t0)
+    res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings)
     del cloud
+    t0 = time.perf_counter()
     classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -303,6 +343,8 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     if preview:
         class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
                       title=f"classes: {Path(las_path).name}")
+    if timings:
+        timings.add("write", t0)
     counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
     return {"classes": str(out / "classes.tif"), "points": n_points, "cells": res.grid.size,
             "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}

@@ -1,14 +1,16 @@
-"""Benchmark of the aerial pipeline: points per second and peak memory per stage, for 1 M and 10 M points.
+"""Benchmark of ``aerialmap classify``: points per second and peak memory, stage by stage.
 
 Usage: python scripts/bench_pipeline.py [--sizes 1000000,10000000] [--work out/bench]
 
-Synthetic surveys are generated once into --work (a separate process, so generation does not count). Each
-size is then measured in a fresh process: stages read, bin, ground, PCA, windows, train, classify, write, with
-points/s and the peak resident memory reached during each stage (sampled every 5 ms). The whole-pipeline line
-is ``aerialmap classify``'s work (read -> ground -> features -> 2 context iterations -> class raster) with a
-model trained beforehand. The last line printed is one JSON object: ``points_per_second`` and
-``peak_rss_bytes`` of classify on the largest size, plus ``bytes_per_point``. Ratios are against the
-whole-pipeline throughput of the same run (a stage at ratio 0.2 takes a fifth of the pipeline's time).
+Synthetic surveys (LAZ, point format 7 with colour) are generated once into --work, and a model is trained
+on each (separate processes, not timed). Each size is then measured in a fresh process: first the
+baseline, decoding the file with laspy alone (the floor any reader pays), then the whole ``aerialmap
+classify`` job (read -> ground -> features -> 2 context iterations -> classes.tif + dtm.tif) with the
+seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
+included) of every stage. Ratios are against the decode-only baseline of the same process. A second
+table compares the PCA methods (exact radius kernel, cell moments, open3d on the smallest size).
+The last line printed is one JSON object: ``points_per_second`` and ``peak_rss_bytes`` of classify on the
+largest size, plus ``bytes_per_point``.
 """
 
 from __future__ import annotations
@@ -59,67 +61,97 @@ def generate(n: int, work: Path) -> Path:
     return path
 
 
-def measure(path: str, model_path: str) -> dict:
-    """Run every stage on one file in this process; returns the per-stage table and the classify figures."""
+def train(path: str, model_path: str) -> dict:
+    """Train the default model on ~10 % of the survey (5 m blocks) with its own classes as labels."""
     import numpy as np
 
     from aerialmap.classes import load_class_list
     from aerialmap.classify.context import train_cell_model
     from aerialmap.classify.labels import labels_from_asprs
-    from aerialmap.features import ground as gr
-    from aerialmap.features.geometry import pca_radius
-    from aerialmap.features.stack import FeatureConfig, compute_features, raw_cell_features
-    from aerialmap.features.window import window_mean_std
+    from aerialmap.features.stack import FeatureConfig, compute_features
     from aerialmap.grid import Grid
     from aerialmap.io.pointcloud import read_points
-    sampler = PeakSampler()
-    rows = []
 
-    def stage(name, fn):
-        sampler.window()
-        t0 = time.perf_counter()
-        out = fn()
-        rows.append((name, time.perf_counter() - t0, sampler.window()))
-        return out
-
-    cloud = stage("read", lambda: read_points(path))
-    n = len(cloud)
+    cloud = read_points(path)
     cfg = FeatureConfig()
     grid = Grid.from_points(cloud.x, cloud.y, cfg.cell_size, cloud.crs)
-    idx = stage("bin", lambda: grid.bin_points(cloud.x, cloud.y))
-    dtm = stage("ground", lambda: gr.ground_surface(cloud.x, cloud.y, cloud.z, grid, cfg.ground))
-    stage("pca", lambda: pca_radius(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m))
-    raw, names, _, _ = raw_cell_features(cloud, grid, cfg, dtm=dtm)
-    stage("windows", lambda: window_mean_std(raw, size=cfg.window, min_valid=cfg.min_valid))
     cube = compute_features(cloud, grid, cfg)
     classes = load_class_list("asprs")
     lab = labels_from_asprs(cloud.x, cloud.y, cloud.classification, grid, classes)
     rng = np.random.default_rng(0)
-    blocks = rng.random((grid.rows // 17 + 1, grid.cols // 17 + 1)) < 0.1  # ~10 % of 5 m blocks
+    blocks = rng.random((grid.rows // 17 + 1, grid.cols // 17 + 1)) < 0.1
     mask = np.kron(blocks, np.ones((17, 17), bool))[: grid.rows, : grid.cols]
     train_lab = np.where(mask, lab, -1).astype(np.int16)
     present = [i for i in range(len(classes.names)) if ((train_lab == i) & cube.valid).any()]
     remap = np.full(len(classes.names) + 1, -1, np.int16)
     remap[present] = np.arange(len(present))
     train_lab = np.where(train_lab >= 0, remap[np.clip(train_lab, 0, None)], -1).astype(np.int16)
-    model = stage("train", lambda: train_cell_model([cube], [train_lab], [classes.names[i] for i in present],
-                                                    feature_config=cfg))
-    stage("classify", lambda: model.predict_cube(cube))
+    t0 = time.perf_counter()
+    model = train_cell_model([cube], [train_lab], [classes.names[i] for i in present], feature_config=cfg)
     model.save(model_path)
-    sampler.stop()
-    return {"points": n, "rows": [(name, dt, peak) for name, dt, peak in rows]}
+    return {"train_seconds": time.perf_counter() - t0, "cells": grid.size}
 
 
 def measure_classify(path: str, model_path: str, out: str) -> dict:
-    """The whole ``aerialmap classify`` job on one tile, in a fresh process."""
-    from aerialmap.pipeline import classify_tool
+    """Decode-only baseline, then the whole ``aerialmap classify`` job, in this (fresh) process."""
+    import laspy
+
+    from aerialmap.pipeline import Timings, classify_tool
 
     sampler = PeakSampler()
     t0 = time.perf_counter()
-    r = classify_tool(path, model_path, out, preview=False)
+    with laspy.open(path, laz_backend=laspy.LazBackend.LazrsParallel) as r:
+        n_dec = sum(len(r.read_points(2_000_000)) for _ in range(-(-r.header.point_count // 2_000_000)))
+    base = time.perf_counter() - t0
+    sampler.window()
+    rows: list[tuple[str, float, float, int]] = []
+    cpu = [time.process_time()]
+
+    def hook(name: str) -> None:
+        c = time.process_time()
+        rows.append((name, 0.0, c - cpu[0], sampler.window()))
+        cpu[0] = c
+
+    timings = Timings(hook=hook)
+    t0 = time.perf_counter()
+    cpu[0] = time.process_time()
+    r = classify_tool(path, model_path, out, preview=False, timings=timings)
     dt = time.perf_counter() - t0
+    peak = max(p for *_, p in rows)
     sampler.stop()
-    return {"points": r["points"], "seconds": dt, "peak_rss_bytes": sampler.window()}
+    rows = [(name, timings.stages[name], c, p) for name, _, c, p in rows]
+    return {"points": r["points"], "decoded": n_dec, "baseline_seconds": base, "seconds": dt,
+            "peak_rss_bytes": peak, "rows": rows, "cells": r["cells"]}
+
+
+def measure_pca(path: str, with_open3d: bool) -> dict:
+    """Seconds of the PCA methods on one file (the same sorted points and grid)."""
+    import numpy as np
+
+    from aerialmap.features.geometry import pca_moments, pca_open3d
+    from aerialmap.features.stack import FeatureConfig, pca_rows, sort_points
+    from aerialmap.grid import Grid
+    from aerialmap.io.pointcloud import read_points
+
+    cloud = read_points(path)
+    cfg = FeatureConfig()
+    grid = Grid.from_points(cloud.x, cloud.y, cfg.cell_size, cloud.crs)
+    idx = grid.flat_index(cloud.x, cloud.y)
+    out = {}
+    sp = sort_points(cloud, grid, cfg, ("pca",), None)
+    buf = np.empty(grid.shape + (3,), dtype=np.float32)
+    pca_rows(sp, cfg, 0, 1, buf[:1], 0)  # compile outside the timing
+    t0 = time.perf_counter()
+    pca_rows(sp, cfg, 0, grid.rows, buf, 0)
+    out["radius (numba)"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pca_moments(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m)
+    out["moments"] = time.perf_counter() - t0
+    if with_open3d:
+        t0 = time.perf_counter()
+        pca_open3d(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m)
+        out["open3d"] = time.perf_counter() - t0
+    return {"points": len(cloud), "seconds": out}
 
 
 def _child(args: list[str]) -> dict:
@@ -136,8 +168,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.child:
         kind, *rest = a.child
-        r = measure(*rest) if kind == "stages" else measure_classify(*rest)
-        print(json.dumps(r))
+        fn = {"train": train, "classify": measure_classify,
+              "pca": lambda p, o3d: measure_pca(p, o3d == "1")}[kind]
+        print(json.dumps(fn(*rest)))
         return 0
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -146,20 +179,31 @@ def main(argv=None) -> int:
     for n in sizes:
         print(f"generating {n:,} points ...", file=sys.stderr, flush=True)
         path = str(generate(n, work))
-        model = str(work / f"model_{n}.pt")
-        st = _child(["stages", path, model])
-        cl = _child(["classify", path, model, str(work / f"classify_{n}")])
-        pps = cl["points"] / cl["seconds"]
-        print(f"\n{st['points']:,} points (cpu count {os.cpu_count()})")
-        print(f"{'stage':10s} {'seconds':>8s} {'M points/s':>11s} {'ratio':>7s} {'peak RSS MB':>12s} {'B/point':>8s}")
-        for name, dt, peak in st["rows"]:
-            print(f"{name:10s} {dt:8.2f} {st['points'] / dt / 1e6:11.2f} {dt / cl['seconds']:7.2f} "
-                  f"{peak / 2**20:12.0f} {peak / st['points']:8.0f}")
-        print(f"{'classify*':10s} {cl['seconds']:8.2f} {pps / 1e6:11.2f} {1.0:7.2f} "
-              f"{cl['peak_rss_bytes'] / 2**20:12.0f} {cl['peak_rss_bytes'] / cl['points']:8.0f}")
-        print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, class raster")
-        final = {"points": cl["points"], "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
-                 "bytes_per_point": round(cl["peak_rss_bytes"] / cl["points"], 1)}
+        model = work / f"model_{n}.aerialmap"
+        if not model.exists():
+            print(f"training a model on {n:,} points ...", file=sys.stderr, flush=True)
+            _child(["train", path, str(model)])
+        cl = _child(["classify", path, str(model), str(work / f"classify_{n}")])
+        pts = cl["points"]
+        pps = pts / cl["seconds"]
+        print(f"\n{pts:,} points, {cl['cells']:,} cells (cpu count {os.cpu_count()}); baseline: laspy decode "
+              f"{cl['baseline_seconds']:.2f} s ({pts / cl['baseline_seconds'] / 1e6:.2f} M points/s)")
+        print(f"{'stage':14s} {'seconds':>8s} {'cpu s':>7s} {'M pts/s':>8s} {'x decode':>9s} {'peak MB':>8s} "
+              f"{'B/point':>8s}")
+        for name, dt, c, peak in cl["rows"]:
+            print(f"{name:14s} {dt:8.2f} {c:7.2f} {pts / max(dt, 1e-9) / 1e6:8.2f} {dt / cl['baseline_seconds']:9.2f} "
+                  f"{peak / 2**20:8.0f} {peak / pts:8.0f}")
+        print(f"{'classify*':14s} {cl['seconds']:8.2f} {'':7s} {pps / 1e6:8.2f} "
+              f"{cl['seconds'] / cl['baseline_seconds']:9.2f} {cl['peak_rss_bytes'] / 2**20:8.0f} "
+              f"{cl['peak_rss_bytes'] / pts:8.0f}")
+        print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, rasters written")
+        pc = _child(["pca", path, "1" if n == min(sizes) and n <= 2_000_000 else "0"])
+        base = pc["seconds"]["radius (numba)"]
+        print("PCA method      seconds   M pts/s   x radius")
+        for name, dt in pc["seconds"].items():
+            print(f"{name:15s} {dt:7.2f} {pc['points'] / dt / 1e6:9.2f} {dt / base:9.2f}")
+        final = {"points": pts, "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
+                 "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1)}
     print(json.dumps(final))
     return 0
 

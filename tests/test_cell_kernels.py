@@ -207,10 +207,6 @@ def test_window_hand_computed():
     assert np.isnan(out[2, 0]).all()
 
 
-@pytest.mark.xfail(strict=True, reason="window_features/window_project square the float32 channel value in "
-                   "float32 (s2 += v * v with v = raw[...] float32) before adding it to the float64 sum, so the "
-                   "window variance carries float32 rounding: a constant window of 17.3 has std 0.0021, of 300.1 "
-                   "std 0.044 (the scipy version before 1b7a01f squared in float64); fix: v = np.float64(raw[...])")
 def test_window_std_uses_float64_squares():
     raw = np.full((5, 5, 1), 17.3, dtype=np.float32)
     out, valid = _window(raw, 2, 3, 0, 5)

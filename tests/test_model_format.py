@@ -213,22 +213,9 @@ def _bad_file(kind: str, model: CellModel, d):
     return p
 
 
-def _xfail(kind, reason):
-    return pytest.param(kind, None, marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=reason))
-
-
-@pytest.mark.parametrize("kind, match", [
-    ("random", "cannot read model"), ("truncated", "cannot read model"), ("flipped", "cannot read model"),
-    ("las", "cannot read model"), ("other_npz", "cannot read model"), ("torch_dict", "not an aerialmap cell model"),
-    ("foreign_meta", "not an aerialmap cell model"), ("newer", "newer aerialmap .format 3.; upgrade"),
-    _xfail("empty", "a 0-byte model file: torch.load raises IndexError, which _read_torch_model does not catch "
-                    "(traceback instead of ModelError)"),
-    _xfail("text", "a text file 'hello\\nworld\\n': torch.load's legacy unpickler raises KeyError (101), which "
-                   "_read_torch_model does not catch (traceback instead of ModelError)"),
-    _xfail("meta_list", "a zip whose 'meta' is JSON but not an object: _read_model_file's st.pop raises "
-                        "TypeError, not caught (traceback instead of ModelError)"),
-])
-def test_bad_model_files_are_one_line_model_errors(model, tmp_path, kind, match):
+@pytest.mark.parametrize("kind", ["random", "truncated", "flipped", "las", "other_npz", "torch_dict", "foreign_meta",
+                                  "newer", "empty", "text", "meta_list"])
+def test_bad_model_files_are_one_line_model_errors(model, tmp_path, kind):
     p = _bad_file(kind, model, tmp_path)
     try:
         CellModel.load(p)
@@ -239,8 +226,8 @@ def test_bad_model_files_are_one_line_model_errors(model, tmp_path, kind, match)
     else:
         raise AssertionError("the file loaded as a model")
     assert "\n" not in msg and str(p) in msg
-    if match:
-        assert re.search(match, msg), msg
+    expected = "newer aerialmap .format 3.; upgrade" if kind == "newer" else "not an aerialmap cell model"
+    assert re.search(expected, msg), msg
 
 
 def test_classify_tool_runs_without_torch(model, survey, tmp_path):

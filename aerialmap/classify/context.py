@@ -171,34 +171,46 @@ def _package_version(name: str) -> str:
 
 
 def _read_model_file(p: Path) -> dict:
-    """The plain-data record of a model file: format 2 (zip of JSON + arrays) or format 1 (torch.save)."""
+    """The plain-data record of a model file: format 2 (zip of JSON + arrays) or format 1 (torch.save zip)."""
     import json
     import zipfile
 
+    not_model = ModelError(f"{p} is not an aerialmap cell model file (or it is damaged); train one with "
+                           f"'aerialmap train'")
+    if not zipfile.is_zipfile(p):
+        raise not_model
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError):
+        raise not_model from None
+    if any(n.endswith("/data.pkl") for n in names):
+        return _read_torch_model(p)
     try:
         with np.load(p, allow_pickle=False) as z:
-            if "meta" in z.files:
-                st = json.loads(bytes(z["meta"]).decode())
-                st["networks"] = [{k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"net{i}/")}
-                                  for i in range(int(st.pop("n_networks")))]
-                return st
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError):
-        pass  # not format 2 (or damaged): the format-1 reader says what is wrong
-    return _read_torch_model(p)
+            st = json.loads(bytes(z["meta"]).decode())
+            if not isinstance(st, dict):
+                raise not_model
+            n_net = int(st.pop("n_networks"))
+            st["networks"] = [{k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"net{i}/")}
+                              for i in range(n_net)]
+            return st
+    except ModelError:
+        raise
+    except Exception:  # noqa: BLE001 - any damage to the archive or its record means the same to the user
+        raise not_model from None
 
 
 def _read_torch_model(p: Path) -> dict:
     """Format 1: a ``torch.save`` of the record with tensors (read with ``weights_only``: no code runs)."""
-    import pickle
-
     import torch
 
     try:
         st = torch.load(p, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, OSError, ValueError) as err:
-        raise ModelError(f"cannot read model {p}: {str(err).splitlines()[0][:120]}; retrain it") from None
-    if isinstance(st, dict) and "networks" in st:
-        st["networks"] = [{k: v.numpy() for k, v in net.items()} for net in st["networks"]]
+        if isinstance(st, dict) and "networks" in st:
+            st["networks"] = [{k: v.numpy() for k, v in net.items()} for net in st["networks"]]
+    except Exception:  # noqa: BLE001 - torch raises many types for damaged files
+        raise ModelError(f"{p}: damaged aerialmap model file (format 1); retrain it with 'aerialmap train'") from None
     return st
 
 

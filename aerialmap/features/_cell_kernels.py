@@ -37,7 +37,7 @@ def _hsv(r, g, b):
     return math.sin(a), math.cos(a), sat, mx
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, intensity, ret_num, n_ret,
                   out, o_height, o_color, o_intensity, o_returns):
     """Per-cell means of the point channels for grid rows ``row_lo .. row_hi - 1`` into ``out``.
@@ -125,7 +125,7 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
                 out[rr, c, o_returns + 1] = ratio * inv
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_cell, valid):
     """Mean and standard deviation of every channel over the ``2 half + 1`` square window of cells.
 
@@ -148,7 +148,7 @@ def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_
             for c in range(cols):
                 full = True
                 for f in range(nf):
-                    v = raw[wr, c, f]
+                    v = np.float64(raw[wr, c, f])
                     if v == v:
                         s1[c, f] += v
                         s2[c, f] += v * v
@@ -198,7 +198,7 @@ def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_
                     out[rr, c, o_cell + f] = raw[row, c, f] if own_full else mu
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def neighbour_mean(values, voter, half, include_centre, row_lo, row_hi, out):
     """Mean of ``values`` (rows, cols, K) over the voting cells of each cell's window (context features).
 
@@ -236,7 +236,7 @@ def neighbour_mean(values, voter, half, include_centre, row_lo, row_hi, out):
                 out[rr, c, j] = a / n
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
     """Class probabilities of a one-hidden-layer network from first-layer projections, per valid cell.
 
@@ -284,7 +284,7 @@ def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
                 out[r, c, j] = logit[j] / tot
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale, shift, w, b, out, valid):
     """Window features of rows ``row_lo .. row_hi - 1`` of ``raw``, scaled and projected in one pass.
 
@@ -309,7 +309,7 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
             for c in range(cols):
                 full = True
                 for f in range(nf):
-                    v = raw[wr, c, f]
+                    v = np.float64(raw[wr, c, f])
                     if v == v:
                         s1[c, f] += v
                         s2[c, f] += v * v
@@ -359,3 +359,16 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
                     acc[u] += x * w[j, u]
             for u in range(n_out):
                 out[rr, c, u] = acc[u]
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def flat_cell_index(x, y, cell, row0, col0, rows, cols):
+    """:meth:`aerialmap.grid.Grid.flat_index` in one pass: ``floor(y / cell)`` and ``floor(x / cell)`` on
+    the global lattice, -1 outside the grid (no temporaries of the points' size)."""
+    n = x.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for i in nb.prange(n):
+        r = row0 - np.int64(math.floor(y[i] / cell))
+        c = np.int64(math.floor(x[i] / cell)) - col0
+        out[i] = r * cols + c if (r >= 0 and r < rows and c >= 0 and c < cols) else -1
+    return out

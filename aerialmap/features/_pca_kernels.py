@@ -13,7 +13,7 @@ if nb.config.THREADING_LAYER == "default":
     nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def counting_sort(idx: np.ndarray, n_cells: int):
     """Order of points sorted by cell (stable) and the start offset of every cell (length n_cells + 1)."""
     start = np.zeros(n_cells + 1, dtype=np.int64)
@@ -57,7 +57,7 @@ def _eig3(a00, a01, a02, a11, a12, a22):
     return e0, e1, e2
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_points, out):
     """Mean over each cell's points of [l2, l0-l1, l1-l2]/sum of the covariance of the points within
     ``radius`` (3-D) of each point. Points are sorted by cell (``start`` offsets); ``out`` is (cells, 3)."""
@@ -125,7 +125,7 @@ def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_p
             out[cell, 2] = acc2 / used
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@nb.njit(parallel=True, cache=True, fastmath=True, nogil=True)
 def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca):
     """:func:`radius_features_per_cell` for grid rows ``row_lo .. row_hi - 1``, written into ``out``
     (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.

@@ -133,13 +133,9 @@ class SortedPoints:
         return np.diff(self.start).astype(np.float64).reshape(self.grid.shape)
 
 
-def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tuple[str, ...], dtm: np.ndarray,
-                *, release: bool = False) -> SortedPoints:
-    """Sort the points inside ``grid`` by cell and derive the per-point values of the feature groups.
-
-    With ``release`` the cloud's arrays are dropped as soon as their sorted copies exist (the caller's cloud
-    is emptied), so sorting a large cloud needs one extra array at a time instead of a second cloud.
-    """
+def cell_order(cloud: PointCloud, grid: Grid) -> tuple[PointCloud, np.ndarray, np.ndarray]:
+    """``(inside cloud, order, start)``: the points inside ``grid`` and their stable order by cell (counting
+    sort; ``start`` has the offset of every cell's points, length ``grid.size + 1``)."""
     from ._pca_kernels import counting_sort
 
     idx = grid.flat_index(cloud.x, cloud.y)
@@ -149,28 +145,42 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
     if not inside.all():
         cloud = cloud.subset(inside)
         idx = idx[inside]
-        release = True  # the subset is ours
-    order, start = counting_sort(idx.astype(np.int64, copy=False), grid.size)
-    del idx
+    order, start = counting_sort(idx, grid.size)
+    return cloud, order, start
 
-    def take(name: str, shift: float = 0.0, dtype=None) -> np.ndarray | None:
+
+def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tuple[str, ...],
+                dtm: np.ndarray | None, *, release: bool = False,
+                order: tuple[np.ndarray, np.ndarray] | None = None) -> SortedPoints:
+    """Sort the points inside ``grid`` by cell and derive the per-point values of the feature groups.
+
+    ``dtm`` gives the heights above ground (``None``: set ``hag`` later, e.g. when the ground model runs
+    meanwhile). ``order``: ``(order, start)`` from :func:`cell_order` when already known (``cloud`` must
+    then be its inside cloud). With ``release`` the cloud's arrays are dropped as soon as their sorted copies
+    exist (the caller's cloud is emptied), so sorting a large cloud needs one extra array at a time.
+    """
+    if order is None:
+        part, perm, start = cell_order(cloud, grid)
+        release = release or part is not cloud  # a subset is ours
+        cloud = part
+    else:
+        perm, start = order
+
+    def take(name: str, shift: float = 0.0) -> np.ndarray | None:
         a = getattr(cloud, name)
         if a is None:
             return None
-        out = a[order]
+        out = a[perm]
         if shift:
             out -= shift
-        if dtype is not None:
-            out = out.astype(dtype, copy=False)
         if release:
             setattr(cloud, name, None)
         return np.ascontiguousarray(out)
 
     hag = None
-    if "height" in groups:
-        hag = np.ascontiguousarray(height_above_ground(cloud.x, cloud.y, cloud.z, dtm, grid)[order])
-    sp = SortedPoints(grid, start, take("x", grid.xmin, np.float64), take("y", grid.ymin, np.float64),
-                      take("z", 0.0, np.float64), tuple(groups), hag=hag)
+    if "height" in groups and dtm is not None:
+        hag = np.ascontiguousarray(height_above_ground(cloud.x, cloud.y, cloud.z, dtm, grid)[perm])
+    sp = SortedPoints(grid, start, take("x", grid.xmin), take("y", grid.ymin), take("z"), tuple(groups), hag=hag)
     if "color" in groups:
         sp.rgb_scale = rgb_scale(cloud.rgb)
         sp.rgb = take("rgb")
@@ -185,6 +195,19 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
         for name in cloud._array_fields():
             setattr(cloud, name, None)
     return sp
+
+
+def pca_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, out: np.ndarray, at: int) -> None:
+    """PCA channels of rows ``row_lo .. row_hi - 1`` into ``out[..., at:at + 3]`` (rows relative to row_lo)."""
+    from ._pca_kernels import radius_features_rows
+
+    g = sp.grid
+    if config.pca_method == "radius":
+        reach = int(np.ceil(config.pca_radius_m / g.cell_size))
+        radius_features_rows(sp.xs, sp.ys, sp.zs, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
+                             float(config.pca_radius_m), 3, out, at)
+    else:
+        out[:, :, at:at + 3] = _pca_other(sp, config)[row_lo:row_hi]
 
 
 def channel_layout(groups: tuple[str, ...]) -> tuple[list[str], dict[str, int]]:
@@ -205,11 +228,11 @@ _EMPTY_U8 = np.zeros(0, dtype=np.uint8)
 
 
 def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, *,
-             out: np.ndarray | None = None) -> np.ndarray:
+             out: np.ndarray | None = None, pca: np.ndarray | None = None) -> np.ndarray:
     """Raw per-cell channels of grid rows ``row_lo .. row_hi - 1``: (rows, cols, channels) float32, NaN where
-    a cell has no value (no point; for PCA also no point with enough neighbours). ``out``: a buffer to fill."""
+    a cell has no value (no point; for PCA also no point with enough neighbours). ``out``: a buffer to fill;
+    ``pca``: the whole grid's PCA channels when computed beforehand (:func:`pca_rows`)."""
     from ._cell_kernels import cell_channels
-    from ._pca_kernels import radius_features_rows
 
     names, off = channel_layout(sp.groups)
     g = sp.grid
@@ -226,12 +249,10 @@ def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
                   rgb, float(sp.rgb_scale), inten, rn, nr, out, off["height"], off["color"], off["intensity"],
                   off["returns"])
     if off["pca"] >= 0:
-        if config.pca_method == "radius":
-            reach = int(np.ceil(config.pca_radius_m / g.cell_size))
-            radius_features_rows(sp.xs, sp.ys, sp.zs, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
-                                 float(config.pca_radius_m), 3, out, off["pca"])
+        if pca is not None:
+            out[:, :, off["pca"]:off["pca"] + 3] = pca[row_lo:row_hi]
         else:
-            out[:, :, off["pca"]:off["pca"] + 3] = _pca_other(sp, config)[row_lo:row_hi]
+            pca_rows(sp, config, row_lo, row_hi, out, off["pca"])
     return out
 
 

@@ -248,7 +248,8 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
 
 
 def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
-    """All points of a file into arrays allocated once from the header's count (no concatenation copy)."""
+    """All points of a file into arrays allocated once from the header's count (no concatenation copy),
+    filled straight from the decoded records (coordinates scaled in place)."""
     override = normalise_crs(crs)
     reader = _open(p)
     with reader:
@@ -256,31 +257,41 @@ def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
         file_crs = override or _header_crs(h, p)
         dims = set(h.point_format.dimension_names)
         total = int(h.point_count)
-        cloud: PointCloud | None = None
+        scales, offsets = np.asarray(h.scales, dtype=np.float64), np.asarray(h.offsets, dtype=np.float64)
+        has_rgb = {"red", "green", "blue"} <= dims
+        cloud = PointCloud(
+            x=np.empty(total), y=np.empty(total), z=np.empty(total),
+            intensity=np.empty(total, dtype=np.uint16) if "intensity" in dims else None,
+            rgb=np.empty((total, 3), dtype=np.uint16) if has_rgb else None,
+            return_number=np.empty(total, dtype=np.uint8) if "return_number" in dims else None,
+            number_of_returns=np.empty(total, dtype=np.uint8) if "number_of_returns" in dims else None,
+            classification=np.empty(total, dtype=np.uint8) if "classification" in dims else None,
+            crs=file_crs)
         n = 0
         try:
             for pts in _chunks(reader, chunk_size):
-                part = _chunk_to_cloud(pts, dims, file_crs)
-                del pts
-                if cloud is None:
-                    cloud = PointCloud(crs=file_crs, **{
-                        f: None if getattr(part, f) is None else
-                        np.empty((total,) + getattr(part, f).shape[1:], dtype=getattr(part, f).dtype)
-                        for f in part._array_fields()})
-                m = len(part)
+                m = len(pts)
                 if n + m > total:
                     raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
                                           f"header is corrupt (re-export the file)")
-                for f in part._array_fields():
-                    a = getattr(part, f)
-                    if a is not None:
-                        getattr(cloud, f)[n:n + m] = a
+                rec = pts.array
+                for j, (name, out) in enumerate((("X", cloud.x), ("Y", cloud.y), ("Z", cloud.z))):
+                    dst = out[n:n + m]
+                    np.multiply(rec[name], scales[j], out=dst)
+                    dst += offsets[j]
+                if cloud.intensity is not None:
+                    cloud.intensity[n:n + m] = rec["intensity"]
+                if cloud.rgb is not None:
+                    for j, name in enumerate(("red", "green", "blue")):
+                        cloud.rgb[n:n + m, j] = rec[name]
+                for name in ("return_number", "number_of_returns", "classification"):
+                    out = getattr(cloud, name)
+                    if out is not None:
+                        out[n:n + m] = np.asarray(getattr(pts, name))
                 n += m
+                del pts, rec
         except _READ_ERRORS as err:
             raise _open_error(p, err) from None
-    if cloud is None:
-        empty = np.zeros(0)
-        return PointCloud(x=empty, y=empty.copy(), z=empty.copy(), crs=file_crs)
     return cloud if n == total else cloud.subset(slice(0, n))
 
 
