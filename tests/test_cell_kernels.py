@@ -289,7 +289,7 @@ def _rows_pca(x, y, z, grid, radius, lo, hi):
     zs = np.ascontiguousarray(z[order], dtype=np.float64)
     out = np.full((hi - lo, grid.cols, 5), 9.0, dtype=np.float32)
     reach = int(np.ceil(radius / grid.cell_size))
-    radius_features_rows(xs, ys, zs, start, lo, hi, grid.rows, grid.cols, reach, radius, 3, out, 1)
+    radius_features_rows(xs, ys, zs, start, lo, hi, grid.rows, grid.cols, reach, radius, 3, out, 1, grid.cell_size)
     assert (out[..., [0, 4]] == 9.0).all()  # only the channels at the offset are written
     return out[..., 1:4]
 

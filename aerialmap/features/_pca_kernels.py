@@ -125,16 +125,21 @@ def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_p
             out[cell, 2] = acc2 / used
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True, nogil=True)
-def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca):
+@nb.njit(parallel=True, cache=True, nogil=True)
+def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca,
+                         cell_size):
     """:func:`radius_features_per_cell` for grid rows ``row_lo .. row_hi - 1``, written into ``out``
     (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.
 
-    The candidate points of a cell's neighbourhood are, per neighbouring row, one contiguous run of the
-    sorted points (the cells ``col - reach .. col + reach`` of that row), so the inner loop streams through
-    memory without branching on cells.
+    ``xs``, ``ys`` are relative to the grid's lower-left corner. For every point and neighbouring row, only
+    the cells the ball's horizontal chord can reach are scanned (one contiguous run of the sorted points);
+    the chord is widened by a micrometre so that rounding never drops a cell. The points accumulated, and
+    their order, are those of the full ``2 reach + 1`` square, so the result is identical, with about a
+    third fewer distance tests.
     """
     r2 = radius * radius
+    eps = 1e-6
+    inv_cell = 1.0 / cell_size
     for rr in nb.prange(row_hi - row_lo):
         row = row_lo + rr
         r_a = max(0, row - reach)
@@ -154,23 +159,34 @@ def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, r
                 sx = sy = sz = 0.0
                 sxx = sxy = sxz = syy = syz = szz = 0.0
                 for r in range(r_a, r_b):
-                    j0 = start[r * cols + c_a]
-                    j1 = start[r * cols + c_b]
+                    # the row's band of y (rows count from the top) and the point's distance to it
+                    y_lo = (rows - r - 1) * cell_size
+                    y_hi = y_lo + cell_size
+                    dy = y_lo - py if py < y_lo else (py - y_hi if py > y_hi else 0.0)
+                    dy = max(dy - eps, 0.0)
+                    if dy > radius:
+                        continue
+                    w = math.sqrt(r2 - dy * dy) + eps
+                    lo = max(c_a, int(math.floor((px - w) * inv_cell)))
+                    hi = min(c_b - 1, int(math.floor((px + w) * inv_cell)))
+                    if hi < lo:
+                        continue
+                    j0 = start[r * cols + lo]
+                    j1 = start[r * cols + hi + 1]
                     for j in range(j0, j1):
                         dx = xs[j] - px
-                        dy = ys[j] - py
+                        dy2 = ys[j] - py
                         dz = zs[j] - pz
-                        inside = dx * dx + dy * dy + dz * dz <= r2
-                        if inside:
+                        if dx * dx + dy2 * dy2 + dz * dz <= r2:
                             n += 1
                             sx += dx
-                            sy += dy
+                            sy += dy2
                             sz += dz
                             sxx += dx * dx
-                            sxy += dx * dy
+                            sxy += dx * dy2
                             sxz += dx * dz
-                            syy += dy * dy
-                            syz += dy * dz
+                            syy += dy2 * dy2
+                            syz += dy2 * dz
                             szz += dz * dz
                 if n < min_points:
                     continue

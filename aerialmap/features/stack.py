@@ -205,7 +205,7 @@ def pca_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
     if config.pca_method == "radius":
         reach = int(np.ceil(config.pca_radius_m / g.cell_size))
         radius_features_rows(sp.xs, sp.ys, sp.zs, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
-                             float(config.pca_radius_m), 3, out, at)
+                             float(config.pca_radius_m), 3, out, at, float(g.cell_size))
     else:
         out[:, :, at:at + 3] = _pca_other(sp, config)[row_lo:row_hi]
 

@@ -210,6 +210,30 @@ def _chunks(reader, chunk_size: int):
         yield pts
 
 
+def _chunks_reusing(reader, chunk_size: int):
+    """Like :func:`_chunks`, but LAZ records are decoded into one buffer reused for every chunk (fresh
+    memory for each chunk costs page faults, which on some machines cost more than the decoding). Each
+    yielded record is valid only until the next one is decoded."""
+    from laspy._compression.lazrsbackend import LazrsPointReader
+    from laspy.point.record import ScaleAwarePointRecord
+
+    src = reader.point_source
+    dec = getattr(src, "decompressor", None) if isinstance(src, LazrsPointReader) else None
+    if dec is None:
+        yield from _chunks(reader, chunk_size)
+        return
+    h = reader.header
+    dtype = h.point_format.dtype()
+    remaining = int(h.point_count)
+    buf = np.empty(min(chunk_size, max(remaining, 1)) * dtype.itemsize, dtype=np.uint8)
+    while remaining > 0:
+        m = min(chunk_size, remaining)
+        view = buf[:m * dtype.itemsize]
+        dec.decompress_many(view)
+        remaining -= m
+        yield ScaleAwarePointRecord(view.view(dtype), h.point_format, h.scales, h.offsets)
+
+
 def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, crs=None,
                 chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
     """Yield the points of a LAS/LAZ file chunk by chunk, optionally only those inside ``bbox``.
@@ -269,7 +293,7 @@ def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
             crs=file_crs)
         n = 0
         try:
-            for pts in _chunks(reader, chunk_size):
+            for pts in _chunks_reusing(reader, chunk_size):
                 m = len(pts)
                 if n + m > total:
                     raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
