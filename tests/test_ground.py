@@ -13,6 +13,7 @@ from aerialmap.features.ground import (
     GroundConfig,
     classify_ground,
     fill_gaps,
+    fill_gaps_biharmonic,
     filter_scores,
     ground_mask,
     ground_model,
@@ -244,3 +245,72 @@ def test_points_just_below_the_refined_surface_are_ground_in_the_final_pass():
     z[-1] = 10.45
     assert not ground_model(x, y, z).ground[-1]
     assert np.array_equal(default.ground[:-1], symmetric.ground[:-1])
+
+
+# ---------------------------------------------------------------------------------------------- thin plate
+def test_thin_plate_fill_is_exact_on_a_plane_and_keeps_known_cells():
+    rr, cc = np.meshgrid(np.arange(60), np.arange(50), indexing="ij")
+    truth = 3.0 + 0.5 * rr - 0.25 * cc
+    known = np.ones(truth.shape, dtype=bool)
+    known[10:24, 12:30] = False  # a building
+    known[40:43, 5:45] = False  # a long narrow gap
+    known[50, 20] = False  # one cell
+    start = fill_gaps(np.where(known, truth, 0.0), known, iterations=0)  # nearest cell: far off the plane
+    filled = fill_gaps_biharmonic(start, known, reach=20)
+    assert np.array_equal(filled[known], truth[known])
+    assert np.abs(filled - truth).max() < 1e-9
+    # reach 0 changes nothing; cells beyond the reach keep their value
+    assert np.array_equal(fill_gaps_biharmonic(start, known, reach=0), start)
+    part = fill_gaps_biharmonic(start, known, reach=2)
+    assert part[17, 21] == start[17, 21] and part[10, 12] != start[10, 12]
+
+
+def test_thin_plate_fill_continues_a_ridge_that_the_harmonic_fill_flattens():
+    # a ridge along the rows, sides of slope 0.6 per cell, its crown (8 cells wide) missing
+    rr, cc = np.meshgrid(np.arange(40), np.arange(60), indexing="ij")
+    truth = 10.0 - 0.6 * np.abs(cc - 30.0)
+    known = np.abs(cc - 30) > 4
+    harmonic = fill_gaps(np.where(known, truth, 0.0), known, iterations=400)
+    thin_plate = fill_gaps_biharmonic(harmonic, known, reach=8)
+    crest = (slice(5, 35), 30)
+    assert np.abs(harmonic[crest] - 7.0).max() < 1e-3  # flat between the sides: 3 m too low
+    # the sides' slopes carried on into a cubic cap (7 + 2 * 0.6 * 10 / 8 = 8.5 in 1-D), under the kink
+    assert (thin_plate[crest] > 8.2).all() and (thin_plate[crest] < truth[crest]).all()
+
+
+@pytest.mark.parametrize("shift", [0, 16])
+def test_thin_plate_fill_depends_only_on_the_cells_around_it(shift):
+    rng = np.random.default_rng(2)
+    rows, cols = 140, 150
+    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    values = 5.0 + 0.1 * rr + np.sin(cc / 9.0) + rng.normal(0.0, 0.05, (rows, cols))
+    known = rng.random((rows, cols)) > 0.2  # scattered one-cell gaps
+    known[20:30, 25:45] = False  # buildings
+    known[70:78, 90:130] = False
+    known[40:120, 40:110] &= rng.random((80, 70)) > 0.6  # sparse data: one large gap, solved in windows
+    start = fill_gaps(values, known, iterations=30)
+    whole = fill_gaps_biharmonic(start, known, reach=6, origin=(1000, -300), shift=shift)
+    # a crop on the same lattice, cut 13 rows and 17 columns in: the interior must agree bit for bit
+    r0, c0 = 13, 17
+    crop = fill_gaps_biharmonic(start[r0:, c0:], known[r0:, c0:], reach=6, origin=(1000 - r0, -300 + c0),
+                                shift=shift)
+    margin = 32 + 6 + 4  # a window, the reach and the stencil
+    assert np.array_equal(crop[margin:, margin:], whole[r0 + margin:, c0 + margin:])
+    assert not np.array_equal(whole, start)
+
+
+def test_embankment_with_steep_sides_is_ground_and_a_building_of_its_size_is_not():
+    # a 100 m embankment, crown 8 m wide and 5 m high, sides at 45 degrees (the openings cut it off),
+    # beside a 40 m x 15 m building as tall: the refined surface grows back over the one, not the other
+    rng = np.random.default_rng(3)
+    n = 40_000
+    x = rng.uniform(500.0, 700.0, n)
+    y = rng.uniform(2000.0, 2100.0, n)
+    rise = np.clip(5.0 - np.maximum(np.abs(y - 2050.0) - 4.0, np.abs(x - 620.0) - 50.0), 0.0, 5.0)
+    z = 10.0 + 0.02 * (x - 500.0) + rise + rng.normal(0.0, 0.02, n)
+    building = (x > 560) & (x < 600) & (y > 2010) & (y < 2025)
+    z[building] += 5.0
+    ground = ground_model(x, y, z).ground
+    assert ground[rise > 4.9].mean() > 0.99
+    assert not ground[building].any()
+    assert filter_scores(~building, ground)["total_error_percent"] < 0.5

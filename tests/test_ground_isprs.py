@@ -13,9 +13,9 @@ from aerialmap.features.ground import GroundConfig, filter_scores, ground_model
 from aerialmap.io.pointcloud import PointCloud, read_points, write_las
 
 # Total error (%) measured with the defaults (docs/ground.md), plus a margin of about 0.5 point.
-BOUNDS = {"samp11": 8.0, "samp21": 1.6, "samp31": 2.7, "samp41": 4.8, "samp51": 3.2, "samp61": 3.6,
-          "samp71": 2.5}
-MEAN_BOUND = 3.5  # measured 3.2; SMRF's published mean (per-sample tuned, 15 samples) is 2.97
+BOUNDS = {"samp11": 8.0, "samp21": 1.6, "samp31": 2.6, "samp41": 4.8, "samp51": 2.6, "samp61": 2.6,
+          "samp71": 1.9}
+MEAN_BOUND = 3.1  # measured 2.93; SMRF's published mean (per-sample tuned, 15 samples) is 2.97
 
 
 @pytest.fixture(scope="module")
