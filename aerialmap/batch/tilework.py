@@ -27,10 +27,9 @@ import aerialmap
 
 from ..classify.context import CellModel
 from ..errors import AerialmapError, PointCloudError
-from ..features.stack import FeatureCube
 from ..grid import Grid
 from ..io.pointcloud import PointCloud
-from ..pipeline import Timings, classify_cloud
+from ..pipeline import Timings, classify_cloud_strips
 from ..util import write_json_atomic
 from .report import TileRecord
 from .tiles import Tile, TileIndex, clip_grid, read_halo
@@ -155,21 +154,22 @@ def load_model_cached(path: str, digest: str) -> CellModel:
 
 
 def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellModel, *,
-                     timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
+                     timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Classify on ``work`` (the tile padded by the halo, clipped to the survey) and crop to ``out_grid``.
 
     Like :func:`aerialmap.pipeline.classify_tile`, except that the work grid is given: clipping it to the
     survey extent makes edge tiles see the raster edges a whole-survey run sees (the ground filter fills the
     empty cells of its raster, so a grid padded past the data changes the ground near the survey edge).
+    Returns ``(classes, probabilities, dtm)`` on ``out_grid``; the cloud's arrays are released on the way.
     """
     inside = work.contains_point(cloud.x, cloud.y)
     if not inside.all():
         cloud = cloud.subset(inside)
     if len(cloud) == 0:
         raise PointCloudError("no points in the tile or its halo; the tile is empty")
-    classes, probs, cube = classify_cloud(cloud, model, grid=work, timings=timings)
+    res = classify_cloud_strips(cloud, model, grid=work, timings=timings, release=True)
     rs, cs = out_grid.window_in(work)
-    return classes[rs, cs], probs[rs, cs], cube.crop(out_grid)
+    return res.classes[rs, cs], res.probs[rs, cs], res.dtm[rs, cs]
 
 
 def process_tile(task: TileTask) -> dict:
@@ -208,7 +208,7 @@ def _run(task: TileTask, rec: TileRecord) -> None:
     t0 = timings.add("read", t0)
     model = load_model_cached(task.model_path, task.model_hash)
     cost_grid = clip_grid(tile_grid.pad(task.cost_pad), survey)
-    classes, probs, cube = classify_on_grid(cloud, cost_grid, work, model, timings=timings)
+    classes, probs, dtm = classify_on_grid(cloud, cost_grid, work, model, timings=timings)
     del cloud
     t0 = time.perf_counter()
     rs, cs = tile_grid.window_in(cost_grid)
@@ -222,14 +222,14 @@ def _run(task: TileTask, rec: TileRecord) -> None:
         profile = task.vehicle
         cost = cost_from_classes(classes, model.class_names, profile, cell_size=cost_grid.cell_size,
                                  probabilities=probs if profile.expected_cost else None,
-                                 dtm=cube.dtm if profile.max_slope_deg is not None else None)
+                                 dtm=dtm if profile.max_slope_deg is not None else None)
         t0 = timings.add("cost", t0)
         write_cost_raster(out["cost"], cost[rs, cs], tile_grid,
                           tags={**tags, "vehicle": profile.name, "classes": ",".join(model.class_names)})
     if task.probabilities:
         write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, model.class_names, tags=tags)
-    if task.dtm and cube.dtm is not None:
-        write_raster(out["dtm"], cube.dtm[rs, cs].astype(np.float32), tile_grid, nodata=None,
+    if task.dtm:
+        write_raster(out["dtm"], dtm[rs, cs].astype(np.float32), tile_grid, nodata=None,
                      resampling="average", description="ground elevation", tags=tags)
     t0 = timings.add("write", t0)
     if task.las is not None:

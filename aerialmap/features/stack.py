@@ -174,7 +174,7 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
         if shift:
             out -= shift
         if release:
-            setattr(cloud, name, None)
+            setattr(cloud, name, _released(name))
         return np.ascontiguousarray(out)
 
     hag = None
@@ -193,8 +193,13 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
         sp.return_number = rn if rn is not None else np.ones_like(nr)
     if release:
         for name in cloud._array_fields():
-            setattr(cloud, name, None)
+            setattr(cloud, name, _released(name))
     return sp
+
+
+def _released(name: str) -> np.ndarray | None:
+    """What a released cloud holds: no coordinates (an empty cloud), no attributes."""
+    return np.zeros(0) if name in ("x", "y", "z") else None
 
 
 def pca_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, out: np.ndarray, at: int) -> None:
