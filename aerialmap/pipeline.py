@@ -244,15 +244,15 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     part, order, start = cell_order(cloud, g)
     release = release or part is not cloud  # a subset (points outside the grid dropped) is ours
     cloud = part
-    # the ground model runs in a thread meanwhile the points are sorted and the PCA computed (compiled
-    # kernels without the GIL), so the two cores share the serial ground filter's time
+    sp = sort_points(cloud, g, fc, groups, None, release=release, order=(order, start))
+    del order, cloud
+    has_points = np.diff(sp.start).reshape(g.shape) > 0
+    if timings:
+        t0 = timings.add("sort", t0)
+    # the ground model (mostly serial) runs in a thread meanwhile the PCA kernel (parallel, without the
+    # GIL) works on the same sorted points, so both cores stay busy
     with ThreadPoolExecutor(max_workers=1) as pool:
-        ground = pool.submit(_ground_and_hag, cloud.x, cloud.y, cloud.z, g, fc.ground, order, "height" in groups)
-        sp = sort_points(cloud, g, fc, groups, None, release=release, order=(order, start))
-        del order
-        has_points = np.diff(sp.start).reshape(g.shape) > 0
-        if timings:
-            t0 = timings.add("sort", t0)
+        ground = pool.submit(_ground_and_hag, sp.x, sp.y, sp.z, g, fc.ground, "height" in groups)
         pca = None
         if "pca" in groups:
             pca = np.empty(g.shape + (3,), dtype=np.float32)
@@ -300,13 +300,12 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     return ClassifiedGrid(g, classes, probs, dtm)
 
 
-def _ground_and_hag(x, y, z, grid: Grid, config, order: np.ndarray, need_hag: bool):
-    """The DTM of the grid and, if needed, the height above it of every point in cell order."""
+def _ground_and_hag(x, y, z, grid: Grid, config, need_hag: bool):
+    """The DTM of the grid and, if needed, the height above it of every point."""
     from .features.ground import ground_surface, height_above_ground
 
     dtm = ground_surface(x, y, z, grid, config)
-    hag = np.ascontiguousarray(height_above_ground(x, y, z, dtm, grid)[order]) if need_hag else None
-    return dtm, hag
+    return dtm, (height_above_ground(x, y, z, dtm, grid) if need_hag else None)
 
 
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,

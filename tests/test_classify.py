@@ -118,7 +118,7 @@ def test_class_without_training_cells_is_a_clear_error():
 def test_corrupt_model_file_is_a_clear_error(tmp_path):
     p = tmp_path / "bad.pt"
     p.write_bytes(b"not a model")
-    with pytest.raises(ModelError, match="cannot read model"):
+    with pytest.raises(ModelError, match="not an aerialmap cell model file"):
         CellModel.load(p)
     with pytest.raises(ModelError, match="not found"):
         CellModel.load(tmp_path / "missing.pt")

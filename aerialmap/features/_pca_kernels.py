@@ -127,11 +127,12 @@ def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_p
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca,
-                         cell_size):
+                         cell_size, x0=0.0, y0=0.0):
     """:func:`radius_features_per_cell` for grid rows ``row_lo .. row_hi - 1``, written into ``out``
     (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.
 
-    ``xs``, ``ys`` are relative to the grid's lower-left corner. For every point and neighbouring row, only
+    ``(x0, y0)`` is the grid's lower-left corner in the coordinates of ``xs``, ``ys``. For every point and
+    neighbouring row, only
     the cells the ball's horizontal chord can reach are scanned (one contiguous run of the sorted points);
     the chord is widened by a micrometre so that rounding never drops a cell. The points accumulated, and
     their order, are those of the full ``2 reach + 1`` square, so the result is identical, with about a
@@ -162,13 +163,14 @@ def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, r
                     # the row's band of y (rows count from the top) and the point's distance to it
                     y_lo = (rows - r - 1) * cell_size
                     y_hi = y_lo + cell_size
-                    dy = y_lo - py if py < y_lo else (py - y_hi if py > y_hi else 0.0)
+                    qy = py - y0
+                    dy = y_lo - qy if qy < y_lo else (qy - y_hi if qy > y_hi else 0.0)
                     dy = max(dy - eps, 0.0)
                     if dy > radius:
                         continue
                     w = math.sqrt(r2 - dy * dy) + eps
-                    lo = max(c_a, int(math.floor((px - w) * inv_cell)))
-                    hi = min(c_b - 1, int(math.floor((px + w) * inv_cell)))
+                    lo = max(c_a, int(math.floor((px - x0 - w) * inv_cell)))
+                    hi = min(c_b - 1, int(math.floor((px - x0 + w) * inv_cell)))
                     if hi < lo:
                         continue
                     j0 = start[r * cols + lo]

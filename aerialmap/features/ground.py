@@ -21,10 +21,12 @@ Two methods, selected by :class:`GroundConfig` ``method``:
     4. the ground cells' ``zmin`` form a provisional surface; object and empty cells are interpolated;
     5. refinement: a point is ground when within ``elevation_threshold_m + elevation_scaler * slope`` of the
        surface (bilinear, slope = local gradient of the surface); the surface is rebuilt as the mean of
-       the ground points per cell (moved to the cell centre along the gradient), gaps interpolated; this
-       repeats ``refine_passes`` times. The surface grows
-       back over terrain the openings cut off (hill tops, embankments) but not up walls; the final
-       classification accepts points from ``below_factor`` times the tolerance below the surface;
+       the ground points per cell (moved to the cell centre along the gradient), gaps interpolated
+       (harmonic, then, from rebuild ``biharmonic_from_pass`` on, thin-plate within
+       ``biharmonic_fill_m`` of the ground: :func:`fill_gaps_biharmonic` carries the slopes around a gap
+       on into it); this repeats ``refine_passes`` times. The surface grows back over terrain the
+       openings cut off (hill tops, embankment crowns) but not up walls; the final classification
+       accepts points from ``below_factor`` times the tolerance below the surface;
     6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
 Everything runs on rasters (scipy.ndimage); per-point work is vectorised binning and bilinear sampling.
@@ -219,7 +221,7 @@ def fill_gaps(values: np.ndarray, known: np.ndarray, *, iterations: int = 30) ->
 
 BIHARMONIC_BLOCK_CELLS = 4096  # gaps up to this many cells (and 64 cells across) are solved whole
 BIHARMONIC_BLOCK_SPAN = 64
-BIHARMONIC_WINDOW = 32  # larger gaps are solved in windows of the global lattice, this many cells wide
+BIHARMONIC_WINDOW = 24  # larger gaps are solved in windows of the global lattice, this many cells wide
 
 
 def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,

@@ -107,17 +107,18 @@ def available_groups(cloud: PointCloud, groups: tuple[str, ...]) -> tuple[str, .
 
 @dataclass
 class SortedPoints:
-    """The points of a cloud sorted by cell of a grid, holding what the per-cell kernels read.
+    """The points of a cloud sorted by cell of a grid (stable: file order within a cell), holding what the
+    per-cell kernels read; attributes a feature group does not need are None.
 
-    Coordinates are relative to the grid's lower-left corner (float64, so differences stay exact at mm
-    scale); attributes a feature group does not need are None.
+    Sorting by row-major cell index keeps the relative order of any two points on every grid of the
+    lattice (a tile's grid or the whole survey's), so sums over points come out the same on both.
     """
 
     grid: Grid
     start: np.ndarray  # (grid.size + 1,) int64: the points of cell i are start[i] .. start[i + 1] - 1
-    xs: np.ndarray
-    ys: np.ndarray
-    zs: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
     groups: tuple[str, ...]
     hag: np.ndarray | None = None
     rgb: np.ndarray | None = None
@@ -166,21 +167,18 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
     else:
         perm, start = order
 
-    def take(name: str, shift: float = 0.0) -> np.ndarray | None:
+    def take(name: str) -> np.ndarray | None:
         a = getattr(cloud, name)
         if a is None:
             return None
         out = a[perm]
-        if shift:
-            out -= shift
         if release:
             setattr(cloud, name, _released(name))
         return np.ascontiguousarray(out)
 
-    hag = None
+    sp = SortedPoints(grid, start, take("x"), take("y"), take("z"), tuple(groups))
     if "height" in groups and dtm is not None:
-        hag = np.ascontiguousarray(height_above_ground(cloud.x, cloud.y, cloud.z, dtm, grid)[perm])
-    sp = SortedPoints(grid, start, take("x", grid.xmin), take("y", grid.ymin), take("z"), tuple(groups), hag=hag)
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid)
     if "color" in groups:
         sp.rgb_scale = rgb_scale(cloud.rgb)
         sp.rgb = take("rgb")
@@ -209,8 +207,8 @@ def pca_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
     g = sp.grid
     if config.pca_method == "radius":
         reach = int(np.ceil(config.pca_radius_m / g.cell_size))
-        radius_features_rows(sp.xs, sp.ys, sp.zs, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
-                             float(config.pca_radius_m), 3, out, at, float(g.cell_size))
+        radius_features_rows(sp.x, sp.y, sp.z, sp.start, row_lo, row_hi, g.rows, g.cols, reach,
+                             float(config.pca_radius_m), 3, out, at, float(g.cell_size), float(g.xmin), float(g.ymin))
     else:
         out[:, :, at:at + 3] = _pca_other(sp, config)[row_lo:row_hi]
 
@@ -267,7 +265,7 @@ def _pca_other(sp: SortedPoints, config: FeatureConfig) -> np.ndarray:
         fn = {"moments": pca_moments, "open3d": pca_open3d}[config.pca_method]
         g = sp.grid
         idx = np.repeat(np.arange(g.size, dtype=np.int64), np.diff(sp.start))
-        sp.pca_cache = fn(sp.xs + g.xmin, sp.ys + g.ymin, sp.zs, idx, g, radius_m=config.pca_radius_m)
+        sp.pca_cache = fn(sp.x, sp.y, sp.z, idx, g, radius_m=config.pca_radius_m)
     return sp.pca_cache
 
 
@@ -285,19 +283,19 @@ def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
 
 def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, groups: tuple[str, ...] | None = None,
                    dtm: np.ndarray | None = None, release: bool = False) -> tuple[SortedPoints, np.ndarray]:
-    """The ground model (unless ``dtm`` is given) and the points sorted by cell, ready for the kernels."""
+    """The points inside ``grid`` sorted by cell and the ground model computed from them (unless ``dtm`` is
+    given), with the heights above ground: ready for the kernels."""
     groups = available_groups(cloud, config.groups if groups is None else groups)
     if not groups:
         raise InputError("no feature group can be computed from this data; check the 'groups' setting")
     if len(cloud) == 0:
         raise InputError("no points inside the grid")
+    sp = sort_points(cloud, grid, config, groups, None, release=release)
     if dtm is None:
-        inside = grid.contains_point(cloud.x, cloud.y)
-        part = cloud if inside.all() else cloud.subset(inside)
-        if len(part) == 0:
-            raise InputError("no points inside the grid")
-        dtm = ground_surface(part.x, part.y, part.z, grid, config.ground)
-    return sort_points(cloud, grid, config, groups, dtm, release=release), dtm
+        dtm = ground_surface(sp.x, sp.y, sp.z, grid, config.ground)
+    if "height" in groups:
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid)
+    return sp, dtm
 
 
 def window_rows(raw: np.ndarray, config: FeatureConfig, row_lo: int, row_hi: int, *,
