@@ -278,7 +278,7 @@ def test_thin_plate_fill_continues_a_ridge_that_the_harmonic_fill_flattens():
     assert (thin_plate[crest] > 8.2).all() and (thin_plate[crest] < truth[crest]).all()
 
 
-@pytest.mark.parametrize("shift", [0, 16])
+@pytest.mark.parametrize("shift", [0, 12])
 def test_thin_plate_fill_depends_only_on_the_cells_around_it(shift):
     rng = np.random.default_rng(2)
     rows, cols = 140, 150
@@ -294,7 +294,7 @@ def test_thin_plate_fill_depends_only_on_the_cells_around_it(shift):
     r0, c0 = 13, 17
     crop = fill_gaps_biharmonic(start[r0:, c0:], known[r0:, c0:], reach=6, origin=(1000 - r0, -300 + c0),
                                 shift=shift)
-    margin = 32 + 6 + 4  # a window, the reach and the stencil
+    margin = 24 + 6 + 4  # a window, the reach and the stencil
     assert np.array_equal(crop[margin:, margin:], whole[r0 + margin:, c0 + margin:])
     assert not np.array_equal(whole, start)
 
