@@ -136,22 +136,27 @@ def measure_pca(path: str, with_open3d: bool) -> dict:
     cloud = read_points(path)
     cfg = FeatureConfig()
     grid = Grid.from_points(cloud.x, cloud.y, cfg.cell_size, cloud.crs)
-    idx = grid.flat_index(cloud.x, cloud.y)
     out = {}
     sp = sort_points(cloud, grid, cfg, ("pca",), None)
+    idx = np.repeat(np.arange(grid.size), np.diff(sp.start))
     buf = np.empty(grid.shape + (3,), dtype=np.float32)
     pca_rows(sp, cfg, 0, 1, buf[:1], 0)  # compile outside the timing
     t0 = time.perf_counter()
     pca_rows(sp, cfg, 0, grid.rows, buf, 0)
     out["radius (numba)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pca_moments(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m)
+    pca_moments(sp.x, sp.y, sp.z, idx, grid, radius_m=cfg.pca_radius_m)
     out["moments"] = time.perf_counter() - t0
+    rates = {k: len(cloud) / v for k, v in out.items()}
     if with_open3d:
+        # open3d's KD-tree is far slower: timed on the first 100 000 points in cell order (a compact block)
+        part = slice(0, min(len(cloud), 100_000))
+        sub = Grid.from_points(sp.x[part], sp.y[part], cfg.cell_size, cloud.crs)
         t0 = time.perf_counter()
-        pca_open3d(cloud.x, cloud.y, cloud.z, idx, grid, radius_m=cfg.pca_radius_m)
-        out["open3d"] = time.perf_counter() - t0
-    return {"points": len(cloud), "seconds": out}
+        pca_open3d(sp.x[part], sp.y[part], sp.z[part], sub.flat_index(sp.x[part], sp.y[part]), sub,
+                   radius_m=cfg.pca_radius_m)
+        rates["open3d"] = (part.stop - part.start) / (time.perf_counter() - t0)
+    return {"points": len(cloud), "points_per_second": rates}
 
 
 def _child(args: list[str]) -> dict:
@@ -197,11 +202,11 @@ def main(argv=None) -> int:
               f"{cl['seconds'] / cl['baseline_seconds']:9.2f} {cl['peak_rss_bytes'] / 2**20:8.0f} "
               f"{cl['peak_rss_bytes'] / pts:8.0f}")
         print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, rasters written")
-        pc = _child(["pca", path, "1" if n == min(sizes) and n <= 2_000_000 else "0"])
-        base = pc["seconds"]["radius (numba)"]
-        print("PCA method      seconds   M pts/s   x radius")
-        for name, dt in pc["seconds"].items():
-            print(f"{name:15s} {dt:7.2f} {pc['points'] / dt / 1e6:9.2f} {dt / base:9.2f}")
+        pc = _child(["pca", path, "1" if n == min(sizes) else "0"])
+        base = pc["points_per_second"]["radius (numba)"]
+        print("PCA method       M pts/s  x radius (time)")
+        for name, rate in pc["points_per_second"].items():
+            print(f"{name:15s} {rate / 1e6:8.3f} {base / rate:9.2f}")
         final = {"points": pts, "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
                  "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1)}
     print(json.dumps(final))

@@ -3,8 +3,10 @@
 Eigenvalues ``l0 >= l1 >= l2`` of the covariance of the points around each place are normalised by their
 sum, so the features do not depend on the neighbourhood's size or the survey's density. Two ways:
 
-* ``moments`` (default, O(N)): per-cell sums of 1, x, y, z and their products (``bincount``), summed over a
-  square window of cells; each cell's covariance follows from the sums. One pass, no neighbour search.
+* ``moments`` (O(N)): per-cell sums of 1, x, y, z and their products (one compiled pass over the points
+  sorted by cell), summed over a square window of cells; each cell's covariance follows from the sums. No
+  neighbour search. Sums are taken about each cell's own reference point and moved exactly to the window's
+  centre, so they stay well conditioned and do not depend on the grid's origin.
 * ``radius`` (default): per-point covariance of the points within a 3-D radius, averaged per cell, as in
   the paper; a compiled (numba) search over the points of the neighbouring cells, in parallel over cells.
 * ``open3d``: the same through open3d's KD-tree (the reference implementation; slower).
@@ -13,7 +15,6 @@ sum, so the features do not depend on the neighbourhood's size or the survey's d
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from ..errors import InputError
 from ..grid import Grid
@@ -29,12 +30,6 @@ def _eig_features(cov: np.ndarray) -> np.ndarray:
     tot = np.where(tot > 0, tot, 1.0)
     l2, l1, l0 = ev[:, 0], ev[:, 1], ev[:, 2]
     return np.stack([l2 / tot, (l0 - l1) / tot, (l1 - l2) / tot], axis=1).astype(np.float32)
-
-
-def _box_sum(a: np.ndarray, half: int) -> np.ndarray:
-    """Sum over a (2*half+1)^2 window with zero padding (exact for the integer-valued counts too)."""
-    size = 2 * half + 1
-    return ndimage.uniform_filter(a, size=size, mode="constant", cval=0.0) * float(size * size)
 
 
 def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
@@ -58,32 +53,22 @@ def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gr
     -------
     (rows, cols, 3) float32 array with NaN for cells without points or too few neighbours.
     """
+    from ._pca_kernels import cell_moments, counting_sort, moment_features
+
     half = max(1, int(round(radius_m / grid.cell_size)))
-    n_cells = grid.size
-    # coordinates relative to the grid origin (float64): window sums stay well conditioned
-    comps = {"x": x - grid.xmin, "y": y - grid.ymin, "z": z - (float(np.median(z)) if len(z) else 0.0)}
-    sums = {"1": np.bincount(idx, minlength=n_cells).astype(np.float64).reshape(grid.shape)}
-    for k, v in comps.items():
-        sums[k] = np.bincount(idx, weights=v, minlength=n_cells).reshape(grid.shape)
-    for a, b in (("x", "x"), ("x", "y"), ("x", "z"), ("y", "y"), ("y", "z"), ("z", "z")):
-        sums[a + b] = np.bincount(idx, weights=comps[a] * comps[b], minlength=n_cells).reshape(grid.shape)
-    has = sums["1"] > 0
-    W = {k: _box_sum(v, half) for k, v in sums.items()}
-    del sums
-    n = np.rint(W["1"])
-    ok = has & (n >= min_points)
-    sel = np.nonzero(ok.ravel())[0]
-    nn = n.ravel()[sel]
-    m = {k: W[k].ravel()[sel] / nn for k in ("x", "y", "z")}
-    cov = np.empty((sel.size, 3, 3), dtype=np.float64)
-    for (i, a), (j, b) in ((p, q) for p in enumerate("xyz") for q in enumerate("xyz") if p[0] <= q[0]):
-        v = W[a + b].ravel()[sel] / nn - m[a] * m[b]
-        cov[:, i, j] = v
-        cov[:, j, i] = v
-    out = np.full((grid.size, 3), np.nan, dtype=np.float32)
-    if sel.size:
-        out[sel] = _eig_features(cov)
-    return out.reshape(grid.rows, grid.cols, 3)
+    out = np.empty(grid.shape + (3,), dtype=np.float32)
+    if len(x) == 0:
+        out[:] = np.nan
+        return out
+    order, start = counting_sort(np.asarray(idx, dtype=np.int64), grid.size)
+    xs = np.ascontiguousarray(np.asarray(x, dtype=np.float64)[order])
+    ys = np.ascontiguousarray(np.asarray(y, dtype=np.float64)[order])
+    zs = np.ascontiguousarray(np.asarray(z, dtype=np.float64)[order])
+    mom = np.empty(grid.shape + (13,))
+    cell_moments(xs, ys, zs, start, grid.rows, grid.cols, float(grid.cell_size), float(grid.xmin),
+                 float(grid.ymin), mom)
+    moment_features(mom, half, float(min_points), out)
+    return out
 
 
 def pca_radius(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,

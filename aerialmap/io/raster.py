@@ -67,7 +67,8 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
     p = Path(path)
     profile = dict(driver="COG", height=grid.rows, width=grid.cols, count=bands.shape[0],
                    dtype=data.dtype.name, crs=grid.crs, transform=grid.transform, nodata=nodata,
-                   compress="deflate", blocksize=256, overview_resampling=resampling, BIGTIFF="IF_SAFER")
+                   compress="deflate", blocksize=256, overview_resampling=resampling, BIGTIFF="IF_SAFER",
+                   NUM_THREADS="ALL_CPUS")  # compression of the blocks on every core
     with atomic_path(p) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
             dst.write(bands)
