@@ -130,8 +130,10 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
     for i in range(n):
         if not keep[i]:
             continue
-        fr = min(max(row_origin - y[i] * inv_cell, 0.0), rows - 1.0)
-        fc = min(max(x[i] * inv_cell - col_origin, 0.0), cols - 1.0)
+        fr_raw = row_origin - y[i] * inv_cell
+        fc_raw = x[i] * inv_cell - col_origin
+        fr = min(max(fr_raw, 0.0), rows - 1.0)
+        fc = min(max(fc_raw, 0.0), cols - 1.0)
         r0 = min(int(fr), max(rows - 2, 0))
         c0 = min(int(fc), max(cols - 2, 0))
         r1 = min(r0 + 1, rows - 1)
@@ -149,11 +151,12 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
         d = z[i] - s
         if d <= t and d >= -below * t:
             j = idx[i]
+            jr = j // cols  # one integer division per point (the column follows from it)
             out[i] = True
             sums[j, 0] += 1.0
             sums[j, 1] += z[i]
-            sums[j, 2] += (row_origin - y[i] * inv_cell) - j // cols
-            sums[j, 3] += (x[i] * inv_cell - col_origin) - j % cols
+            sums[j, 2] += fr_raw - jr
+            sums[j, 3] += fc_raw - (j - jr * cols)
     return out, sums
 
 
@@ -326,3 +329,27 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
         for li in range(n):
             flat_out[cells[lo + li]] = rhs[li]
             local[cells[lo + li]] = -1
+
+
+@numba.njit(cache=True, nogil=True)
+def kept_cell_minimum(idx: np.ndarray, z: np.ndarray, keep: np.ndarray, size: int) -> np.ndarray:
+    """Minimum of ``z`` over the kept points of every flat cell (``+inf`` for cells without one); no
+    point-sized temporaries (``cell_minimum(idx[keep], z[keep])`` in one pass)."""
+    out = np.full(size, np.inf)
+    for i in range(idx.shape[0]):
+        if keep[i] and z[i] < out[idx[i]]:
+            out[idx[i]] = z[i]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def flag_below(idx: np.ndarray, z: np.ndarray, keep: np.ndarray, ref: np.ndarray, margin: float,
+               flags: np.ndarray) -> int:
+    """Set ``flags[i]`` for kept points more than ``margin`` below their cell's ``ref``; returns how many
+    were newly set."""
+    n_new = 0
+    for i in range(idx.shape[0]):
+        if keep[i] and not flags[i] and z[i] < ref[idx[i]] - margin:
+            flags[i] = True
+            n_new += 1
+    return n_new

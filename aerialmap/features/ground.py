@@ -51,7 +51,9 @@ from ..grid import Grid
 from ._ground_kernels import (
     bilinear,
     cell_index,
+    flag_below,
     jacobi_relax,
+    kept_cell_minimum,
     near_surface_sums,
     resample_separable,
     thin_plate_blocks,
@@ -380,20 +382,19 @@ def _low_outliers(idx: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConf
     """Per point: far below the third-lowest cell minimum of its window (empty cells do not count)."""
     outlier = np.zeros(z.size, dtype=bool)
     win = 2 * _cells(config.low_outlier_window_m / 2, grid.cell_size) + 1
+    everything = np.ones(z.size, dtype=bool)
     for _ in range(2):
-        keep = ~outlier
-        zmin = cell_minimum(idx[keep], z[keep], grid.size).reshape(grid.shape)
+        # compiled passes over the points: no point-sized temporaries (they cost page faults)
+        zmin = kept_cell_minimum(idx, z, ~outlier if outlier.any() else everything, grid.size).reshape(grid.shape)
         occupied = np.isfinite(zmin)
         # third-lowest value of the window, the cell itself included (so two others must agree)
         third = third_lowest(zmin, win // 2)
         bad = occupied & np.isfinite(third) & (zmin < third - config.low_outlier_m)
         if not bad.any():
             break
-        ref = np.where(bad, third, -np.inf).ravel()[idx]
-        new = keep & (z < ref - config.low_outlier_m)
-        if not new.any():
+        ref = np.where(bad, third, -np.inf).ravel()
+        if flag_below(idx, z, everything, ref, float(config.low_outlier_m), outlier) == 0:
             break
-        outlier |= new
     return outlier
 
 
@@ -455,7 +456,7 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
     idx = _flat_index(grid, x, y)
     outlier = _low_outliers(idx, z, grid, config)
     keep = ~outlier
-    zmin = cell_minimum(idx[keep], z[keep], grid.size).reshape(grid.shape)
+    zmin = kept_cell_minimum(idx, z, keep, grid.size).reshape(grid.shape)
     occupied = np.isfinite(zmin)
     if not occupied.any():
         raise InputError("every point was rejected as a low outlier; check the elevations")
