@@ -57,6 +57,9 @@ def _showwarning(message, category, filename, lineno, file=None, line=None):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
+    from .util import keep_freed_memory
+
+    keep_freed_memory()
     warnings.showwarning = _showwarning
     try:
         rv = app(args=argv, standalone_mode=False)

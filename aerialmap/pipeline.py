@@ -262,6 +262,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         dtm, sp.hag = ground.result()
     if timings:
         t0 = timings.add("ground (rest)", t0)
+    sp.x = sp.y = sp.z = None  # done with the coordinates (PCA computed): the cell channels read attributes
     stages = chain_stages(model)
     proj = np.zeros(g.shape + (sum(st.b.size for st in stages),), dtype=np.float32)
     valid = np.zeros(g.shape, dtype=bool)

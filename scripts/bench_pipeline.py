@@ -97,7 +97,9 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     import laspy
 
     from aerialmap.pipeline import Timings, classify_tool
+    from aerialmap.util import keep_freed_memory
 
+    keep_freed_memory()  # as the CLI does
     sampler = PeakSampler()
     t0 = time.perf_counter()
     with laspy.open(path, laz_backend=laspy.LazBackend.LazrsParallel) as r:

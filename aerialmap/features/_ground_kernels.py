@@ -100,6 +100,17 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
 
 
 @numba.njit(cache=True, nogil=True)
+def height_above(raster: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, col_origin: float,
+                 row_origin: float, inv_cell: float) -> np.ndarray:
+    """``z - bilinear(raster)`` at every point in one pass (no temporary of the points' size)."""
+    n = x.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = z[i] - _bilinear_at(raster, row_origin - y[i] * inv_cell, x[i] * inv_cell - col_origin)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                       inv_cell: float, below: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,7 @@ from ._ground_kernels import (
     bilinear,
     cell_index,
     flag_below,
+    height_above,
     jacobi_relax,
     kept_cell_minimum,
     near_surface_sums,
@@ -577,8 +578,15 @@ def height_above_ground(x, y, z, dtm: np.ndarray, grid: Grid) -> np.ndarray:
     grid : Grid
         The DTM's grid.
     """
-    z = np.asarray(z, dtype=np.float64)
-    return z - sample_bilinear(dtm, grid, x, y)
+    raster = np.ascontiguousarray(dtm, dtype=np.float64)
+    if raster.shape != grid.shape or grid.size == 0:
+        raise InputError(f"raster shape {raster.shape} does not match its grid {grid.shape} (or is empty)")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    if not (x.shape == y.shape == z.shape) or x.ndim != 1:
+        raise InputError(f"x, y and z must be 1-D arrays of one length, got shapes {x.shape}, {y.shape}, {z.shape}")
+    return height_above(raster, x, y, z, *_origins(grid))
 
 
 def ground_mask(x, y, z, dtm: np.ndarray, grid: Grid, *, threshold: float = 0.5) -> np.ndarray:
