@@ -176,7 +176,7 @@ def cell_index(x: np.ndarray, y: np.ndarray, cell: float, col0: int, row0: int, 
                cols: int) -> np.ndarray:
     """Flat row-major cell index of each point in a lattice grid (as :meth:`Grid.flat_index`, -1 outside)."""
     n = x.shape[0]
-    out = np.empty(n, dtype=np.int64)
+    out = np.empty(n, dtype=np.int32)  # rasters stay below 2**31 cells (MAX_RASTER_CELLS)
     for i in range(n):
         c = int(np.floor(x[i] / cell)) - col0
         r = row0 - int(np.floor(y[i] / cell))

@@ -22,7 +22,7 @@ def counting_sort(idx: np.ndarray, n_cells: int):
     for c in range(n_cells):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
-    order = np.empty(idx.size, dtype=np.int64)
+    order = np.empty(idx.size, dtype=np.int32)  # callers keep clouds below 2**31 points
     for i in range(idx.size):
         c = idx[i]
         order[fill[c]] = i

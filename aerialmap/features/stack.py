@@ -139,6 +139,8 @@ def cell_order(cloud: PointCloud, grid: Grid) -> tuple[PointCloud, np.ndarray, n
     sort; ``start`` has the offset of every cell's points, length ``grid.size + 1``)."""
     from ._pca_kernels import counting_sort
 
+    if len(cloud) >= 2**31:
+        raise InputError(f"{len(cloud):,} points in one grid: split the tile (aerialmap run works tile by tile)")
     idx = grid.flat_index(cloud.x, cloud.y)
     inside = idx >= 0
     if not inside.any():
@@ -178,7 +180,7 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
 
     sp = SortedPoints(grid, start, take("x"), take("y"), take("z"), tuple(groups))
     if "height" in groups and dtm is not None:
-        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid)
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid).astype(np.float32)
     if "color" in groups:
         sp.rgb_scale = rgb_scale(cloud.rgb)
         sp.rgb = take("rgb")
@@ -294,7 +296,7 @@ def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, grou
     if dtm is None:
         dtm = ground_surface(sp.x, sp.y, sp.z, grid, config.ground)
     if "height" in groups:
-        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid)
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid).astype(np.float32)
     return sp, dtm
 
 
