@@ -316,12 +316,9 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
 
     ``timings`` collects the seconds of every stage (read, sort, pca, ground, features, classify, write).
     """
-    from .io.preview import class_preview
-    from .io.raster import write_class_raster, write_raster
-
     t0 = time.perf_counter()
     model = CellModel.load(model_path)
-    cloud = read_points(las_path, crs=crs)
+    cloud = read_points(las_path, crs=crs, classification=False)
     n_points = len(cloud)
     if progress:
         progress(f"read {n_points:,} points")
@@ -330,6 +327,9 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings)
     del cloud
     t0 = time.perf_counter()
+    from .io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
+    from .io.raster import write_class_raster, write_raster
+
     classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -271,15 +271,17 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
             raise _open_error(p, err) from None
 
 
-def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
+def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
     """All points of a file into arrays allocated once from the header's count (no concatenation copy),
     filled straight from the decoded records (coordinates scaled in place)."""
     override = normalise_crs(crs)
-    reader = _open(p)
+    reader = _open(p, classification)
     with reader:
         h = reader.header
         file_crs = override or _header_crs(h, p)
         dims = set(h.point_format.dimension_names)
+        if not classification:
+            dims.discard("classification")
         total = int(h.point_count)
         scales, offsets = np.asarray(h.scales, dtype=np.float64), np.asarray(h.offsets, dtype=np.float64)
         has_rgb = {"red", "green", "blue"} <= dims
@@ -320,15 +322,16 @@ def _read_whole(p: Path, crs, chunk_size: int) -> PointCloud:
 
 
 def read_points(path, *, bbox=None, crs=None, chunk_size: int = DEFAULT_CHUNK, allow_empty: bool = False,
-                warn_missing_crs: bool = True) -> PointCloud:
+                warn_missing_crs: bool = True, classification: bool = True) -> PointCloud:
     """Read a LAS/LAZ file (or the part of it inside ``bbox``) into a :class:`PointCloud`.
 
     Raises :class:`PointCloudError` for a corrupt, truncated or empty file, or one with zero points (unless
-    ``allow_empty``). Warns when the file has no CRS and none was given.
+    ``allow_empty``). Warns when the file has no CRS and none was given. ``classification=False`` skips the
+    file's classes (not needed to apply a model; LAS 1.4 LAZ files then skip decoding them too).
     """
     p = _check_path(path)
     if bbox is None:
-        cloud = _read_whole(p, crs, chunk_size)
+        cloud = _read_whole(p, crs, chunk_size, classification)
     else:
         parts = list(iter_points(p, bbox=bbox, crs=crs, chunk_size=chunk_size))
         if parts:
