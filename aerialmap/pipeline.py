@@ -264,7 +264,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         t0 = timings.add("ground (rest)", t0)
     sp.x = sp.y = sp.z = None  # done with the coordinates (PCA computed): the cell channels read attributes
     stages = chain_stages(model)
-    proj = np.zeros(g.shape + (sum(st.b.size for st in stages),), dtype=np.float32)
+    width = sum(st.b.size for st in stages)
+    # projections in row-strip blocks: small blocks fit the memory the sorted coordinates leave behind
+    pieces: list[tuple[int, np.ndarray]] = []
     valid = np.zeros(g.shape, dtype=bool)
     half = max(fc.window, fc.local_window) // 2
     rows_per = max(1, min(g.rows, max_cells // max(1, g.cols)))
@@ -279,23 +281,25 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         hi = min(g.rows, lo + rows_per)
         lo2, hi2 = max(0, lo - half), min(g.rows, hi + half)
         raw = raw_rows(sp, fc, lo2, hi2, out=raw_buf[:hi2 - lo2], pca=pca)
+        piece = np.empty((hi - lo, g.cols, width), dtype=np.float32)
+        pieces.append((lo, piece))
         if fused:
             # window features, scaling and first layers in one pass: H numbers per cell are written
             window_project(raw, fc.window // 2, float(fc.min_valid), lo - lo2, hi - lo2, len(names) > 2 * raw.shape[2],
-                           take, scale, shift, w, b, proj[lo:hi], valid[lo:hi])
+                           take, scale, shift, w, b, piece, valid[lo:hi])
         else:
             values, _ = window_rows(raw, fc, lo - lo2, hi - lo2, out=val_buf[:hi - lo], valid=valid[lo:hi])
             flat = values.reshape(-1, values.shape[2])
             project_features(model, flat if identity else flat[:, take], stages=stages,
-                             out=proj[lo:hi].reshape(-1, proj.shape[2]))
+                             out=piece.reshape(-1, width))
+        valid[lo:hi] &= np.isfinite(piece).all(axis=2)
         if progress and n_strips > 1 and (i + 1) % max(1, n_strips // 10) == 0:
             progress(f"features of strip {i + 1}/{n_strips}")
     del raw_buf, val_buf, raw
-    valid &= np.isfinite(proj).all(axis=2)
     del sp, pca
     if timings:
         t0 = timings.add("features", t0)
-    classes, probs = run_chain_projected(model, proj, valid, valid & has_points, stages=stages)
+    classes, probs = run_chain_projected(model, pieces, valid, valid & has_points, stages=stages)
     if timings:
         timings.add("classify", t0)
     return ClassifiedGrid(g, classes, probs, dtm)

@@ -299,8 +299,9 @@ def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, v
 
     Parameters
     ----------
-    proj : (rows, cols, H) float32
-        :func:`project_features` of the grid's cells (anything where not ``valid``).
+    proj : (rows, cols, H) float32, or a list of ``(first_row, (n_rows, cols, H) array)`` row strips
+        :func:`project_features` of the grid's cells (anything where not ``valid``). Strips (consecutive,
+        covering the grid) let a large grid's projections live in small blocks.
     valid : (rows, cols) bool
         Cells to classify.
     voter : (rows, cols) bool
@@ -310,16 +311,20 @@ def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, v
     invalid)``, or a list of those per iteration with ``all_iterations``.
     """
     stages = stages or chain_stages(model)
+    pieces = proj if isinstance(proj, list) else [(0, proj)]
     if all(st.head is not None for st in stages):
-        return _chain_compiled(model, stages, proj, valid, voter, all_iterations)
-    return _chain_torch(model, stages, proj, valid, voter, all_iterations, chunk)
+        return _chain_compiled(model, stages, pieces, valid, voter, all_iterations)
+    whole = pieces[0][1] if len(pieces) == 1 else np.concatenate([p for _, p in pieces])
+    return _chain_torch(model, stages, whole, valid, voter, all_iterations, chunk)
 
 
-def _chain_compiled(model: CellModel, stages: list[_Stage], proj, valid, voter, all_iterations: bool):
+def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid, voter, all_iterations: bool):
     """The chain for one-hidden-layer networks, in a compiled kernel (no per-chunk framework calls)."""
     from ..features._cell_kernels import mlp_head
     from ..features._cell_kernels import neighbour_mean as nm_kernel
 
+    if not isinstance(pieces, list):
+        pieces = [(0, pieces)]
     rows, cols = valid.shape
     k = model.n_classes
     half = model.context_window // 2
@@ -336,10 +341,15 @@ def _chain_compiled(model: CellModel, stages: list[_Stage], proj, valid, voter, 
         if it > 0:
             nm_kernel(probs, voter, half, False, 0, rows, ctx)
         w_ctx = st.w_ctx.astype(np.float64) if it > 0 else no_w
-        mlp_head(proj, offset, valid, ctx if it > 0 else no_ctx, w_ctx, w_out, b_out, act, probs)
+        # the heads read the context (computed above), not the previous probabilities: overwrite them
+        for lo, piece in pieces:
+            hi = lo + piece.shape[0]
+            mlp_head(piece, offset, valid[lo:hi], ctx[lo:hi] if it > 0 else no_ctx, w_ctx, w_out, b_out, act,
+                     probs[lo:hi])
         offset += st.b.size
         if all_iterations or it == len(stages) - 1:
-            cls = np.where(valid, np.argmax(probs, axis=2), -1).astype(np.int16)
+            cls = np.argmax(probs, axis=2).astype(np.int16)
+            cls[~valid] = -1
             out = probs.copy() if all_iterations and it < len(stages) - 1 else probs
             out[~valid] = np.nan
             results.append((cls, out))
