@@ -44,6 +44,12 @@ def test_every_point_format_round_trips(tmp_path, fmt, suffix):
     assert (got.rgb is not None) == has_rgb
     if has_rgb:
         assert np.array_equal(got.rgb, c.rgb)
+    # applying a model skips the classes (and, for LAS 1.4 LAZ, their decoding): everything else is the same
+    lean = read_points(p, classification=False, warn_missing_crs=False, chunk_size=128)
+    assert lean.classification is None
+    assert np.array_equal(lean.x, got.x) and np.array_equal(lean.z, got.z)
+    assert np.array_equal(lean.intensity, got.intensity)
+    assert (lean.rgb is None) == (got.rgb is None)
 
 
 def test_crs_from_header_and_override(tmp_path):

@@ -45,3 +45,22 @@ def test_classified_map_matches_truth(survey_and_model):
     truth = labels_from_point_classes(s.cloud.x, s.cloud.y, s.point_class, g, 4)
     m = truth >= 0
     assert (res.classes[m] == truth[m]).mean() > 0.9  # trained on all cells: a sanity bound, not accuracy
+
+
+def test_keep_freed_memory_reuses_released_arrays():
+    """After keep_freed_memory, a released 200 MB array stays with the process (no fresh pages next time)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, psutil\n"
+        "from aerialmap.util import keep_freed_memory\n"
+        "p = psutil.Process()\n"
+        "ok = keep_freed_memory()\n"
+        "a = np.ones(25_000_000); base = p.memory_info().rss; del a\n"
+        "kept = p.memory_info().rss\n"
+        "b = np.ones(25_000_000); again = p.memory_info().rss\n"
+        "print(ok, kept > 0.9 * base, again < base + 50e6)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "True", "True"]
