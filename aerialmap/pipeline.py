@@ -311,7 +311,7 @@ def _ground_and_hag(x, y, z, grid: Grid, config, need_hag: bool):
 
     dtm = ground_surface(x, y, z, grid, config)
     # float32 heights (as the training path): half the memory, far below the survey's precision
-    return dtm, (height_above_ground(x, y, z, dtm, grid).astype(np.float32) if need_hag else None)
+    return dtm, (height_above_ground(x, y, z, dtm, grid, dtype=np.float32) if need_hag else None)
 
 
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,

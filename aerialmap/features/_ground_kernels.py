@@ -101,10 +101,9 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
 
 @numba.njit(cache=True, nogil=True)
 def height_above(raster: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, col_origin: float,
-                 row_origin: float, inv_cell: float) -> np.ndarray:
-    """``z - bilinear(raster)`` at every point in one pass (no temporary of the points' size)."""
+                 row_origin: float, inv_cell: float, out: np.ndarray) -> np.ndarray:
+    """``z - bilinear(raster)`` at every point into ``out`` (float64 or float32), in one pass."""
     n = x.shape[0]
-    out = np.empty(n)
     for i in range(n):
         out[i] = z[i] - _bilinear_at(raster, row_origin - y[i] * inv_cell, x[i] * inv_cell - col_origin)
     return out

@@ -566,8 +566,8 @@ def ground_surface(x, y, z, grid: Grid, config: GroundConfig | None = None) -> n
     return _resample_to(model.dtm, model.grid, grid)
 
 
-def height_above_ground(x, y, z, dtm: np.ndarray, grid: Grid) -> np.ndarray:
-    """Height of each point above the DTM (bilinear at the point), float64.
+def height_above_ground(x, y, z, dtm: np.ndarray, grid: Grid, *, dtype=np.float64) -> np.ndarray:
+    """Height of each point above the DTM (bilinear at the point), float64 (or ``dtype``, e.g. float32).
 
     Parameters
     ----------
@@ -586,7 +586,7 @@ def height_above_ground(x, y, z, dtm: np.ndarray, grid: Grid) -> np.ndarray:
     z = np.ascontiguousarray(z, dtype=np.float64)
     if not (x.shape == y.shape == z.shape) or x.ndim != 1:
         raise InputError(f"x, y and z must be 1-D arrays of one length, got shapes {x.shape}, {y.shape}, {z.shape}")
-    return height_above(raster, x, y, z, *_origins(grid))
+    return height_above(raster, x, y, z, *_origins(grid), np.empty(x.shape[0], dtype=dtype))
 
 
 def ground_mask(x, y, z, dtm: np.ndarray, grid: Grid, *, threshold: float = 0.5) -> np.ndarray:

@@ -180,7 +180,7 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
 
     sp = SortedPoints(grid, start, take("x"), take("y"), take("z"), tuple(groups))
     if "height" in groups and dtm is not None:
-        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid).astype(np.float32)
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid, dtype=np.float32)
     if "color" in groups:
         sp.rgb_scale = rgb_scale(cloud.rgb)
         sp.rgb = take("rgb")
@@ -296,7 +296,7 @@ def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, grou
     if dtm is None:
         dtm = ground_surface(sp.x, sp.y, sp.z, grid, config.ground)
     if "height" in groups:
-        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid).astype(np.float32)
+        sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid, dtype=np.float32)
     return sp, dtm
 
 
