@@ -217,24 +217,26 @@ def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, r
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def cell_moments(xs, ys, zs, start, rows, cols, cell_size, x0, y0, out):
-    """Per-cell moment sums of the points, about each cell's own reference point.
+def cell_moments(xs, ys, zs, start, rows, cols, cell_size, x0, y0, out, row_lo=0):
+    """Per-cell moment sums of the points, about each cell's own reference point, for the grid rows
+    ``row_lo .. row_lo + out.shape[0] - 1``.
 
-    ``out`` (rows, cols, 13) float64 receives per cell: the reference (centre x, centre y, z of the cell's
+    ``out`` (n_rows, cols, 13) float64 receives per cell: the reference (centre x, centre y, z of the cell's
     first point), then n, sums of u, v, w and of uu, uv, uw, vv, vw, ww with (u, v, w) the offsets of the
     points from the reference. Local offsets keep the sums small and exact-ish, and independent of where
     the grid starts.
     """
-    for r in nb.prange(rows):
+    for rr in nb.prange(out.shape[0]):
+        r = row_lo + rr
         cy = y0 + (rows - r - 0.5) * cell_size
         for c in range(cols):
             cell = r * cols + c
             a, b = start[cell], start[cell + 1]
             cx = x0 + (c + 0.5) * cell_size
             zr = zs[a] if b > a else 0.0
-            out[r, c, 0] = cx
-            out[r, c, 1] = cy
-            out[r, c, 2] = zr
+            out[rr, c, 0] = cx
+            out[rr, c, 1] = cy
+            out[rr, c, 2] = zr
             su = sv = sw = suu = suv = suw = svv = svw = sww = 0.0
             for i in range(a, b):
                 u = xs[i] - cx
@@ -249,59 +251,61 @@ def cell_moments(xs, ys, zs, start, rows, cols, cell_size, x0, y0, out):
                 svv += v * v
                 svw += v * w
                 sww += w * w
-            out[r, c, 3] = b - a
-            out[r, c, 4] = su
-            out[r, c, 5] = sv
-            out[r, c, 6] = sw
-            out[r, c, 7] = suu
-            out[r, c, 8] = suv
-            out[r, c, 9] = suw
-            out[r, c, 10] = svv
-            out[r, c, 11] = svw
-            out[r, c, 12] = sww
+            out[rr, c, 3] = b - a
+            out[rr, c, 4] = su
+            out[rr, c, 5] = sv
+            out[rr, c, 6] = sw
+            out[rr, c, 7] = suu
+            out[rr, c, 8] = suv
+            out[rr, c, 9] = suw
+            out[rr, c, 10] = svv
+            out[rr, c, 11] = svw
+            out[rr, c, 12] = sww
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def moment_features(mom, half, min_points, out):
-    """Eigenvalue features of the points of each cell's ``2 half + 1`` square window from :func:`cell_moments`.
+def moment_features(mom, half, min_points, out, row_lo=0):
+    """Eigenvalue features of the points of each cell's ``2 half + 1`` square window from :func:`cell_moments`,
+    for the rows ``row_lo .. row_lo + out.shape[0] - 1`` of ``mom`` (which holds the rows around them).
 
     Each neighbour's sums are moved to the centre cell's reference exactly (``sum (u + d)^2 = sum u^2 +
     2 d sum u + n d^2``), then the covariance of the window follows. Cells without points, or whose window
     holds fewer than ``min_points`` points, get NaN. ``out`` is (rows, cols, 3) float32.
     """
     rows, cols = mom.shape[0], mom.shape[1]
-    for r in nb.prange(rows):
+    for rr in nb.prange(out.shape[0]):
+        r = row_lo + rr
         for c in range(cols):
             if mom[r, c, 3] == 0:
-                out[r, c, 0] = np.nan
-                out[r, c, 1] = np.nan
-                out[r, c, 2] = np.nan
+                out[rr, c, 0] = np.nan
+                out[rr, c, 1] = np.nan
+                out[rr, c, 2] = np.nan
                 continue
             rx, ry, rz = mom[r, c, 0], mom[r, c, 1], mom[r, c, 2]
             n = su = sv = sw = suu = suv = suw = svv = svw = sww = 0.0
-            for rr in range(max(0, r - half), min(rows, r + half + 1)):
+            for wr in range(max(0, r - half), min(rows, r + half + 1)):
                 for cc in range(max(0, c - half), min(cols, c + half + 1)):
-                    m = mom[rr, cc, 3]
+                    m = mom[wr, cc, 3]
                     if m == 0:
                         continue
-                    dx = mom[rr, cc, 0] - rx
-                    dy = mom[rr, cc, 1] - ry
-                    dz = mom[rr, cc, 2] - rz
-                    a, b, g = mom[rr, cc, 4], mom[rr, cc, 5], mom[rr, cc, 6]
+                    dx = mom[wr, cc, 0] - rx
+                    dy = mom[wr, cc, 1] - ry
+                    dz = mom[wr, cc, 2] - rz
+                    a, b, g = mom[wr, cc, 4], mom[wr, cc, 5], mom[wr, cc, 6]
                     n += m
                     su += a + m * dx
                     sv += b + m * dy
                     sw += g + m * dz
-                    suu += mom[rr, cc, 7] + 2 * dx * a + m * dx * dx
-                    suv += mom[rr, cc, 8] + dx * b + dy * a + m * dx * dy
-                    suw += mom[rr, cc, 9] + dx * g + dz * a + m * dx * dz
-                    svv += mom[rr, cc, 10] + 2 * dy * b + m * dy * dy
-                    svw += mom[rr, cc, 11] + dy * g + dz * b + m * dy * dz
-                    sww += mom[rr, cc, 12] + 2 * dz * g + m * dz * dz
+                    suu += mom[wr, cc, 7] + 2 * dx * a + m * dx * dx
+                    suv += mom[wr, cc, 8] + dx * b + dy * a + m * dx * dy
+                    suw += mom[wr, cc, 9] + dx * g + dz * a + m * dx * dz
+                    svv += mom[wr, cc, 10] + 2 * dy * b + m * dy * dy
+                    svw += mom[wr, cc, 11] + dy * g + dz * b + m * dy * dz
+                    sww += mom[wr, cc, 12] + 2 * dz * g + m * dz * dz
             if n < min_points:
-                out[r, c, 0] = np.nan
-                out[r, c, 1] = np.nan
-                out[r, c, 2] = np.nan
+                out[rr, c, 0] = np.nan
+                out[rr, c, 1] = np.nan
+                out[rr, c, 2] = np.nan
                 continue
             inv = 1.0 / n
             mx, my, mz = su * inv, sv * inv, sw * inv
@@ -313,6 +317,6 @@ def moment_features(mom, half, min_points, out):
             tot = e0 + e1 + e2
             if tot <= 0.0:
                 tot = 1.0
-            out[r, c, 0] = e2 / tot
-            out[r, c, 1] = (e0 - e1) / tot
-            out[r, c, 2] = (e1 - e2) / tot
+            out[rr, c, 0] = e2 / tot
+            out[rr, c, 1] = (e0 - e1) / tot
+            out[rr, c, 2] = (e1 - e2) / tot

@@ -64,10 +64,15 @@ def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gr
     xs = np.ascontiguousarray(np.asarray(x, dtype=np.float64)[order])
     ys = np.ascontiguousarray(np.asarray(y, dtype=np.float64)[order])
     zs = np.ascontiguousarray(np.asarray(z, dtype=np.float64)[order])
-    mom = np.empty(grid.shape + (13,))
-    cell_moments(xs, ys, zs, start, grid.rows, grid.cols, float(grid.cell_size), float(grid.xmin),
-                 float(grid.ymin), mom)
-    moment_features(mom, half, float(min_points), out)
+    # strips of rows (with the window's halo): the 13 sums per cell never exist for the whole grid
+    step = max(1, 262_144 // max(1, grid.cols))
+    for lo in range(0, grid.rows, step):
+        hi = min(grid.rows, lo + step)
+        lo2, hi2 = max(0, lo - half), min(grid.rows, hi + half)
+        mom = np.empty((hi2 - lo2, grid.cols, 13))
+        cell_moments(xs, ys, zs, start, grid.rows, grid.cols, float(grid.cell_size), float(grid.xmin),
+                     float(grid.ymin), mom, lo2)
+        moment_features(mom, half, float(min_points), out[lo:hi], lo - lo2)
     return out
 
 
