@@ -142,12 +142,13 @@ def measure_pca(path: str, with_open3d: bool) -> dict:
     sp = sort_points(cloud, grid, cfg, ("pca",), None)
     idx = np.repeat(np.arange(grid.size), np.diff(sp.start))
     buf = np.empty(grid.shape + (3,), dtype=np.float32)
-    pca_rows(sp, cfg, 0, 1, buf[:1], 0)  # compile outside the timing
+    pca_rows(sp, cfg, 0, 1, buf[:1], 0)  # compile both outside the timing
+    pca_moments(sp.x[:1000], sp.y[:1000], sp.z[:1000], idx[:1000], grid, radius_m=cfg.pca_radius_m)
     t0 = time.perf_counter()
     pca_rows(sp, cfg, 0, grid.rows, buf, 0)
     out["radius (numba)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pca_moments(sp.x, sp.y, sp.z, idx, grid, radius_m=cfg.pca_radius_m)
+    pca_moments(sp.x, sp.y, sp.z, None, grid, radius_m=cfg.pca_radius_m, start=sp.start)
     out["moments"] = time.perf_counter() - t0
     rates = {k: len(cloud) / v for k, v in out.items()}
     if with_open3d:

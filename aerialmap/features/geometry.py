@@ -32,8 +32,8 @@ def _eig_features(cov: np.ndarray) -> np.ndarray:
     return np.stack([l2 / tot, (l0 - l1) / tot, (l1 - l2) / tot], axis=1).astype(np.float32)
 
 
-def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
-                radius_m: float = 0.6, min_points: int = 4) -> np.ndarray:
+def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray | None, grid: Grid, *,
+                radius_m: float = 0.6, min_points: int = 4, start: np.ndarray | None = None) -> np.ndarray:
     """Per-cell eigenvalue features from moment sums over the cells within ``radius_m`` (square window).
 
     Parameters
@@ -48,6 +48,8 @@ def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gr
         Half-width of the window in metres (rounded to whole cells, at least one cell).
     min_points : int
         Cells whose window holds fewer points get NaN.
+    start : (grid.size + 1,) int array, optional
+        When the points are already sorted by cell: the offset of every cell's points (``idx`` unused).
 
     Returns
     -------
@@ -60,10 +62,13 @@ def pca_moments(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gr
     if len(x) == 0:
         out[:] = np.nan
         return out
-    order, start = counting_sort(np.asarray(idx, dtype=np.int64), grid.size)
-    xs = np.ascontiguousarray(np.asarray(x, dtype=np.float64)[order])
-    ys = np.ascontiguousarray(np.asarray(y, dtype=np.float64)[order])
-    zs = np.ascontiguousarray(np.asarray(z, dtype=np.float64)[order])
+    if start is None:
+        order, start = counting_sort(np.asarray(idx, dtype=np.int64), grid.size)
+        xs = np.ascontiguousarray(np.asarray(x, dtype=np.float64)[order])
+        ys = np.ascontiguousarray(np.asarray(y, dtype=np.float64)[order])
+        zs = np.ascontiguousarray(np.asarray(z, dtype=np.float64)[order])
+    else:  # already sorted by cell
+        xs, ys, zs = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, z))
     # strips of rows (with the window's halo): the 13 sums per cell never exist for the whole grid
     step = max(1, 262_144 // max(1, grid.cols))
     for lo in range(0, grid.rows, step):

@@ -264,10 +264,12 @@ def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
 def _pca_other(sp: SortedPoints, config: FeatureConfig) -> np.ndarray:
     """PCA features of the whole grid by the ``moments`` or ``open3d`` method (cached on ``sp``)."""
     if sp.pca_cache is None:
-        fn = {"moments": pca_moments, "open3d": pca_open3d}[config.pca_method]
         g = sp.grid
-        idx = np.repeat(np.arange(g.size, dtype=np.int64), np.diff(sp.start))
-        sp.pca_cache = fn(sp.x, sp.y, sp.z, idx, g, radius_m=config.pca_radius_m)
+        if config.pca_method == "moments":
+            sp.pca_cache = pca_moments(sp.x, sp.y, sp.z, None, g, radius_m=config.pca_radius_m, start=sp.start)
+        else:
+            idx = np.repeat(np.arange(g.size, dtype=np.int64), np.diff(sp.start))
+            sp.pca_cache = pca_open3d(sp.x, sp.y, sp.z, idx, g, radius_m=config.pca_radius_m)
     return sp.pca_cache
 
 
