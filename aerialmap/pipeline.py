@@ -211,11 +211,12 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
                           timings: Timings | None = None, release: bool = False) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
-    The ground model is computed once over the whole grid, and the points are sorted by cell once. Each
-    strip of rows then gets its per-cell channels, window features and the first-layer projections of
-    every network of the chain (:func:`~aerialmap.classify.context.project_features`); the feature cube
-    itself never exists for the whole grid. The context chain finally runs on the projections. The result
-    equals :func:`classify_cloud` on the whole grid. With ``release`` the cloud's arrays are dropped once
+    The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
+    kernel. Each strip of rows then gets its per-cell channels and, in one compiled pass, its window
+    features, their scaling and the first layer of every network of the chain
+    (:func:`~aerialmap.classify.context.projection_weights`); the feature cube itself never exists for the
+    whole grid. The context chain finally runs on those projections. The result equals
+    :func:`classify_cloud` on the whole grid (tested). With ``release`` the cloud's arrays are dropped once
     sorted (the caller's cloud is emptied), which saves a copy of the points.
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected

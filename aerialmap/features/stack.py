@@ -273,18 +273,6 @@ def _pca_other(sp: SortedPoints, config: FeatureConfig) -> np.ndarray:
     return sp.pca_cache
 
 
-def raw_cell_features(cloud: PointCloud, grid: Grid, config: FeatureConfig, *,
-                      groups: tuple[str, ...] | None = None, dtm: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
-    """Per-cell (not yet windowed) features: ``(raw (rows, cols, F), names, counts, dtm)``.
-
-    Points outside ``grid`` are left out; pass a grid that covers the cloud (the tile plus its halo).
-    """
-    sp, dtm = prepare_points(cloud, grid, config, groups=groups, dtm=dtm)
-    raw = raw_rows(sp, config, 0, grid.rows)
-    return raw, channel_layout(sp.groups)[0], sp.counts, dtm
-
-
 def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, groups: tuple[str, ...] | None = None,
                    dtm: np.ndarray | None = None, release: bool = False) -> tuple[SortedPoints, np.ndarray]:
     """The points inside ``grid`` sorted by cell and the ground model computed from them (unless ``dtm`` is
