@@ -64,3 +64,31 @@ def test_keep_freed_memory_reuses_released_arrays():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["True", "True", "True"]
+
+
+@pytest.mark.parametrize("features, mlp", [
+    # a finer local window (window statistics and projection in separate passes) and cell-moment PCA
+    ({"local_window": 3, "pca_method": "moments"}, MLPConfig(hidden=(6,), steps=200, batch_per_class=16)),
+    # two hidden layers: the chain runs through torch on the concatenated strip blocks
+    ({"groups": ("height", "intensity", "pca")}, MLPConfig(hidden=(6, 5), steps=200, batch_per_class=16)),
+])
+def test_strips_equal_whole_grid_other_settings(features, mlp):
+    s = make_survey(SurveyConfig(size_m=(36.0, 36.0), seed=3))
+    c = s.cloud
+    fc = FeatureConfig(**features)
+    g = Grid.from_points(c.x, c.y, fc.cell_size, c.crs)
+    cube = compute_features(c, g, fc)
+    truth = labels_from_point_classes(c.x, c.y, s.point_class, g, 4)
+    present = sorted(set(truth[(truth >= 0) & cube.valid].tolist()))
+    remap = np.full(5, -1, np.int16)
+    remap[present] = np.arange(len(present))
+    truth = np.where(truth >= 0, remap[np.clip(truth, 0, 4)], -1).astype(np.int16)
+    model = train_cell_model([cube], [truth], [s.class_names[i] for i in present], feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    whole_c, whole_p, _ = classify_cloud(c, model, grid=g)
+    res = classify_cloud_strips(c, model, grid=g, max_cells=g.cols * 17)
+    assert -(-g.rows // 17) >= 5
+    assert (res.classes == whole_c).mean() > 0.999
+    ok = ~np.isnan(whole_p)
+    assert np.array_equal(ok, ~np.isnan(res.probs))
+    assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
