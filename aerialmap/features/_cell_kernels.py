@@ -125,6 +125,60 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
                 out[rr, c, o_returns + 1] = ratio * inv
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _column_sums(raw, row, half, s1, s2, cn, ok):
+    """Per column of the grid, over the window's rows around ``row``: sums of every channel's values and
+    squares (float64), its count of values, and the count of cells that have every channel."""
+    rows, cols, nf = raw.shape
+    for wr in range(max(0, row - half), min(rows, row + half + 1)):
+        for c in range(cols):
+            full = True
+            for f in range(nf):
+                v = np.float64(raw[wr, c, f])
+                if v == v:
+                    s1[c, f] += v
+                    s2[c, f] += v * v
+                    cn[c, f] += 1.0
+                else:
+                    full = False
+            if full:
+                ok[c] += 1.0
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _cell_window(raw, row, c, half, min_valid, s1, s2, cn, ok, mean, std):
+    """Window mean and std of every channel at cell ``(row, c)`` from :func:`_column_sums`, into ``mean``
+    and ``std``; returns ``(valid, own_full)`` (enough full cells in the window; the cell has every
+    channel). ``mean``/``std`` are not written when the cell is not valid."""
+    cols, nf = s1.shape
+    c_lo = max(0, c - half)
+    c_hi = min(cols, c + half + 1)
+    n_ok = 0.0
+    for wc in range(c_lo, c_hi):
+        n_ok += ok[wc]
+    if n_ok < min_valid:
+        return False, False
+    own_full = True
+    for f in range(nf):
+        if raw[row, c, f] != raw[row, c, f]:
+            own_full = False
+    for f in range(nf):
+        a = 0.0
+        q = 0.0
+        n = 0.0
+        for wc in range(c_lo, c_hi):
+            a += s1[wc, f]
+            q += s2[wc, f]
+            n += cn[wc, f]
+        mu = a / n
+        var = q / n - mu * mu
+        if var < 0.0:
+            var = 0.0
+        mean[f] = mu
+        std[f] = math.sqrt(var)
+    return True, own_full
+
+
 @nb.njit(parallel=True, cache=True, nogil=True)
 def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_cell, valid):
     """Mean and standard deviation of every channel over the ``2 half + 1`` square window of cells.
@@ -144,58 +198,19 @@ def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_
         s2 = np.zeros((cols, nf))
         cn = np.zeros((cols, nf))
         ok = np.zeros(cols)
-        for wr in range(max(0, row - half), min(rows, row + half + 1)):
-            for c in range(cols):
-                full = True
-                for f in range(nf):
-                    v = np.float64(raw[wr, c, f])
-                    if v == v:
-                        s1[c, f] += v
-                        s2[c, f] += v * v
-                        cn[c, f] += 1.0
-                    else:
-                        full = False
-                if full:
-                    ok[c] += 1.0
+        mean = np.empty(nf)
+        std = np.empty(nf)
+        _column_sums(raw, row, half, s1, s2, cn, ok)
         for c in range(cols):
-            c_lo = max(0, c - half)
-            c_hi = min(cols, c + half + 1)
-            n_ok = 0.0
-            for wc in range(c_lo, c_hi):
-                n_ok += ok[wc]
-            if n_ok < min_valid:
-                valid[rr, c] = False
-                for f in range(nf):
-                    if o_mean >= 0:
-                        out[rr, c, o_mean + f] = NAN32
-                    if o_std >= 0:
-                        out[rr, c, o_std + f] = NAN32
-                    if o_cell >= 0:
-                        out[rr, c, o_cell + f] = NAN32
-                continue
-            valid[rr, c] = True
-            own_full = True
+            good, own_full = _cell_window(raw, row, c, half, min_valid, s1, s2, cn, ok, mean, std)
+            valid[rr, c] = good
             for f in range(nf):
-                if raw[row, c, f] != raw[row, c, f]:
-                    own_full = False
-            for f in range(nf):
-                a = 0.0
-                q = 0.0
-                n = 0.0
-                for wc in range(c_lo, c_hi):
-                    a += s1[wc, f]
-                    q += s2[wc, f]
-                    n += cn[wc, f]
-                mu = a / n
-                var = q / n - mu * mu
-                if var < 0.0:
-                    var = 0.0
                 if o_mean >= 0:
-                    out[rr, c, o_mean + f] = mu
+                    out[rr, c, o_mean + f] = mean[f] if good else NAN32
                 if o_std >= 0:
-                    out[rr, c, o_std + f] = math.sqrt(var)
+                    out[rr, c, o_std + f] = std[f] if good else NAN32
                 if o_cell >= 0:
-                    out[rr, c, o_cell + f] = raw[row, c, f] if own_full else mu
+                    out[rr, c, o_cell + f] = NAN32 if not good else (raw[row, c, f] if own_full else mean[f])
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
@@ -305,51 +320,18 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
         ok = np.zeros(cols)
         feat = np.empty(3 * nf)
         acc = np.empty(n_out)
-        for wr in range(max(0, row - half), min(rows, row + half + 1)):
-            for c in range(cols):
-                full = True
-                for f in range(nf):
-                    v = np.float64(raw[wr, c, f])
-                    if v == v:
-                        s1[c, f] += v
-                        s2[c, f] += v * v
-                        cn[c, f] += 1.0
-                    else:
-                        full = False
-                if full:
-                    ok[c] += 1.0
+        _column_sums(raw, row, half, s1, s2, cn, ok)
         for c in range(cols):
-            c_lo = max(0, c - half)
-            c_hi = min(cols, c + half + 1)
-            n_ok = 0.0
-            for wc in range(c_lo, c_hi):
-                n_ok += ok[wc]
-            if n_ok < min_valid:
-                valid[rr, c] = False
+            good, own_full = _cell_window(raw, row, c, half, min_valid, s1, s2, cn, ok, feat[:nf],
+                                          feat[nf:2 * nf])
+            valid[rr, c] = good
+            if not good:
                 for u in range(n_out):
                     out[rr, c, u] = NAN32
                 continue
-            valid[rr, c] = True
-            own_full = True
-            for f in range(nf):
-                if raw[row, c, f] != raw[row, c, f]:
-                    own_full = False
-            for f in range(nf):
-                a = 0.0
-                q = 0.0
-                n = 0.0
-                for wc in range(c_lo, c_hi):
-                    a += s1[wc, f]
-                    q += s2[wc, f]
-                    n += cn[wc, f]
-                mu = a / n
-                var = q / n - mu * mu
-                if var < 0.0:
-                    var = 0.0
-                feat[f] = mu
-                feat[nf + f] = math.sqrt(var)
-                if with_cell:
-                    feat[2 * nf + f] = raw[row, c, f] if own_full else mu
+            if with_cell:
+                for f in range(nf):
+                    feat[2 * nf + f] = raw[row, c, f] if own_full else feat[f]
             for u in range(n_out):
                 acc[u] = b[u]
             for j in range(n_in):

@@ -58,85 +58,19 @@ def _eig3(a00, a01, a02, a11, a12, a22):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def radius_features_per_cell(xs, ys, zs, start, rows, cols, reach, radius, min_points, out):
-    """Mean over each cell's points of [l2, l0-l1, l1-l2]/sum of the covariance of the points within
-    ``radius`` (3-D) of each point. Points are sorted by cell (``start`` offsets); ``out`` is (cells, 3)."""
-    r2 = radius * radius
-    n_cells = rows * cols
-    for cell in nb.prange(n_cells):
-        a, b = start[cell], start[cell + 1]
-        if a == b:
-            out[cell, 0] = np.nan
-            out[cell, 1] = np.nan
-            out[cell, 2] = np.nan
-            continue
-        row = cell // cols
-        col = cell - row * cols
-        acc0 = 0.0
-        acc1 = 0.0
-        acc2 = 0.0
-        used = 0
-        for i in range(a, b):
-            px, py, pz = xs[i], ys[i], zs[i]
-            n = 0
-            sx = sy = sz = 0.0
-            sxx = sxy = sxz = syy = syz = szz = 0.0
-            for r in range(max(0, row - reach), min(rows, row + reach + 1)):
-                for c in range(max(0, col - reach), min(cols, col + reach + 1)):
-                    nc = r * cols + c
-                    for j in range(start[nc], start[nc + 1]):
-                        dx = xs[j] - px
-                        dy = ys[j] - py
-                        dz = zs[j] - pz
-                        if dx * dx + dy * dy + dz * dz <= r2:
-                            n += 1
-                            sx += dx
-                            sy += dy
-                            sz += dz
-                            sxx += dx * dx
-                            sxy += dx * dy
-                            sxz += dx * dz
-                            syy += dy * dy
-                            syz += dy * dz
-                            szz += dz * dz
-            if n < min_points:
-                continue
-            inv = 1.0 / n
-            mx, my, mz = sx * inv, sy * inv, sz * inv
-            e0, e1, e2 = _eig3(sxx * inv - mx * mx, sxy * inv - mx * my, sxz * inv - mx * mz,
-                               syy * inv - my * my, syz * inv - my * mz, szz * inv - mz * mz)
-            e0 = max(e0, 0.0)
-            e1 = max(e1, 0.0)
-            e2 = max(e2, 0.0)
-            tot = e0 + e1 + e2
-            if tot <= 0.0:
-                continue
-            acc0 += e2 / tot
-            acc1 += (e0 - e1) / tot
-            acc2 += (e1 - e2) / tot
-            used += 1
-        if used == 0:
-            out[cell, 0] = np.nan
-            out[cell, 1] = np.nan
-            out[cell, 2] = np.nan
-        else:
-            out[cell, 0] = acc0 / used
-            out[cell, 1] = acc1 / used
-            out[cell, 2] = acc2 / used
-
-
-@nb.njit(parallel=True, cache=True, nogil=True)
 def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, radius, min_points, out, o_pca,
                          cell_size, x0=0.0, y0=0.0):
-    """:func:`radius_features_per_cell` for grid rows ``row_lo .. row_hi - 1``, written into ``out``
-    (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.
+    """Mean over each cell's points of ``[l2, l0 - l1, l1 - l2] / (l0 + l1 + l2)``, the eigenvalues of the
+    covariance of the points within ``radius`` (3-D) of each point, for grid rows ``row_lo .. row_hi - 1``;
+    written into ``out`` (row_hi - row_lo, cols, channels) float32 at channel offset ``o_pca``.
 
-    ``(x0, y0)`` is the grid's lower-left corner in the coordinates of ``xs``, ``ys``. For every point and
-    neighbouring row, only
-    the cells the ball's horizontal chord can reach are scanned (one contiguous run of the sorted points);
-    the chord is widened by a micrometre so that rounding never drops a cell. The points accumulated, and
-    their order, are those of the full ``2 reach + 1`` square, so the result is identical, with about a
-    third fewer distance tests.
+    Points are sorted by cell (``start`` offsets); points whose ball holds fewer than ``min_points`` points
+    are skipped, cells without a usable point get NaN. ``(x0, y0)`` is the grid's lower-left corner in the
+    coordinates of ``xs``, ``ys``. For every point and neighbouring row, only the cells the ball's
+    horizontal chord can reach are scanned (one contiguous run of the sorted points); the chord is widened
+    by a micrometre so that rounding never drops a cell. The points accumulated, and their order, are those
+    of the full ``2 reach + 1`` square of cells: the result is that of a plain scan, with about a third
+    fewer distance tests.
     """
     r2 = radius * radius
     eps = 1e-6

@@ -88,22 +88,20 @@ def pca_radius(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, gri
     Points whose ball holds fewer than ``min_points`` points are ignored; a cell with no usable point gets
     NaN. Exact: every point within the radius is used (no neighbour cap).
     """
-    from ._pca_kernels import counting_sort, radius_features_per_cell
+    from ._pca_kernels import counting_sort, radius_features_rows
 
     if radius_m <= 0:
         raise InputError(f"PCA radius must be positive, got {radius_m}")
-    out = np.empty((grid.size, 3), dtype=np.float64)
+    out = np.empty((grid.rows, grid.cols, 3), dtype=np.float32)
     if len(x) == 0:
         out[:] = np.nan
-        return out.astype(np.float32).reshape(grid.rows, grid.cols, 3)
+        return out
     order, start = counting_sort(np.asarray(idx, dtype=np.int64), grid.size)
-    # coordinates relative to the grid origin, in float64 so that differences stay exact at mm scale
-    xs = np.ascontiguousarray(x[order] - grid.xmin, dtype=np.float64)
-    ys = np.ascontiguousarray(y[order] - grid.ymin, dtype=np.float64)
-    zs = np.ascontiguousarray(z[order], dtype=np.float64)
+    xs, ys, zs = (np.ascontiguousarray(np.asarray(a, dtype=np.float64)[order]) for a in (x, y, z))
     reach = int(np.ceil(radius_m / grid.cell_size))
-    radius_features_per_cell(xs, ys, zs, start, grid.rows, grid.cols, reach, float(radius_m), int(min_points), out)
-    return out.astype(np.float32).reshape(grid.rows, grid.cols, 3)
+    radius_features_rows(xs, ys, zs, start, 0, grid.rows, grid.rows, grid.cols, reach, float(radius_m),
+                         int(min_points), out, 0, float(grid.cell_size), float(grid.xmin), float(grid.ymin))
+    return out
 
 
 def pca_open3d(x: np.ndarray, y: np.ndarray, z: np.ndarray, idx: np.ndarray, grid: Grid, *,
