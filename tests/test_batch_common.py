@@ -72,3 +72,22 @@ def partial_files(root: Path) -> list[Path]:
 
 def assert_same_rasters(a: np.ndarray, b: np.ndarray) -> None:
     np.testing.assert_array_equal(a, b)
+
+
+def tile_against_merged(pts: PointCloud, tile, work, model, cube, grid):
+    """Classify one tile on its work grid and check its features and DTM against the merged run.
+
+    Returns ``(classes, rs, cs)``: the tile's classes and its window in the merged grid. The tile's
+    features are computed first, because classifying releases the points.
+    """
+    from aerialmap.batch.tilework import classify_on_grid
+    from aerialmap.features.stack import compute_features
+
+    tcube = compute_features(pts, work, model.feature_config, groups=model.groups).crop(tile)
+    c, p, dtm = classify_on_grid(pts, tile, work, model)
+    assert len(pts) == 0 and np.array_equal(~np.isnan(p[..., 0]), c >= 0)
+    rs, cs = tile.window_in(grid)
+    np.testing.assert_allclose(dtm, cube.dtm[rs, cs], atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(tcube.valid, cube.valid[rs, cs])
+    np.testing.assert_allclose(tcube.values, cube.values[rs, cs], atol=1e-6, rtol=0, err_msg=str(tile))
+    return c, rs, cs

@@ -9,13 +9,12 @@ import laspy
 import numpy as np
 import pytest
 from conftest import shared
+from test_batch_common import tile_against_merged
 
 from aerialmap.batch.runner import classify_tiles_tool
 from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
-from aerialmap.batch.tilework import classify_on_grid
 from aerialmap.classify.context import CellModel, ModelConfig
 from aerialmap.classify.mlp import MLPConfig
-from aerialmap.features.stack import compute_features
 from aerialmap.io.pointcloud import read_points
 from aerialmap.io.raster import read_class_raster
 from aerialmap.pipeline import PipelineConfig, classify_cloud, grid_for, model_halo_m, train_tool
@@ -79,15 +78,5 @@ def test_ign_tile_features_equal_merged_features(ign):
         wg = work_grid(tg, survey, pad)
         pts, used, problems = read_halo(index, wg.bounds)
         assert not problems
-        tcube = compute_features(pts, wg, model.feature_config, groups=model.groups).crop(tg)
-        c, p, dtm = classify_on_grid(pts, tg, wg, model)  # releases the points
-        assert len(pts) == 0 and np.array_equal(~np.isnan(p[..., 0]), c >= 0)
-        np.testing.assert_allclose(dtm, cube.dtm[rs_cs(tg, grid)], atol=1e-9, rtol=0)
-        rs, cs = tg.window_in(grid)
-        np.testing.assert_array_equal(tcube.valid, cube.valid[rs, cs])
-        np.testing.assert_allclose(tcube.values, cube.values[rs, cs], atol=1e-6, rtol=0, err_msg=t.name)
+        c, rs, cs = tile_against_merged(pts, tg, wg, model, cube, grid)
         assert (c == classes[rs, cs]).mean() >= 0.999
-
-
-def rs_cs(inner, outer):
-    return inner.window_in(outer)

@@ -15,6 +15,7 @@ from test_batch_common import (
     job_yaml,
     merged_cloud,
     partial_files,
+    tile_against_merged,
     train_model,
     tree_bytes,
     write_tiles,
@@ -23,11 +24,9 @@ from test_batch_common import (
 from aerialmap.batch.config import load_job
 from aerialmap.batch.runner import make_tasks, run_job
 from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
-from aerialmap.batch.tilework import classify_on_grid
 from aerialmap.classify.context import CellModel
 from aerialmap.cli import main
 from aerialmap.cost import cost_from_classes, load_vehicle
-from aerialmap.features.stack import compute_features
 from aerialmap.io.pointcloud import normalise_crs, write_las
 from aerialmap.io.raster import read_class_raster, read_cost_raster, read_raster
 from aerialmap.pipeline import classify_cloud, grid_for, model_halo_m
@@ -98,13 +97,7 @@ def test_tile_features_equal_whole_survey_features(data, merged):
         assert wg.size < survey.size or t.name in ("tile_0", "tile_3")  # interior tiles: halo < survey
         pts, used, problems = read_halo(index, wg.bounds)
         assert not problems and t.name in used
-        tcube = compute_features(pts, wg, model.feature_config, groups=model.groups).crop(tg)
-        c, p, dtm = classify_on_grid(pts, tg, wg, model)  # releases the points
-        assert len(pts) == 0 and np.array_equal(~np.isnan(p[..., 0]), c >= 0)
-        np.testing.assert_allclose(dtm, cube.dtm[rs_cs(tg, grid)], atol=1e-9, rtol=0)
-        rs, cs = tg.window_in(grid)
-        np.testing.assert_array_equal(tcube.valid, cube.valid[rs, cs])
-        np.testing.assert_allclose(tcube.values, cube.values[rs, cs], atol=1e-6, rtol=0)
+        c, rs, cs = tile_against_merged(pts, tg, wg, model, cube, grid)
         np.testing.assert_array_equal(c, classes[rs, cs])
 
 
@@ -279,7 +272,3 @@ def test_dask_worker_death_is_retried_elsewhere(data, reference_run, tmp_path):
     assert report.workers == 2
     for name in ("classes.tif", "cost.tif", "dtm.tif"):
         assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
-
-
-def rs_cs(inner, outer):
-    return inner.window_in(outer)
