@@ -195,6 +195,36 @@ def test_window_project_equals_features_then_affine(seed, rows, cols, nf, half, 
     assert np.array_equal(_bits(strip), _bits(out[lo:hi])) and np.array_equal(valid, ok)
 
 
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**31), cols=st.integers(120, 400), shift=st.integers(1, 200),
+       half=st.integers(1, 2), hole=st.sampled_from([0.0, 0.3]))
+def test_window_project_is_the_same_wherever_the_cells_sit(seed, cols, shift, half, hole):
+    """Wide rows span several column blocks of the kernel: every cell gets the brute-force value, and the
+    same bits when the grid grows by empty columns on its west side (as a tile and its survey differ)."""
+    rows, nf = 4, 3
+    raw = _raster(seed, rows, cols, nf, hole)
+    rng = np.random.default_rng(seed + 2)
+    take = np.arange(3 * nf, dtype=np.int64)
+    scale, shift_, w, b = rng.uniform(0.2, 1.5, 3 * nf), rng.uniform(-0.5, 0.5, 3 * nf), rng.normal(size=(3 * nf, 5)), \
+        rng.normal(size=5)
+
+    def project(r):
+        out = np.empty(r.shape[:2] + (5,), dtype=np.float32)
+        valid = np.empty(r.shape[:2], dtype=np.bool_)
+        window_project(r, half, 2.0, 0, rows, True, take, scale, shift_, w, b, out, valid)
+        return out, valid
+
+    out, valid = project(raw)
+    feats, ok = _window(raw, half, 2, 0, rows)
+    assert np.array_equal(valid, ok)
+    want = np.clip(feats[..., take] * scale + shift_, -1, 1) @ w + b
+    np.testing.assert_allclose(out[ok], want[ok], rtol=1e-5, atol=1e-5)
+    # empty columns beyond the window's reach of the old edge leave every old cell's inputs unchanged
+    wide = np.concatenate([np.full((rows, shift + half, nf), np.nan, dtype=np.float32), raw], axis=1)
+    out2, valid2 = project(wide)
+    assert np.array_equal(_bits(out2[:, shift + half:]), _bits(out)) and np.array_equal(valid2[:, shift + half:], valid)
+
+
 def test_window_hand_computed():
     raw = np.full((3, 3, 1), np.nan, dtype=np.float32)
     raw[0, 0, 0], raw[0, 1, 0], raw[2, 2, 0] = 1.0, 3.0, 8.0

@@ -16,6 +16,7 @@ import numpy as np
 from . import _pca_kernels  # noqa: F401  (sets numba's threading layer preference)
 
 NAN32 = np.float32(np.nan)
+_COLS = 128  # columns per task of window_project (its working set stays in the core's cache)
 
 
 @nb.njit(cache=True, inline="always")
@@ -299,7 +300,7 @@ def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
                 out[r, c, j] = logit[j] / tot
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
+@nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
 def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale, shift, w, b, out, valid):
     """Window features of rows ``row_lo .. row_hi - 1`` of ``raw``, scaled and projected in one pass.
 
@@ -308,39 +309,142 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
     ``with_cell``). Model feature ``j`` is feature ``take[j]``, scaled as ``clip(v * scale[j] + shift[j],
     -1, 1)``; ``out`` (row_hi - row_lo, cols, H) receives ``x @ w + b`` per cell, so only H numbers per cell
     are written instead of every feature. Invalid cells (see :func:`window_features`) get NaN.
+
+    The window statistics are those of :func:`window_features` bit for bit: every sum adds the same terms
+    in the same order (absent values and the zero padding beyond the grid's edge add exact zeros). The
+    work is laid out channel by cell, in tasks of one row and ``_COLS`` columns, so that the inner loops
+    run over cells and compile to vector instructions; the projection of a task is one matrix product
+    (BLAS), whose every output is a dot product over the features in a fixed order wherever the cell sits
+    (tested: a grid grown by empty columns gives its old cells the same bits).
     """
     rows, cols, nf = raw.shape
     n_out = w.shape[1]
     n_in = take.shape[0]
-    for rr in nb.prange(row_hi - row_lo):
-        row = row_lo + rr
-        s1 = np.zeros((cols, nf))
-        s2 = np.zeros((cols, nf))
-        cn = np.zeros((cols, nf))
-        ok = np.zeros(cols)
-        feat = np.empty(3 * nf)
-        acc = np.empty(n_out)
-        _column_sums(raw, row, half, s1, s2, cn, ok)
+    a0 = max(0, row_lo - half)
+    a1 = min(rows, row_hi + half)
+    n_rows = row_hi - row_lo
+    wt = np.ascontiguousarray(w.T)
+    # the rows read, channel-major (NaN kept), and which cells have every channel
+    vt = np.empty((a1 - a0, nf, cols), dtype=np.float32)
+    full = np.empty((a1 - a0, cols), dtype=np.float64)
+    for r in nb.prange(a1 - a0):
         for c in range(cols):
-            good, own_full = _cell_window(raw, row, c, half, min_valid, s1, s2, cn, ok, feat[:nf],
-                                          feat[nf:2 * nf])
-            valid[rr, c] = good
-            if not good:
-                for u in range(n_out):
-                    out[rr, c, u] = NAN32
-                continue
-            if with_cell:
-                for f in range(nf):
-                    feat[2 * nf + f] = raw[row, c, f] if own_full else feat[f]
+            n_ok = 0
+            for f in range(nf):
+                v = raw[a0 + r, c, f]
+                vt[r, f, c] = v
+                n_ok += 1 if v == v else 0
+            full[r, c] = 1.0 if n_ok == nf else 0.0
+    width = 2 * half + 1
+    n_feat = 3 * nf if with_cell else 2 * nf
+    n_col_blocks = (cols + _COLS - 1) // _COLS
+    # one task per (row, block of columns): its sums, features and projections stay in the core's cache
+    for task in nb.prange(n_rows * n_col_blocks):
+        rr = task // n_col_blocks
+        c0 = (task % n_col_blocks) * _COLS
+        c1 = min(cols, c0 + _COLS)
+        nc = c1 - c0
+        row = row_lo + rr
+        # columns c0 - half .. c1 + half of the sums; those beyond the grid stay zero
+        s1 = np.empty(nc + 2 * half)
+        s2 = np.empty(nc + 2 * half)
+        cn = np.empty(nc + 2 * half)
+        feat = np.empty((n_feat, nc))
+        xs = np.empty((n_in, nc))
+        xrow = np.empty(nc)
+        n_ok = np.empty(nc)
+        e0 = max(0, c0 - half)
+        e1 = min(cols, c1 + half)
+        k0 = e0 - (c0 - half)
+        w_lo = max(0, row - half) - a0
+        w_hi = min(rows, row + half + 1) - a0
+        _sum_rows(full, w_lo, w_hi, e0, e1, k0, s1)
+        _sum_columns(s1, width, n_ok)
+        for f in range(nf):
+            _column_moments(vt, f, w_lo, w_hi, e0, e1, k0, s1, s2, cn)
+            _window_moments(s1, s2, cn, width, feat[f], feat[nf + f], xrow)
+        if with_cell:
+            t = row - a0
+            for f in range(nf):
+                _own_or_mean(vt[t, f, c0:c1], full[t, c0:c1], feat[f], feat[2 * nf + f])
+        for j in range(n_in):
+            _scaled(feat[take[j]], scale[j], shift[j], xs[j])
+        acc = np.dot(wt, xs)
+        for c in range(nc):
+            good = n_ok[c] >= min_valid
+            valid[rr, c0 + c] = good
             for u in range(n_out):
-                acc[u] = b[u]
-            for j in range(n_in):
-                x = feat[take[j]] * scale[j] + shift[j]
-                x = min(max(x, -1.0), 1.0)
-                for u in range(n_out):
-                    acc[u] += x * w[j, u]
-            for u in range(n_out):
-                out[rr, c, u] = acc[u]
+                out[rr, c0 + c, u] = acc[u, c] + b[u] if good else NAN32
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _sum_rows(a, r0, r1, e0, e1, k0, out):
+    """``out[k0 + c - e0] = sum(a[r0:r1, c])`` for columns ``e0 .. e1 - 1``, in row order; zero elsewhere."""
+    out[:] = 0.0
+    for r in range(r0, r1):
+        src = a[r]
+        for c in range(e0, e1):
+            out[k0 + c - e0] += src[c]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _sum_columns(s, width, out):
+    """``out[c] = s[c] + ... + s[c + width - 1]`` in that order (starting from zero)."""
+    n = out.shape[0]
+    out[:] = 0.0
+    for d in range(width):
+        for c in range(n):
+            out[c] += s[c + d]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _column_moments(vt, f, r0, r1, e0, e1, k0, s1, s2, cn):
+    """Per column, over rows ``r0 .. r1 - 1`` of channel ``f`` of ``vt`` (rows, F, cols): the sum of the
+    values and of their squares (float64) and their count (NaN = absent adds exact zeros), in row order."""
+    s1[:] = 0.0
+    s2[:] = 0.0
+    cn[:] = 0.0
+    a = s1[k0:k0 + e1 - e0]
+    q = s2[k0:k0 + e1 - e0]
+    n = cn[k0:k0 + e1 - e0]
+    for r in range(r0, r1):
+        src = vt[r, f, e0:e1]
+        for c in range(src.shape[0]):
+            v = np.float64(src[c])
+            m = v == v
+            v = v if m else 0.0
+            a[c] += v
+            q[c] += v * v
+            n[c] += 1.0 if m else 0.0
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _window_moments(s1, s2, cn, width, mean, std, n):
+    """Window mean and standard deviation from the column sums of :func:`_column_moments`."""
+    _sum_columns(s1, width, mean)
+    _sum_columns(s2, width, std)
+    _sum_columns(cn, width, n)
+    for c in range(mean.shape[0]):
+        mu = mean[c] / n[c]
+        var = std[c] / n[c] - mu * mu
+        var = 0.0 if var < 0.0 else var
+        mean[c] = mu
+        std[c] = math.sqrt(var)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _own_or_mean(own, full, mean, out):
+    """The cell's own value where it has every channel, else the window mean."""
+    for c in range(out.shape[0]):
+        out[c] = np.float64(own[c]) if full[c] > 0.0 else mean[c]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _scaled(x, scale, shift, out):
+    """``clip(x * scale + shift, -1, 1)``."""
+    for c in range(x.shape[0]):
+        v = x[c] * scale + shift
+        out[c] = min(max(v, -1.0), 1.0)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
