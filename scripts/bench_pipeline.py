@@ -117,7 +117,7 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     timings = Timings(hook=hook)
     t0 = time.perf_counter()
     cpu[0] = time.process_time()
-    r = classify_tool(path, model_path, out, preview=False, timings=timings)
+    r = classify_tool(path, model_path, out, timings=timings)  # as the CLI: with its PNG preview
     dt = time.perf_counter() - t0
     peak = max(p for *_, p in rows)
     sampler.stop()

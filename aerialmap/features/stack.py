@@ -162,6 +162,8 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
     then be its inside cloud). With ``release`` the cloud's arrays are dropped as soon as their sorted copies
     exist (the caller's cloud is emptied), so sorting a large cloud needs one extra array at a time.
     """
+    from ._sort_kernels import gather, gather_rows
+
     if order is None:
         part, perm, start = cell_order(cloud, grid)
         release = release or part is not cloud  # a subset is ours
@@ -173,10 +175,11 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
         a = getattr(cloud, name)
         if a is None:
             return None
-        out = a[perm]
+        a = np.ascontiguousarray(a)
+        out = gather(a, perm) if a.ndim == 1 else gather_rows(a, perm)
         if release:
             setattr(cloud, name, _released(name))
-        return np.ascontiguousarray(out)
+        return out
 
     sp = SortedPoints(grid, start, take("x"), take("y"), take("z"), tuple(groups))
     if "height" in groups and dtm is not None:

@@ -23,11 +23,22 @@ def _hex_rgb(h: str) -> tuple[float, float, float]:
     return tuple(int(h[i:i + 2], 16) / 255 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
+PREVIEW_PIXELS = 1600  # longest side of the image handed to matplotlib (the figure shows ~660 pixels)
+
+
 def class_rgb(classes: np.ndarray, colors: list[str]) -> np.ndarray:
     """RGB image (float, 0..1) of a class raster; unknown cells (<0) are white."""
     lut = np.array([_hex_rgb(c) for c in colors] + [(1.0, 1.0, 1.0)])
     idx = np.where((classes < 0) | (classes >= len(colors)), len(colors), classes)
     return lut[idx]
+
+
+def thinned(img: np.ndarray, pixels: int = PREVIEW_PIXELS) -> np.ndarray:
+    """Every k-th row and column of a raster, k the smallest step that brings its longest side to at most
+    ``pixels``: a preview figure shows far fewer pixels than a survey tile has cells, and matplotlib's
+    nearest-neighbour resampling of the whole raster costs seconds."""
+    step = max(1, -(-max(img.shape[:2]) // pixels))
+    return img[::step, ::step] if step > 1 else img
 
 
 def save_figure(fig, path) -> Path:
@@ -38,23 +49,72 @@ def save_figure(fig, path) -> Path:
     return Path(path)
 
 
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)  # Pillow >= 10.1: a scalable font
+    except TypeError:
+        return ImageFont.load_default()
+
+
 def class_preview(path, classes: np.ndarray, names: list[str], colors: list[str], *, title: str = "classes",
-                  truth: np.ndarray | None = None, extent=None) -> Path:
-    """PNG of a class map (and the truth beside it, if given) with a legend."""
-    plt = _plt()
-    from matplotlib.patches import Patch
+                  truth: np.ndarray | None = None, side: int = 640) -> Path:
+    """PNG of a class map (and the truth beside it, if given) with a title and a legend.
+
+    Drawn with Pillow, not matplotlib: a survey tile's raster is thinned to the panel's pixels and the
+    whole picture costs a few tens of milliseconds (matplotlib spent seconds, most of it importing and
+    resampling). Panels keep the raster's aspect ratio within ``side`` x ``side`` pixels; unknown cells
+    are white.
+    """
+    from PIL import Image, ImageDraw
 
     panels = [(classes, title)] + ([(truth, "truth")] if truth is not None else [])
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 6), squeeze=False)
-    for ax, (img, t) in zip(axes[0], panels):
-        ax.imshow(class_rgb(img, colors), interpolation="nearest", extent=extent)
-        ax.set_title(t)
-        ax.set_xticks([]) if extent is None else None
-        ax.set_yticks([]) if extent is None else None
-    handles = [Patch(color=_hex_rgb(c), label=n) for n, c in zip(names, colors)]
-    handles.append(Patch(facecolor="white", edgecolor="black", label="unknown"))
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), frameon=False)
-    return save_figure(fig, path)
+    pad, title_h, swatch = 16, 30, 14
+    font, small = _font(16), _font(14)
+    tiles = []
+    for img, label in panels:
+        img = np.asarray(img)
+        rgb = np.ascontiguousarray((class_rgb(thinned(img, side), colors) * 255).round().astype(np.uint8))
+        rows, cols = img.shape[:2]
+        scale = side / max(rows, cols, 1)
+        size = (max(1, round(cols * scale)), max(1, round(rows * scale)))
+        tiles.append((Image.fromarray(rgb, "RGB").resize(size, Image.Resampling.NEAREST), label))
+    entries = list(zip(names, colors)) + [("unknown", None)]
+    width = pad + sum(t.width + pad for t, _ in tiles)
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    widths = [swatch + 6 + probe.textlength(n, font=small) + 18 for n, _ in entries]
+    lines, line, used = [], [], 0.0
+    for e, w in zip(entries, widths):
+        if line and used + w > width - 2 * pad:
+            lines.append(line)
+            line, used = [], 0.0
+        line.append((e, w))
+        used += w
+    lines.append(line)
+    body = max(t.height for t, _ in tiles)
+    legend_h = 24 * len(lines) + pad
+    canvas = Image.new("RGB", (width, title_h + body + legend_h + pad), "white")
+    draw = ImageDraw.Draw(canvas)
+    x = pad
+    for tile, label in tiles:
+        canvas.paste(tile, (x, title_h))
+        draw.rectangle([x - 1, title_h - 1, x + tile.width, title_h + tile.height], outline="black")
+        tw = draw.textlength(label, font=font)
+        draw.text((x + (tile.width - tw) / 2, 6), label, fill="black", font=font)
+        x += tile.width + pad
+    y = title_h + body + pad
+    for line in lines:
+        x = (width - sum(w for _, w in line)) / 2
+        for (name, color), w in line:
+            box = [x, y + 2, x + swatch, y + 2 + swatch]
+            draw.rectangle(box, fill=color or "white", outline="black" if color is None else color)
+            draw.text((x + swatch + 6, y), name, fill="black", font=small)
+            x += w
+        y += 24
+    with atomic_path(path) as tmp:
+        canvas.save(tmp, format="PNG", optimize=False)
+    return Path(path)
 
 
 def cost_preview(path, cost: np.ndarray, *, title: str = "cost", paths: list[np.ndarray] | None = None,
