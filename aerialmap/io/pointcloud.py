@@ -274,6 +274,8 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
 def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
     """All points of a file into arrays allocated once from the header's count (no concatenation copy),
     filled straight from the decoded records (coordinates scaled in place)."""
+    from ._read_kernels import copy_into, scale_into
+
     override = normalise_crs(crs)
     reader = _open(p, classification)
     with reader:
@@ -302,14 +304,12 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
                                           f"header is corrupt (re-export the file)")
                 rec = pts.array
                 for j, (name, out) in enumerate((("X", cloud.x), ("Y", cloud.y), ("Z", cloud.z))):
-                    dst = out[n:n + m]
-                    np.multiply(rec[name], scales[j], out=dst)
-                    dst += offsets[j]
+                    scale_into(rec[name], scales[j], offsets[j], out[n:n + m])
                 if cloud.intensity is not None:
-                    cloud.intensity[n:n + m] = rec["intensity"]
+                    copy_into(rec["intensity"], cloud.intensity[n:n + m])
                 if cloud.rgb is not None:
                     for j, name in enumerate(("red", "green", "blue")):
-                        cloud.rgb[n:n + m, j] = rec[name]
+                        copy_into(rec[name], cloud.rgb[n:n + m, j])
                 for name in ("return_number", "number_of_returns", "classification"):
                     out = getattr(cloud, name)
                     if out is not None:
