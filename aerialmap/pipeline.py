@@ -338,17 +338,21 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_class_raster(out / "classes.tif", classes, res.grid, model.class_names, model.class_colors,
-                       tags={"source": str(las_path), "model": str(model_path)})
-    write_raster(out / "dtm.tif", res.dtm.astype(np.float32), res.grid, nodata=None, resampling="average",
-                 description="ground elevation")
-    if probabilities:
-        from .io.raster import write_probability_raster
+    # the DTM is written in a thread meanwhile (GDAL works without the GIL; building a file's overviews
+    # and copying it into the cloud-optimised layout run on one core each)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        dtm_done = pool.submit(write_raster, out / "dtm.tif", res.dtm.astype(np.float32), res.grid, nodata=None,
+                               resampling="average", description="ground elevation")
+        write_class_raster(out / "classes.tif", classes, res.grid, model.class_names, model.class_colors,
+                           tags={"source": str(las_path), "model": str(model_path)})
+        if probabilities:
+            from .io.raster import write_probability_raster
 
-        write_probability_raster(out / "probabilities.tif", res.probs, res.grid, model.class_names)
-    if preview:
-        class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
-                      title=f"classes: {Path(las_path).name}")
+            write_probability_raster(out / "probabilities.tif", res.probs, res.grid, model.class_names)
+        if preview:
+            class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
+                          title=f"classes: {Path(las_path).name}")
+        dtm_done.result()
     if timings:
         timings.add("write", t0)
     counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
