@@ -121,23 +121,27 @@ def test_radius_kernel_equals_brute_force(mixed_cloud, radius):
     np.testing.assert_allclose(got, want, atol=2e-6, equal_nan=True)
 
 
-def test_radius_kernel_counts_exact_on_a_lattice():
-    """One point per cell on a 0.3 m lattice (many centre distances round to exactly 0.6 or next to it),
-    z on a coarse staircase: a cell is NaN exactly when its point has fewer than ``min_points`` neighbours
-    (or none but itself: a zero covariance)."""
+@pytest.mark.parametrize("cell, radii", [(0.3, (0.3, 0.6, math.hypot(0.3, 0.3), math.hypot(0.6, 0.3))),
+                                         (0.25, (0.25, 0.5, 0.75))])
+def test_radius_kernel_counts_exact_on_a_lattice(cell, radii):
+    """One point per cell at the cell centres, z on a staircase of one cell: with 0.3 m cells many distances
+    round to next to the radius, with 0.25 m cells (exact binary fractions) many equal it exactly. A cell is
+    NaN exactly when its point has fewer than ``min_points`` neighbours (or none but itself: a zero
+    covariance), and the features match the brute force."""
     rows, cols = 9, 11
-    grid = Grid.from_bounds(0.0, 0.0, cols * 0.3, rows * 0.3, 0.3)
+    grid = Grid.from_bounds(0.0, 0.0, cols * cell, rows * cell, cell)
     c, r = np.meshgrid(np.arange(cols), np.arange(rows))
-    x = (c.ravel() + 0.5) * 0.3
-    y = (r.ravel() + 0.5) * 0.3
-    z = np.where((c.ravel() + r.ravel()) % 3 == 0, 0.3, 0.0)
-    for radius in (0.3, 0.6, math.hypot(0.3, 0.3), math.hypot(0.6, 0.3)):
-        _, counts = _brute(x, y, z, grid, radius, 1)
-        cell = grid.flat_index(x, y)
+    x = (c.ravel() + 0.5) * cell
+    y = (r.ravel() + 0.5) * cell
+    z = np.where((c.ravel() + r.ravel()) % 3 == 0, cell, 0.0)
+    for radius in radii:
+        want, counts = _brute(x, y, z, grid, radius, 1)
+        np.testing.assert_allclose(_kernel(x, y, z, grid, radius, min_points=1), want, atol=2e-6, equal_nan=True)
+        cell_of = grid.flat_index(x, y)
         for k in sorted(set(counts.tolist()) | {int(counts.max()) + 1}):
             got = _kernel(x, y, z, grid, radius, min_points=k)[..., 0].ravel()
             expect_nan = np.ones(grid.size, bool)
-            expect_nan[cell] = counts < max(k, 2)
+            expect_nan[cell_of] = counts < max(k, 2)
             assert np.array_equal(np.isnan(got), expect_nan), (radius, k)
 
 
