@@ -1,119 +1,147 @@
-"""Speed and memory of the ground models on synthetic scenes of 1 M and 10 M points.
+"""CPU seconds of the ground filter, stage by stage, as ``aerialmap classify`` runs it.
 
-Each scene is rolling terrain with box buildings and trees (canopy returns plus some ground returns under
-them), about 18 points per square metre (1.6 points per 0.3 m cell, as in the papers' survey). For each
-method it prints the wall and CPU time of ``ground_surface`` onto the 0.3 m feature grid (filter + DTM),
-points per CPU second (the code is single-threaded; CPU time is steadier than wall time on a shared
-machine), the peak resident memory added during the call, and the CPU-time ratio to the ``lowest``
-baseline measured in the same process. The last line is one JSON object with all figures.
+Generates a synthetic survey (``aerialmap.synth.aerial``, ~18 pulses/m², terrain, buildings, trees), sorts
+its points by 0.3 m cell as the pipeline does, then times ``ground_surface`` + ``height_above_ground``
+(float32 heights) and their stages: CPU seconds of this process (the filter is serial; CPU time is
+steadier than wall time on a shared machine), best of ``--repeat`` runs.
 
-Usage: ``python scripts/bench_ground.py [--sizes 1000000 10000000] [--repeat 2] [--shuffle]``
+``--baseline DIR`` also loads ``aerialmap/features/ground.py`` and ``_ground_kernels.py`` from another
+checkout (e.g. ``git worktree add /tmp/ground_base <commit>``), runs both alternately in this process,
+checks that the DTM and the heights are equal bit for bit, and prints the ratios.
+
+Usage: ``python scripts/bench_ground.py [--points 2000000] [--repeat 3] [--baseline DIR]``
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import threading
+import importlib.util
+import shutil
+import sys
+import tempfile
 import time
-from functools import partial
+import types
+from pathlib import Path
 
 import numpy as np
-import psutil
 
-from aerialmap.features.ground import GroundConfig, classify_ground, ground_surface
-from aerialmap.grid import Grid
+import aerialmap.features.ground as current
+from aerialmap.features.stack import FeatureConfig, cell_order, sort_points
+from aerialmap.pipeline import grid_for
+from aerialmap.synth.aerial import config_for_points, make_survey
+from aerialmap.util import keep_freed_memory
 
-DENSITY = 18.0  # points per square metre
-
-
-def make_scene(n: int, seed: int = 0, *, shuffle: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(x, y, z, is_ground)`` of a synthetic scene with about ``n`` points.
-
-    Points come in acquisition order (scan lines 0.5 m apart, each swept along x), as in a LAS file;
-    ``shuffle`` gives them in random order instead (the worst case for memory locality).
-    """
-    rng = np.random.default_rng(seed)
-    side = float(np.sqrt(n / DENSITY))
-    x = rng.uniform(1000.0, 1000.0 + side, n)
-    y = rng.uniform(5000.0, 5000.0 + side, n)
-    ground_z = 100.0 + 0.05 * (x - 1000.0) + 3.0 * np.sin((x - 1000.0) / 40.0) * np.cos((y - 5000.0) / 55.0)
-    z = ground_z + rng.normal(0.0, 0.03, n)
-    is_ground = np.ones(n, dtype=bool)
-    # buildings: 8-20 m squares, 4-12 m tall, on a 45 m lattice
-    step = 45.0
-    for bx in np.arange(1010.0, 1000.0 + side - 20.0, step):
-        for by in np.arange(5010.0, 5000.0 + side - 20.0, step):
-            w, d, h = rng.uniform(8, 20), rng.uniform(8, 20), rng.uniform(4, 12)
-            inside = (x >= bx) & (x < bx + w) & (y >= by) & (y < by + d)
-            z[inside] = ground_z[inside] + h
-            is_ground[inside] = False
-    # trees: 60 % canopy returns in round crowns between the buildings
-    cx = rng.uniform(1000.0, 1000.0 + side, int(side * side / 400.0))
-    cy = rng.uniform(5000.0, 5000.0 + side, cx.size)
-    cell = np.floor(x / 6.0).astype(np.int64) * 1_000_003 + np.floor(y / 6.0).astype(np.int64)
-    tree_cell = np.floor(cx / 6.0).astype(np.int64) * 1_000_003 + np.floor(cy / 6.0).astype(np.int64)
-    in_tree = np.isin(cell, tree_cell) & is_ground & (rng.random(n) < 0.6)
-    z[in_tree] += rng.uniform(3.0, 12.0, int(in_tree.sum()))
-    is_ground[in_tree] = False
-    order = rng.permutation(n) if shuffle else np.lexsort((x, np.floor(y / 0.5)))
-    return x[order], y[order], z[order], is_ground[order]
+# stage label <- functions (module attributes, or Class.method) timed under it, old and new names
+STAGES = {
+    "cell index": ("_flat_index",),
+    "low outliers": ("_low_outliers",),
+    "openings": ("_object_cells",),
+    "refine passes (all)": ("_refine",),
+    "  point tests + sums": ("near_surface_sums",),
+    "  harmonic fills": ("fill_gaps", "_FillCache.harmonic"),
+    "  thin-plate fills": ("fill_gaps_biharmonic", "_FillCache.biharmonic"),
+    "    thin-plate solves": ("thin_plate_blocks",),
+    "resample to 0.3 m": ("_resample_to",),
+}
 
 
-def _measure(fn, repeat: int) -> tuple[float, float, int]:
-    """Best wall time and best CPU time over ``repeat`` calls, and the peak RSS increase (bytes) seen."""
-    proc = psutil.Process()
-    base = proc.memory_info().rss
-    peak = [base]
-    done = threading.Event()
+def load_baseline(root: str) -> types.ModuleType:
+    """``ground.py`` of another checkout with its own kernels, under private names, from a temporary copy
+    (numba's cache files stay out of that checkout: they would name the private module)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_ground_"))
+    for f in ("ground.py", "_ground_kernels.py"):
+        shutil.copy(Path(root) / "aerialmap" / "features" / f, tmp / f)
+    name = "aerialmap.features._ground_kernels_baseline"
+    spec = importlib.util.spec_from_file_location(name, tmp / "_ground_kernels.py")
+    kernels = importlib.util.module_from_spec(spec)
+    sys.modules[name] = kernels
+    spec.loader.exec_module(kernels)
+    mod = types.ModuleType("aerialmap.features._ground_baseline")
+    mod.__package__ = "aerialmap.features"
+    sys.modules[mod.__name__] = mod
+    src = (tmp / "ground.py").read_text().replace("from ._ground_kernels import",
+                                                  "from ._ground_kernels_baseline import")
+    exec(compile(src, str(tmp / "ground.py"), "exec"), mod.__dict__)
+    return mod
 
-    def watch() -> None:
-        while not done.is_set():
-            peak[0] = max(peak[0], proc.memory_info().rss)
-            time.sleep(0.005)
 
-    t = threading.Thread(target=watch, daemon=True)
-    t.start()
-    best = best_cpu = float("inf")
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-        best_cpu = min(best_cpu, time.process_time() - c0)
-    done.set()
-    t.join()
-    return best, best_cpu, max(peak[0] - base, 0)
+def instrument(mod: types.ModuleType, seconds: dict) -> None:
+    """Wrap the module's stage functions so that each call adds its CPU seconds to ``seconds``."""
+    for label, names in STAGES.items():
+        for name in names:
+            owner, _, attr = name.rpartition(".")
+            holder = getattr(mod, owner, None) if owner else mod
+            fn = getattr(holder, attr, None) if holder is not None else None
+            if fn is None:
+                continue
+
+            def timed(*a, _fn=fn, _label=label, **k):
+                t0 = time.process_time()
+                try:
+                    return _fn(*a, **k)
+                finally:
+                    seconds[_label] = seconds.get(_label, 0.0) + time.process_time() - t0
+
+            setattr(holder, attr, timed)
+
+
+def run(mod, x, y, z, grid, config, seconds: dict) -> tuple[np.ndarray, np.ndarray]:
+    seconds.clear()
+    t0 = time.process_time()
+    dtm = mod.ground_surface(x, y, z, grid, config)
+    t1 = time.process_time()
+    hag = mod.height_above_ground(x, y, z, dtm, grid, dtype=np.float32)
+    seconds["ground_surface"] = t1 - t0
+    seconds["height_above_ground"] = time.process_time() - t1
+    seconds["total"] = time.process_time() - t0
+    return dtm, hag
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
-    ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--shuffle", action="store_true", help="points in random order instead of scan order")
+    ap.add_argument("--points", type=int, default=2_000_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline", help="checkout of aerialmap to compare with (same process)")
     args = ap.parse_args()
-    results = []
-    print(f"{'points':>10} {'method':>7} {'wall s':>7} {'cpu s':>7} {'Mpts/s':>8} {'peak MB':>8} {'B/pt':>6} "
-          f"{'x lowest':>8} {'err %':>6}")
-    for n in args.sizes:
-        x, y, z, truth = make_scene(n, shuffle=args.shuffle)
-        grid = Grid.from_points(x, y, 0.3)
-        classify_ground(x[:20000], y[:20000], z[:20000])  # compile the numba kernels outside the timing
-        cpu_times = {}
-        for method in ("lowest", "smrf"):
-            cfg = GroundConfig(method=method)
-            sec, cpu, peak = _measure(partial(ground_surface, x, y, z, grid, cfg), args.repeat)
-            cpu_times[method] = cpu
-            pred = classify_ground(x, y, z, cfg)
-            err = 100.0 * float(np.mean(pred != truth))
-            row = {"points": n, "method": method, "seconds": round(sec, 3), "cpu_seconds": round(cpu, 3),
-                   "points_per_second": round(n / cpu), "peak_rss_bytes": int(peak),
-                   "bytes_per_point": round(peak / n, 1),
-                   "speed_vs_lowest": round(cpu_times["lowest"] / cpu, 3), "total_error_percent": round(err, 2)}
-            results.append(row)
-            print(f"{n:>10} {method:>7} {sec:>7.3f} {cpu:>7.3f} {n / cpu / 1e6:>8.2f} {peak / 1e6:>8.0f} "
-                  f"{peak / n:>6.1f} {row['speed_vs_lowest']:>8.2f} {err:>6.2f}")
-    print(json.dumps({"ground_bench": results}))
+    keep_freed_memory()  # as the CLI: freed memory is reused, not faulted in again
+    cloud = make_survey(config_for_points(args.points, seed=1)).cloud
+    fc = FeatureConfig()
+    grid = grid_for(cloud, fc.cell_size)
+    part, order, start = cell_order(cloud, grid)
+    sp = sort_points(part, grid, fc, ("height",), None, release=True, order=(order, start))
+    x, y, z = sp.x, sp.y, sp.z
+    print(f"{x.size:,} points, grid {grid.rows} x {grid.cols} cells of {grid.cell_size} m")
+    mods = {"current": current}
+    if args.baseline:
+        mods = {"baseline": load_baseline(args.baseline), **mods}
+    seconds = {tag: {} for tag in mods}
+    for tag, mod in mods.items():
+        instrument(mod, seconds[tag])
+        mod.ground_surface(x[:20_000], y[:20_000], z[:20_000], grid, fc.ground)  # compile outside the timing
+    best: dict[str, dict[str, float]] = {tag: {} for tag in mods}
+    for _ in range(args.repeat):
+        results = {}
+        for tag, mod in mods.items():
+            results[tag] = run(mod, x, y, z, grid, fc.ground, seconds[tag])
+            for k, v in seconds[tag].items():
+                best[tag][k] = min(best[tag].get(k, np.inf), v)
+        if args.baseline:
+            (d0, h0), (d1, h1) = results["baseline"], results["current"]
+            if not (np.array_equal(d0, d1) and np.array_equal(h0, h1)):
+                raise SystemExit("the DTM or the heights differ from the baseline")
+    names = ["total", "ground_surface", *STAGES, "height_above_ground"]
+    print(f"{'CPU s (best of ' + str(args.repeat) + ')':28}" + "".join(f"{t:>10}" for t in mods)
+          + ("     ratio" if args.baseline else "     share"))
+    for k in names:
+        row = "".join(f"{best[t].get(k, 0.0):10.3f}" for t in mods)
+        if args.baseline:
+            b, c = best["baseline"].get(k), best["current"].get(k)
+            extra = f"{b / c:9.2f}x" if b and c else ""
+        else:
+            extra = f"{100 * best['current'].get(k, 0.0) / best['current']['total']:9.1f}%"
+        print(f"{k:28}{row} {extra}")
+    if args.baseline:
+        print("DTM and heights equal to the baseline bit for bit")
 
 
 if __name__ == "__main__":

@@ -110,64 +110,192 @@ def height_above(raster: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray
 
 
 @numba.njit(cache=True, nogil=True)
+def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
+    """Per bilinear square: min and max of the surface and of the tolerance over its corners.
+
+    Square ``(a, b)`` of the ``(rows + 1, cols + 1)`` result has the corners at rows ``a - 1, a`` and
+    columns ``b - 1, b`` of ``surface_tol`` (those that exist), i.e. the cells whose centres surround the
+    north-west (``a = r``), south-west (``a = r + 1``), ... quarter of cell ``(r, c)``. Returns
+    ``(rows + 1, cols + 1, 4)``: surface min, surface max, tolerance min, tolerance max.
+    """
+    rows, cols = surface_tol.shape[0], surface_tol.shape[1]
+    out = np.empty((rows + 1, cols + 1, 4))
+    for a in range(rows + 1):
+        ra = max(a - 1, 0)
+        rb = min(a, rows - 1)
+        for b in range(cols + 1):
+            ca = max(b - 1, 0)
+            cb = min(b, cols - 1)
+            smin = np.inf
+            smax = -np.inf
+            tmin = np.inf
+            tmax = -np.inf
+            for r in range(ra, rb + 1):
+                for c in range(ca, cb + 1):
+                    v = surface_tol[r, c, 0]
+                    t = surface_tol[r, c, 1]
+                    smin = min(smin, v)
+                    smax = max(smax, v)
+                    tmin = min(tmin, t)
+                    tmax = max(tmax, t)
+            out[a, b, 0] = smin
+            out[a, b, 1] = smax
+            out[a, b, 2] = tmin
+            out[a, b, 3] = tmax
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
-                      inv_cell: float, below: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                      inv_cell: float, below: float, margin: float, idx_exact: bool,
+                      ground: np.ndarray) -> np.ndarray:
     """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
 
     Parameters
     ----------
     surface_tol : (rows, cols, 2) float64
-        Surface elevation and tolerance per cell, interleaved so one point touches few cache lines.
+        Surface elevation and tolerance per cell.
     x, y, z, keep, idx : (n,) arrays
-        Points, which of them may be ground, and their flat cell index.
+        Points, which of them may be ground, and their flat cell index (inside the raster).
     col_origin, row_origin, inv_cell : float
         Fractional cell position of a point: ``(row_origin - y * inv_cell, x * inv_cell - col_origin)``.
     below : float
         A point is accepted from ``below`` times the tolerance under the surface to the tolerance above it.
+    margin : float
+        Bound on the rounding of the bilinear values (metres, e.g. ``1e-9`` of the largest magnitude of
+        z, surface and ``(1 + below)`` tolerance): within it of a bound, a point is tested exactly.
+    idx_exact : bool
+        ``idx`` is :func:`cell_index` of these ``x, y`` on the raster's lattice and the lattice's cell
+        numbers are far below 2**40, so each point lies within one cell of its cell's centre: its
+        square is then one of its cell's four without checking.
+    ground : (n,) bool or (0,) bool
+        Receives the accepted points (all others left as they are); an empty array skips this.
 
     Returns
     -------
-    ground : (n,) bool
     sums : (rows * cols, 4) float64
-        Per cell over the ground points: count, sum of z, sums of the row and column offsets from the
-        cell centre (in cells).
+        Per cell over the accepted points, in point order: count, sum of z, sums of the row and column
+        offsets from the cell centre (in cells).
+
+    Notes
+    -----
+    The bilinear value at a point is a convex combination of the four corners of its square, so most
+    points are decided from bounds without interpolating: first those of the 3 x 3 cells around the
+    point's cell (from ``z`` alone), then those of its square (:func:`square_bounds`). Only points within
+    ``margin`` of a bound are interpolated, with exactly the arithmetic of :func:`bilinear`, so the result
+    equals testing every point exactly. A cell's sums are kept in registers while consecutive points fall
+    in it (the same additions in the same order as straight into the array).
     """
     n = x.shape[0]
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
-    out = np.zeros(n, dtype=np.bool_)
+    bnd = square_bounds(surface_tol)
+    thr = np.empty((rows * cols if idx_exact else 0, 4))
+    if idx_exact:
+        # per cell, the bounds over the four squares around its centre as thresholds on z: accepted
+        # within [thr 0, thr 1], rejected outside [thr 2, thr 3]
+        for jr in range(rows):
+            for jc in range(cols):
+                smin = min(min(bnd[jr, jc, 0], bnd[jr, jc + 1, 0]), min(bnd[jr + 1, jc, 0], bnd[jr + 1, jc + 1, 0]))
+                smax = max(max(bnd[jr, jc, 1], bnd[jr, jc + 1, 1]), max(bnd[jr + 1, jc, 1], bnd[jr + 1, jc + 1, 1]))
+                tmin = min(min(bnd[jr, jc, 2], bnd[jr, jc + 1, 2]), min(bnd[jr + 1, jc, 2], bnd[jr + 1, jc + 1, 2]))
+                tmax = max(max(bnd[jr, jc, 3], bnd[jr, jc + 1, 3]), max(bnd[jr + 1, jc, 3], bnd[jr + 1, jc + 1, 3]))
+                j = jr * cols + jc
+                thr[j, 0] = (smax - below * tmin) + 3.0 * margin
+                thr[j, 1] = (smin + tmin) - 3.0 * margin
+                thr[j, 2] = (smin - below * tmax) - 3.0 * margin
+                thr[j, 3] = (smax + tmax) + 3.0 * margin
     sums = np.zeros((rows * cols, 4))
+    record = ground.shape[0] == n
+    last = -1
+    jr = 0
+    jc = 0
+    fjr = 0.0
+    fjc = 0.0
+    a0 = a1 = a2 = a3 = 0.0
+    acc_lo = np.inf  # the sure intervals stay empty without idx_exact
+    acc_hi = -np.inf
+    rej_lo = -np.inf
+    rej_hi = np.inf
     for i in range(n):
         if not keep[i]:
             continue
+        j = idx[i]
+        if j != last:
+            if last >= 0:
+                sums[last, 0] = a0
+                sums[last, 1] = a1
+                sums[last, 2] = a2
+                sums[last, 3] = a3
+            last = j
+            jr = j // cols  # one integer division per run of points in a cell
+            jc = j - jr * cols
+            fjr = float(jr)
+            fjc = float(jc)
+            a0 = sums[j, 0]
+            a1 = sums[j, 1]
+            a2 = sums[j, 2]
+            a3 = sums[j, 3]
+            if idx_exact:
+                acc_lo = thr[j, 0]
+                acc_hi = thr[j, 1]
+                rej_lo = thr[j, 2]
+                rej_hi = thr[j, 3]
+        zi = z[i]
+        if zi > rej_hi or zi < rej_lo:
+            continue
         fr_raw = row_origin - y[i] * inv_cell
         fc_raw = x[i] * inv_cell - col_origin
-        fr = min(max(fr_raw, 0.0), rows - 1.0)
-        fc = min(max(fc_raw, 0.0), cols - 1.0)
-        r0 = min(int(fr), max(rows - 2, 0))
-        c0 = min(int(fc), max(cols - 2, 0))
-        r1 = min(r0 + 1, rows - 1)
-        c1 = min(c0 + 1, cols - 1)
-        tr = fr - r0
-        tc = fc - c0
-        w00 = (1.0 - tr) * (1.0 - tc)
-        w01 = (1.0 - tr) * tc
-        w10 = tr * (1.0 - tc)
-        w11 = tr * tc
-        s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
-             + w11 * surface_tol[r1, c1, 0])
-        t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
-             + w11 * surface_tol[r1, c1, 1])
-        d = z[i] - s
-        if d <= t and d >= -below * t:
-            j = idx[i]
-            jr = j // cols  # one integer division per point (the column follows from it)
-            out[i] = True
-            sums[j, 0] += 1.0
-            sums[j, 1] += z[i]
-            sums[j, 2] += fr_raw - jr
-            sums[j, 3] += fc_raw - (j - jr * cols)
-    return out, sums
+        sure = False
+        acc = False
+        if acc_lo <= zi <= acc_hi:
+            sure = True
+            acc = True
+        elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
+            # the point's square: the quarter of its cell it lies in
+            qa = jr + 1 if fr_raw >= fjr else jr
+            qb = jc + 1 if fc_raw >= fjc else jc
+            lo_d = zi - bnd[qa, qb, 1]
+            hi_d = zi - bnd[qa, qb, 0]
+            tmin = bnd[qa, qb, 2]
+            tmax = bnd[qa, qb, 3]
+            if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
+                sure = True
+                acc = True
+            elif lo_d > tmax + margin or hi_d < -below * tmax - margin:
+                sure = True
+        if not sure:
+            fr = min(max(fr_raw, 0.0), rows - 1.0)
+            fc = min(max(fc_raw, 0.0), cols - 1.0)
+            r0 = min(int(fr), max(rows - 2, 0))
+            c0 = min(int(fc), max(cols - 2, 0))
+            r1 = min(r0 + 1, rows - 1)
+            c1 = min(c0 + 1, cols - 1)
+            tr = fr - r0
+            tc = fc - c0
+            w00 = (1.0 - tr) * (1.0 - tc)
+            w01 = (1.0 - tr) * tc
+            w10 = tr * (1.0 - tc)
+            w11 = tr * tc
+            s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
+                 + w11 * surface_tol[r1, c1, 0])
+            t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
+                 + w11 * surface_tol[r1, c1, 1])
+            d = zi - s
+            acc = d <= t and d >= -below * t
+        if acc:
+            if record:
+                ground[i] = True
+            a0 += 1.0
+            a1 += zi
+            a2 += fr_raw - jr
+            a3 += fc_raw - jc
+    if last >= 0:
+        sums[last, 0] = a0
+        sums[last, 1] = a1
+        sums[last, 2] = a2
+        sums[last, 3] = a3
+    return sums
 
 
 @numba.njit(cache=True, nogil=True)
@@ -201,10 +329,9 @@ def resample_separable(raster: np.ndarray, r0: np.ndarray, r1: np.ndarray, tr: n
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _lap_row(k: int, rows: int, cols: int, cell: np.ndarray, coef: np.ndarray) -> int:
-    """Row ``k`` of the 5-point Laplacian with edge replication, duplicates merged; returns its length."""
-    r = k // cols
-    c = k % cols
+def _lap_row(k: int, r: int, c: int, rows: int, cols: int, cell: np.ndarray, coef: np.ndarray) -> int:
+    """Row ``k`` (cell ``(r, c)``) of the 5-point Laplacian with edge replication, duplicates merged;
+    returns its length."""
     cell[0] = k
     coef[0] = -4.0
     m = 1
@@ -231,6 +358,56 @@ def _lap_row(k: int, rows: int, cols: int, cell: np.ndarray, coef: np.ndarray) -
 
 
 @numba.njit(cache=True, nogil=True)
+def _cholesky_band(ab: np.ndarray, bw: int) -> None:
+    """In place: banded Cholesky factor of the symmetric matrix whose lower band is ``ab[i, k] = A[i, i - k]``.
+
+    ``ab[i, k]`` becomes ``L[i, i - k]``. Each entry is ``(A[i, j] - sum_p L[i, p] L[j, p]) / L[j, j]``
+    with the sum taken term by term in increasing ``p``; four entries of a row are summed side by side
+    (independent chains: the same operations in the same order as one at a time, bit for bit, ~3 x
+    faster), the terms on entries of the same group added after them in order.
+    """
+    n = ab.shape[0]
+    for i in range(n):
+        lo = max(i - bw, 0)
+        j = lo
+        while j + 3 < i:
+            s0 = ab[i, i - j]
+            s1 = ab[i, i - j - 1]
+            s2 = ab[i, i - j - 2]
+            s3 = ab[i, i - j - 3]
+            for p in range(lo, j):
+                lip = ab[i, i - p]
+                s0 -= lip * ab[j, j - p]
+                s1 -= lip * ab[j + 1, j + 1 - p]
+                s2 -= lip * ab[j + 2, j + 2 - p]
+                s3 -= lip * ab[j + 3, j + 3 - p]
+            v0 = s0 / ab[j, 0]
+            ab[i, i - j] = v0
+            s1 -= v0 * ab[j + 1, 1]
+            v1 = s1 / ab[j + 1, 0]
+            ab[i, i - j - 1] = v1
+            s2 -= v0 * ab[j + 2, 2]
+            s2 -= v1 * ab[j + 2, 1]
+            v2 = s2 / ab[j + 2, 0]
+            ab[i, i - j - 2] = v2
+            s3 -= v0 * ab[j + 3, 3]
+            s3 -= v1 * ab[j + 3, 2]
+            s3 -= v2 * ab[j + 3, 1]
+            ab[i, i - j - 3] = s3 / ab[j + 3, 0]
+            j += 4
+        while j < i:
+            s = ab[i, i - j]
+            for p in range(lo, j):
+                s -= ab[i, i - p] * ab[j, j - p]
+            ab[i, i - j] = s / ab[j, 0]
+            j += 1
+        s = ab[i, 0]
+        for p in range(lo, i):
+            s -= ab[i, i - p] * ab[i, i - p]
+        ab[i, 0] = np.sqrt(s)
+
+
+@numba.njit(cache=True, nogil=True)
 def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray) -> None:
     """In place: each block of cells takes the thin-plate (biharmonic) fill, the other cells held fixed.
 
@@ -248,6 +425,8 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
     cell_k = np.empty(5, dtype=np.int64)
     coef_k = np.empty(5)
     cand = np.empty(5, dtype=np.int64)
+    cand_r = np.empty(5, dtype=np.int64)
+    cand_c = np.empty(5, dtype=np.int64)
     for b in range(block_ptr.shape[0] - 1):
         lo = block_ptr[b]
         n = block_ptr[b + 1] - lo
@@ -260,7 +439,7 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
         for li in range(n):
             i = cells[lo + li]
             r = i // cols
-            c = i % cols
+            c = i - r * cols
             for dr in range(-2, 3):
                 for dc in range(-2, 3):
                     if abs(dr) + abs(dc) > 2:
@@ -276,20 +455,21 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
         for li in range(n):
             i = cells[lo + li]
             r = i // cols
-            c = i % cols
+            c = i - r * cols
             # the Laplacian rows that hold cell i: its own and its neighbours' (distinct)
             nc = 0
             for t in range(5):
-                if t == 0:
-                    k = i
-                elif t == 1:
-                    k = i - cols if r > 0 else i
-                elif t == 2:
-                    k = i + cols if r < rows - 1 else i
-                elif t == 3:
-                    k = i - 1 if c > 0 else i
-                else:
-                    k = i + 1 if c < cols - 1 else i
+                kr = r
+                kc = c
+                if t == 1 and r > 0:
+                    kr = r - 1
+                elif t == 2 and r < rows - 1:
+                    kr = r + 1
+                elif t == 3 and c > 0:
+                    kc = c - 1
+                elif t == 4 and c < cols - 1:
+                    kc = c + 1
+                k = kr * cols + kc
                 dup = False
                 for q in range(nc):
                     if cand[q] == k:
@@ -297,9 +477,11 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
                         break
                 if not dup:
                     cand[nc] = k
+                    cand_r[nc] = kr
+                    cand_c[nc] = kc
                     nc += 1
             for q in range(nc):
-                m = _lap_row(cand[q], rows, cols, cell_k, coef_k)
+                m = _lap_row(cand[q], cand_r[q], cand_c[q], rows, cols, cell_k, coef_k)
                 a_ki = 0.0
                 for p in range(m):
                     if cell_k[p] == i:
@@ -315,17 +497,7 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
                     else:
                         rhs[li] -= a_ki * coef_k[p] * flat_src[j]
         # banded Cholesky, ab[i, k] = L[i, i - k]; then L y = rhs, L^T u = y
-        for i in range(n):
-            for k in range(min(i, bw), 0, -1):
-                j = i - k
-                s = ab[i, k]
-                for p in range(max(i - bw, 0), j):
-                    s -= ab[i, i - p] * ab[j, j - p]
-                ab[i, k] = s / ab[j, 0]
-            s = ab[i, 0]
-            for p in range(max(i - bw, 0), i):
-                s -= ab[i, i - p] * ab[i, i - p]
-            ab[i, 0] = np.sqrt(s)
+        _cholesky_band(ab, bw)
         for i in range(n):
             s = rhs[i]
             for p in range(max(i - bw, 0), i):
@@ -342,24 +514,150 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
 
 
 @numba.njit(cache=True, nogil=True)
-def kept_cell_minimum(idx: np.ndarray, z: np.ndarray, keep: np.ndarray, size: int) -> np.ndarray:
-    """Minimum of ``z`` over the kept points of every flat cell (``+inf`` for cells without one); no
-    point-sized temporaries (``cell_minimum(idx[keep], z[keep])`` in one pass)."""
-    out = np.full(size, np.inf)
-    for i in range(idx.shape[0]):
-        if keep[i] and z[i] < out[idx[i]]:
-            out[idx[i]] = z[i]
+def _running_max_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
+    """``out[i, j]`` = max of ``a[i, j - r .. j + r]`` (the columns that exist): van Herk / Gil-Werman,
+    three comparisons per cell whatever ``r``."""
+    rows, cols = a.shape
+    w = 2 * r + 1
+    m = cols + 2 * r
+    nb = (m + w - 1) // w
+    g = np.empty(nb * w)  # prefix maxima within blocks of w of the row padded by r cells of -inf
+    h = np.empty(nb * w)  # suffix maxima within the blocks
+    for i in range(rows):
+        for k in range(nb * w):
+            j = k - r
+            g[k] = a[i, j] if 0 <= j < cols else -np.inf
+        for b0 in range(0, nb * w, w):
+            h[b0 + w - 1] = g[b0 + w - 1]
+            for k in range(b0 + w - 2, b0 - 1, -1):
+                h[k] = max(g[k], h[k + 1])
+            for k in range(b0 + 1, b0 + w):
+                g[k] = max(g[k], g[k - 1])
+        for j in range(cols):
+            out[i, j] = max(h[j], g[j + w - 1])
+
+
+@numba.njit(cache=True, nogil=True)
+def _min3(a: np.ndarray) -> np.ndarray:
+    """Minimum over the 3 x 3 window of each cell (the cells that exist), rows then columns."""
+    rows, cols = a.shape
+    t = np.empty((rows, cols))
+    for i in range(rows):
+        for j in range(cols):
+            v = a[i, j]
+            if j > 0:
+                v = min(v, a[i, j - 1])
+            if j < cols - 1:
+                v = min(v, a[i, j + 1])
+            t[i, j] = v
+    out = np.empty((rows, cols))
+    for i in range(rows):
+        for j in range(cols):
+            v = t[i, j]
+            if i > 0:
+                v = min(v, t[i - 1, j])
+            if i < rows - 1:
+                v = min(v, t[i + 1, j])
+            out[i, j] = v
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def flag_below(idx: np.ndarray, z: np.ndarray, keep: np.ndarray, ref: np.ndarray, margin: float,
-               flags: np.ndarray) -> int:
-    """Set ``flags[i]`` for kept points more than ``margin`` below their cell's ``ref``; returns how many
-    were newly set."""
-    n_new = 0
+def opening_objects(z: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Cells lowered by more than ``thresholds[r - 1]`` from the opening at ``r - 1`` to the one at ``r``.
+
+    The opening at ``r`` is the maximum over the ``(2 r + 1)^2`` window of the minimum over that window
+    (windows clipped at the raster's edge, as scipy's ``grey_opening(mode="nearest")``; the opening at 0 is
+    ``z``), for ``r = 1 .. len(thresholds)``. The erosion at ``r`` is the one at ``r - 1`` eroded by
+    3 x 3; the dilation runs along rows, then columns, with van Herk's running maximum. Minima and maxima
+    are exact, so this equals the direct windows bit for bit. ``z`` must be finite.
+    """
+    rows, cols = z.shape
+    objects = np.zeros((rows, cols), dtype=np.bool_)
+    last = z.copy()
+    ero = z
+    tmp = np.empty((rows, cols))
+    cur = np.empty((rows, cols))
+    for k in range(thresholds.shape[0]):
+        r = k + 1
+        ero = _min3(ero)
+        _running_max_rows(ero, r, tmp)
+        _running_max_rows(tmp.T.copy(), r, cur.T)
+        thr = thresholds[k]
+        for i in range(rows):
+            for j in range(cols):
+                if last[i, j] - cur[i, j] > thr:
+                    objects[i, j] = True
+                last[i, j] = cur[i, j]
+    return objects
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_minimum_of(idx: np.ndarray, z: np.ndarray, size: int) -> np.ndarray:
+    """Minimum of ``z`` per flat cell index (``+inf`` for empty cells); ``np.minimum.at`` in one pass. (The
+    cell index is a pass of its own: fused with this one it no longer vectorises and costs more.)"""
+    out = np.full(size, np.inf)
     for i in range(idx.shape[0]):
-        if keep[i] and not flags[i] and z[i] < ref[idx[i]] - margin:
+        j = idx[i]
+        if z[i] < out[j]:
+            out[j] = z[i]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def flag_below_minimum(idx: np.ndarray, z: np.ndarray, ref: np.ndarray, margin: float, flags: np.ndarray,
+                       size: int) -> tuple[int, np.ndarray]:
+    """Set ``flags[i]`` for points more than ``margin`` below their cell's ``ref``; returns how many were
+    newly set and the minimum of ``z`` per cell over the points left unflagged (``+inf`` where none)."""
+    n_new = 0
+    zmin = np.full(size, np.inf)
+    for i in range(idx.shape[0]):
+        j = idx[i]
+        if not flags[i] and z[i] < ref[j] - margin:
             flags[i] = True
             n_new += 1
-    return n_new
+        if not flags[i] and z[i] < zmin[j]:
+            zmin[j] = z[i]
+    return n_new, zmin
+
+
+@numba.njit(cache=True, nogil=True)
+def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``np.gradient`` of a raster along rows and columns, for ``spacing`` and for spacing 1, in one pass.
+
+    Returns ``(d/drow, d/dcol)`` with ``spacing`` then with 1: central differences ``(a[i + 1] - a[i - 1])
+    / (2 h)`` inside, one-sided ``(a[1] - a[0]) / h`` at the edges (numpy's arithmetic, bit for bit); zero
+    along an axis shorter than 2 cells.
+    """
+    rows, cols = a.shape
+    two_h = 2.0 * spacing
+    gr = np.zeros((rows, cols))
+    gc = np.zeros((rows, cols))
+    gr1 = np.zeros((rows, cols))
+    gc1 = np.zeros((rows, cols))
+    if rows > 1:
+        for i in range(rows):
+            lo = max(i - 1, 0)
+            hi = min(i + 1, rows - 1)
+            central = 0 < i < rows - 1
+            for j in range(cols):
+                d = a[hi, j] - a[lo, j]
+                if central:
+                    gr[i, j] = d / two_h
+                    gr1[i, j] = d / 2.0
+                else:
+                    gr[i, j] = d / spacing
+                    gr1[i, j] = d / 1.0
+    if cols > 1:
+        for i in range(rows):
+            for j in range(cols):
+                lo = max(j - 1, 0)
+                hi = min(j + 1, cols - 1)
+                d = a[i, hi] - a[i, lo]
+                if 0 < j < cols - 1:
+                    gc[i, j] = d / two_h
+                    gc1[i, j] = d / 2.0
+                else:
+                    gc[i, j] = d / spacing
+                    gc1[i, j] = d / 1.0
+    return gr, gc, gr1, gc1

@@ -29,7 +29,9 @@ Two methods, selected by :class:`GroundConfig` ``method``:
        accepts points from ``below_factor`` times the tolerance below the surface;
     6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
-Everything runs on rasters (scipy.ndimage); per-point work is vectorised binning and bilinear sampling.
+Raster work uses scipy.ndimage (distance transforms, labels) and compiled kernels (openings, gradients,
+relaxation, thin-plate solves); per-point work is compiled passes over the points (binning, the outlier
+test, the refinement's point test, which most points pass or fail on bounds without interpolating).
 A cell's result depends only on points within :func:`required_halo_m` of it (up to the interpolation of
 gaps wider than that), so tiles processed with that halo and cropped match the whole-survey run.
 """
@@ -51,11 +53,13 @@ from ..grid import Grid
 from ._ground_kernels import (
     bilinear,
     cell_index,
-    flag_below,
+    cell_minimum_of,
+    flag_below_minimum,
+    gradients,
     height_above,
     jacobi_relax,
-    kept_cell_minimum,
     near_surface_sums,
+    opening_objects,
     resample_separable,
     thin_plate_blocks,
     third_lowest,
@@ -210,15 +214,26 @@ def fill_gaps(values: np.ndarray, known: np.ndarray, *, iterations: int = 30) ->
     (rows, cols) float64
     """
     values = np.asarray(values, dtype=np.float64)
-    known = np.asarray(known, dtype=bool)
+    return _fill_apply(values, _fill_plan(np.asarray(known, dtype=bool)), iterations)
+
+
+def _fill_plan(known: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """What :func:`fill_gaps` needs of the mask: nearest known cell of every cell, the unknown cells."""
     if known.all():
-        return values.copy()
+        return None
     if not known.any():
         raise InputError("cannot fill a raster with no known cell; the ground filter found no ground")
-    _, (ri, ci) = ndimage.distance_transform_edt(~known, return_indices=True)
+    ri, ci = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
+    return ri, ci, np.argwhere(~known).astype(np.int64)
+
+
+def _fill_apply(values: np.ndarray, plan, iterations: int) -> np.ndarray:
+    if plan is None:
+        return values.copy()
+    ri, ci, unknown_rc = plan
     out = values[ri, ci]
     if iterations > 0:
-        jacobi_relax(out, np.argwhere(~known).astype(np.int64), int(iterations))
+        jacobi_relax(out, unknown_rc, int(iterations))
     return out
 
 
@@ -263,15 +278,24 @@ def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,
     (rows, cols) float64
     """
     out = np.array(filled, dtype=np.float64)
-    unknown = ~np.asarray(known, dtype=bool)
+    plan = _biharmonic_plan(np.asarray(known, dtype=bool), reach, origin, shift)
+    if plan is not None:
+        thin_plate_blocks(out, *plan)
+    return out
+
+
+def _biharmonic_plan(known: np.ndarray, reach: int, origin: tuple[int, int],
+                     shift: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The cells :func:`fill_gaps_biharmonic` solves for, in elimination order, and where blocks start."""
+    unknown = ~known
     if reach <= 0 or not unknown.any() or unknown.all():
-        return out
+        return None
     band = unknown & (ndimage.distance_transform_cdt(unknown, metric="chessboard") <= reach)
     square = np.ones((3, 3), dtype=bool)
     labels, _ = ndimage.label(ndimage.binary_dilation(band, structure=square), structure=square)
     cells = np.flatnonzero(band)
     lab = labels.ravel()[cells]
-    r, c = np.divmod(cells, out.shape[1])
+    r, c = np.divmod(cells, known.shape[1])
     spans = ndimage.find_objects(labels)
     height = np.array([0] + [s[0].stop - s[0].start for s in spans])
     width = np.array([0] + [s[1].stop - s[1].start for s in spans])
@@ -289,8 +313,35 @@ def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,
     order = np.lexsort((minor, major, window, lab))
     cells, lab, window = cells[order], lab[order], window[order]
     starts = np.flatnonzero(np.r_[True, (lab[1:] != lab[:-1]) | (window[1:] != window[:-1])])
-    thin_plate_blocks(out, cells, np.r_[starts, cells.size].astype(np.int64))
-    return out
+    return cells, np.r_[starts, cells.size].astype(np.int64)
+
+
+class _FillCache:
+    """The fills of :func:`_refine`'s passes, reusing the plans of a mask that did not change.
+
+    The ground cells of a rebuild usually settle after a few passes; the distance transforms, labels and
+    orderings of an unchanged mask are then the same, so only the values are filled again.
+    """
+
+    def __init__(self) -> None:
+        self._harmonic: tuple[np.ndarray, object] | None = None
+        self._biharmonic: dict[tuple, tuple[np.ndarray, object]] = {}
+
+    def harmonic(self, values: np.ndarray, known: np.ndarray, iterations: int) -> np.ndarray:
+        if self._harmonic is None or not np.array_equal(self._harmonic[0], known):
+            self._harmonic = (known, _fill_plan(known))
+        return _fill_apply(values, self._harmonic[1], iterations)
+
+    def biharmonic(self, filled: np.ndarray, known: np.ndarray, *, reach: int, origin: tuple[int, int],
+                   shift: int) -> np.ndarray:
+        key = (reach, origin, shift)
+        hit = self._biharmonic.get(key)
+        if hit is None or not np.array_equal(hit[0], known):
+            hit = self._biharmonic[key] = (known, _biharmonic_plan(known, reach, origin, shift))
+        out = np.array(filled, dtype=np.float64)
+        if hit[1] is not None:
+            thin_plate_blocks(out, *hit[1])
+        return out
 
 
 def _origins(grid: Grid) -> tuple[float, float, float]:
@@ -340,19 +391,6 @@ def _resample_to(raster: np.ndarray, src: Grid, dst: Grid) -> np.ndarray:
     return resample_separable(np.ascontiguousarray(raster, dtype=np.float64), r0, r1, tr, c0, c1, tc)
 
 
-def _gradients(a: np.ndarray, spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """``(d/drow, d/dcol)`` of a raster (central differences); zero along an axis shorter than 2 cells."""
-    g_r = np.gradient(a, spacing, axis=0) if a.shape[0] > 1 else np.zeros(a.shape)
-    g_c = np.gradient(a, spacing, axis=1) if a.shape[1] > 1 else np.zeros(a.shape)
-    return g_r, g_c
-
-
-def _slope(dtm: np.ndarray, cell: float) -> np.ndarray:
-    """Gradient magnitude (rise over run) of a raster."""
-    g_r, g_c = _gradients(dtm, cell)
-    return np.hypot(g_r, g_c)
-
-
 def _flat_index(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """:meth:`Grid.flat_index` in one pass (``-1`` outside the grid)."""
     return cell_index(x, y, float(grid.cell_size), int(grid.col0), int(grid.row0), int(grid.rows),
@@ -379,14 +417,19 @@ def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None)
 
 
 # ---------------------------------------------------------------------------------------------- smrf
-def _low_outliers(idx: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConfig) -> np.ndarray:
-    """Per point: far below the third-lowest cell minimum of its window (empty cells do not count)."""
+def _low_outliers(idx: np.ndarray, zmin: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: far below the third-lowest cell minimum of its window (empty cells do not count).
+
+    ``zmin`` is the cell minimum over all points. Returns ``(outlier, zmin)``, the second the cell minimum
+    over the points that are not outliers. Two rounds; each is one compiled pass over the points that
+    flags the outliers and takes the minima of the others (no point-sized temporaries: they cost page
+    faults).
+    """
     outlier = np.zeros(z.size, dtype=bool)
     win = 2 * _cells(config.low_outlier_window_m / 2, grid.cell_size) + 1
-    everything = np.ones(z.size, dtype=bool)
     for _ in range(2):
-        # compiled passes over the points: no point-sized temporaries (they cost page faults)
-        zmin = kept_cell_minimum(idx, z, ~outlier if outlier.any() else everything, grid.size).reshape(grid.shape)
+        zmin = zmin.reshape(grid.shape)
         occupied = np.isfinite(zmin)
         # third-lowest value of the window, the cell itself included (so two others must agree)
         third = third_lowest(zmin, win // 2)
@@ -394,27 +437,27 @@ def _low_outliers(idx: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConf
         if not bad.any():
             break
         ref = np.where(bad, third, -np.inf).ravel()
-        if flag_below(idx, z, everything, ref, float(config.low_outlier_m), outlier) == 0:
+        n_new, zmin_kept = flag_below_minimum(idx, z, ref, float(config.low_outlier_m), outlier, grid.size)
+        if n_new == 0:
             break
-    return outlier
+        zmin = zmin_kept
+    return outlier, zmin.reshape(grid.shape)
 
 
 def _object_cells(zfill: np.ndarray, config: GroundConfig, cell: float) -> np.ndarray:
-    """Progressive morphological opening: cells lowered by more than the slope allows are objects."""
+    """Progressive morphological opening: cells lowered by more than the slope allows are objects.
+
+    Square windows of half-width ``r = 1 .. max_window_m / cell`` (edges: ``mode="nearest"``); a cell is an
+    object when the opening at ``r`` lowers the opening at ``r - 1`` by more than
+    ``slope * r * cell + opening_offset_m`` (compiled, see :func:`opening_objects`).
+    """
     n_win = _cells(config.max_window_m, cell)
-    slope = config.slope
-    objects = np.zeros(zfill.shape, dtype=bool)
-    last = zfill
-    for r in range(1, n_win + 1):
-        size = 2 * r + 1
-        cur = ndimage.grey_opening(zfill, size=(size, size), mode="nearest")
-        objects |= (last - cur) > slope * (r * cell) + config.opening_offset_m
-        last = cur
-    return objects
+    thresholds = np.array([config.slope * (r * cell) + config.opening_offset_m for r in range(1, n_win + 1)])
+    return opening_objects(np.ascontiguousarray(zfill, dtype=np.float64), thresholds)
 
 
 def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, grid: Grid,
-            config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+            config: GroundConfig, *, want_ground: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Classify points against the surface, rebuild the surface from the ground points, repeat.
 
     A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
@@ -422,42 +465,50 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     (moved from their mean position to the cell centre along the current surface's gradient), gaps
     interpolated. Always ``refine_passes`` rebuilds: stopping once the ground set no longer changes would
     be a test over the whole raster and make a tile's result depend on its extent. Returns
-    ``(ground, dtm)``.
+    ``(ground, dtm)``; ``ground`` is empty unless ``want_ground`` (only the last pass's flags are kept).
     """
     origins = _origins(grid)
+    z_scale = max(abs(float(z.min())), abs(float(z.max())))
+    # idx is cell_index of x, y (see _smrf): with cell numbers this small a point lies within 0.5 cell
+    # (plus rounding) of its cell's centre, so the kernel may take its square from idx
+    idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
+    fills = _FillCache()
     for it in range(1 + config.refine_passes):
+        final = it == config.refine_passes
         # the final classification also accepts points further below the refined surface: nothing but
         # noise lies under the ground, and the low-outlier test has removed that
-        below = config.below_factor if it == config.refine_passes else 1.0
-        tol = config.elevation_threshold_m + config.elevation_scaler * _slope(surface, grid.cell_size)
-        new, sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins,
-                                      below)
+        below = config.below_factor if final else 1.0
+        # the surface's gradient per metre (for the tolerance) and per cell (to move cell means)
+        g_r_m, g_c_m, g_r, g_c = gradients(surface, float(grid.cell_size))
+        tol = config.elevation_threshold_m + config.elevation_scaler * np.hypot(g_r_m, g_c_m)
+        # bound on the rounding of a bilinear value: points this close to a bound are interpolated
+        margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + (1.0 + below) * float(tol.max()))
+        ground = np.zeros(z.size if want_ground and final else 0, dtype=bool)
+        sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below,
+                                 margin, idx_exact, ground)
         cnt = sums[:, 0]
         if not cnt.any():
-            return new, surface
-        ground = new
+            return np.zeros(z.size if want_ground else 0, dtype=bool), surface
         has = cnt > 0
         n = np.where(has, cnt, 1.0)
         # the mean of a cell's points sits at their mean position: move it to the centre along the slope
-        g_r, g_c = _gradients(surface)
         mean = (sums[:, 1] - g_r.ravel() * sums[:, 2] - g_c.ravel() * sums[:, 3]) / n
         mean = mean.reshape(grid.shape)
-        surface = fill_gaps(mean, has.reshape(grid.shape), iterations=config.relax_iterations)
+        known = has.reshape(grid.shape)
+        surface = fills.harmonic(mean, known, config.relax_iterations)
         if it >= config.biharmonic_from_pass:
-            surface = fill_gaps_biharmonic(surface, has.reshape(grid.shape),
-                                           reach=_cells(config.biharmonic_fill_m, grid.cell_size),
-                                           origin=(grid.row0, grid.col0),
-                                           shift=BIHARMONIC_WINDOW // 2 * (it % 2))
+            surface = fills.biharmonic(surface, known, reach=_cells(config.biharmonic_fill_m, grid.cell_size),
+                                       origin=(grid.row0, grid.col0), shift=BIHARMONIC_WINDOW // 2 * (it % 2))
     return ground, surface
 
 
-def _smrf(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
+def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bool = True) -> GroundModel:
+    """The ``smrf`` filter; ``want_ground=False`` leaves ``ground`` empty (the DTM alone is wanted)."""
     c = config.cell_size_m
     grid = _raster_grid(x, y, c, extent)
     idx = _flat_index(grid, x, y)
-    outlier = _low_outliers(idx, z, grid, config)
+    outlier, zmin = _low_outliers(idx, cell_minimum_of(idx, z, grid.size), z, grid, config)
     keep = ~outlier
-    zmin = kept_cell_minimum(idx, z, keep, grid.size).reshape(grid.shape)
     occupied = np.isfinite(zmin)
     if not occupied.any():
         raise InputError("every point was rejected as a low outlier; check the elevations")
@@ -467,7 +518,7 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
     if not ground_cells.any():
         ground_cells = occupied
     surface = fill_gaps(zmin, ground_cells, iterations=config.relax_iterations)
-    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config)
+    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config, want_ground=want_ground)
     return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=outlier)
 
 
@@ -562,7 +613,7 @@ def ground_surface(x, y, z, grid: Grid, config: GroundConfig | None = None) -> n
         return np.zeros(grid.shape)
     if config.method == "lowest":
         return _lowest_surface(x, y, z, _check_raster_size(grid), config)
-    model = _smrf(x, y, z, config, grid)
+    model = _smrf(x, y, z, config, grid, want_ground=False)
     return _resample_to(model.dtm, model.grid, grid)
 
 

@@ -1,0 +1,232 @@
+"""The ground filter's compiled kernels against plain numpy / scipy references, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from aerialmap.features._ground_kernels import (
+    _cholesky_band,
+    bilinear,
+    cell_index,
+    cell_minimum_of,
+    flag_below_minimum,
+    gradients,
+    near_surface_sums,
+    opening_objects,
+    thin_plate_blocks,
+)
+from aerialmap.features.ground import _FillCache, fill_gaps, fill_gaps_biharmonic
+
+shapes = st.tuples(st.integers(1, 30), st.integers(1, 30))
+
+
+def _raster(shape, seed: int, *, ties: bool = False) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = 100.0 + rng.normal(0.0, 1.0, shape).cumsum(axis=seed % 2)
+    return np.round(a, 1) if ties else a
+
+
+# ---------------------------------------------------------------------------------------------- rasters
+@settings(max_examples=60, deadline=None)
+@given(shapes, st.integers(1, 14), st.integers(0, 10_000), st.booleans())
+def test_opening_objects_equals_scipy_openings(shape, n_win, seed, ties):
+    z = _raster(shape, seed, ties=ties)
+    rng = np.random.default_rng(seed)
+    thresholds = rng.uniform(-0.2, 1.0) * np.arange(1, n_win + 1) * 0.2 + rng.uniform(0.0, 0.1)
+    ref = np.zeros(shape, dtype=bool)
+    last = z
+    for r in range(1, n_win + 1):
+        cur = ndimage.grey_opening(z, size=(2 * r + 1, 2 * r + 1), mode="nearest")
+        ref |= (last - cur) > thresholds[r - 1]
+        last = cur
+    assert np.array_equal(opening_objects(z, thresholds), ref)
+
+
+@settings(max_examples=60, deadline=None)
+@given(shapes, st.sampled_from([1.0, 1.5, 0.3, 2.0]), st.integers(0, 10_000))
+def test_gradients_equal_numpy(shape, spacing, seed):
+    a = _raster(shape, seed)
+    gr, gc, gr1, gc1 = gradients(a, spacing)
+    for axis, got, h in ((0, gr, spacing), (1, gc, spacing), (0, gr1, 1.0), (1, gc1, 1.0)):
+        want = np.gradient(a, h, axis=axis) if a.shape[axis] > 1 else np.zeros(a.shape)
+        assert np.array_equal(got, want)
+
+
+def _cholesky_reference(ab: np.ndarray, bw: int) -> np.ndarray:
+    """The banded Cholesky one entry at a time (the loop the kernel interleaves), in Python floats."""
+    ab = ab.copy()
+    for i in range(ab.shape[0]):
+        for k in range(min(i, bw), 0, -1):
+            j = i - k
+            s = ab[i, k]
+            for p in range(max(i - bw, 0), j):
+                s -= ab[i, i - p] * ab[j, j - p]
+            ab[i, k] = s / ab[j, 0]
+        s = ab[i, 0]
+        for p in range(max(i - bw, 0), i):
+            s -= ab[i, i - p] * ab[i, i - p]
+        ab[i, 0] = np.sqrt(s)
+    return ab
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 40), st.integers(0, 12), st.integers(0, 10_000))
+def test_cholesky_band_equals_the_entry_by_entry_loop(n, bw, seed):
+    rng = np.random.default_rng(seed)
+    bw = min(bw, n - 1)
+    m = rng.normal(size=(n, n))
+    full = m @ m.T + n * np.eye(n)
+    band = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= bw
+    full = np.where(band, full, 0.0) + 2 * bw * n * np.eye(n)  # diagonally dominant: positive definite
+    ab = np.zeros((n, bw + 1))
+    for i in range(n):
+        for k in range(min(i, bw) + 1):
+            ab[i, k] = full[i, i - k]
+    got = ab.copy()
+    _cholesky_band(got, bw)
+    assert np.array_equal(got, _cholesky_reference(ab, bw))
+
+
+def test_thin_plate_blocks_of_a_plane_are_the_plane():
+    r, c = np.mgrid[0:20, 0:30]
+    truth = 3.0 + 0.2 * r - 0.1 * c
+    values = truth.copy()
+    cells = np.flatnonzero(((r - 10) ** 2 + (c - 12) ** 2 < 30).ravel())
+    values.ravel()[cells] = 0.0
+    thin_plate_blocks(values, cells.astype(np.int64), np.array([0, cells.size], dtype=np.int64))
+    np.testing.assert_allclose(values, truth, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.tuples(st.integers(2, 40), st.integers(2, 40)), st.integers(0, 10_000))
+def test_fill_cache_equals_the_fills(shape, seed):
+    rng = np.random.default_rng(seed)
+    cache = _FillCache()
+    masks = [rng.random(shape) < 0.6, rng.random(shape) < 0.8]
+    for step in range(5):
+        known = masks[min(step // 2, 1)].copy()
+        known.flat[0] = True
+        values = _raster(shape, seed + step)
+        for shift in (0, 12):
+            want = fill_gaps(values, known, iterations=5)
+            assert np.array_equal(cache.harmonic(values, known, 5), want)
+            assert np.array_equal(cache.biharmonic(want, known, reach=4, origin=(7, -3), shift=shift),
+                                  fill_gaps_biharmonic(want, known, reach=4, origin=(7, -3), shift=shift))
+
+
+# ---------------------------------------------------------------------------------------------- points
+def _points(n: int, shape, seed: int, cell: float):
+    """Points on a lattice grid, some exactly on cell edges and centres, in random or cell order."""
+    rng = np.random.default_rng(seed)
+    rows, cols = shape
+    col0, row0 = 1000, 4000  # lattice origin (cells)
+    x = (col0 + rng.uniform(0, cols, n)) * cell
+    y = (row0 - rng.uniform(0, rows, n)) * cell + cell
+    k = n // 4
+    x[:k] = (col0 + rng.integers(0, cols, k) + rng.choice([0.0, 0.5], k)) * cell
+    y[:k] = (row0 - rng.integers(0, rows, k) + rng.choice([0.0, 0.5], k)) * cell
+    idx = cell_index(x, y, cell, col0, row0, rows, cols)
+    ok = idx >= 0
+    x, y, idx = x[ok], y[ok], idx[ok]
+    if seed % 2:
+        order = np.argsort(idx, kind="stable")
+        x, y, idx = x[order], y[order], idx[order]
+    return x, y, idx, col0, row0
+
+
+def _near_surface_reference(surface_tol, x, y, z, keep, idx, col_origin, row_origin, inv_cell, below):
+    """Bilinear at every point (numpy, the kernels' arithmetic), the test, and the sums in point order."""
+    rows, cols = surface_tol.shape[:2]
+    fr_raw = row_origin - y * inv_cell
+    fc_raw = x * inv_cell - col_origin
+    fr = np.minimum(np.maximum(fr_raw, 0.0), rows - 1.0)
+    fc = np.minimum(np.maximum(fc_raw, 0.0), cols - 1.0)
+    r0 = np.minimum(fr.astype(np.int64), max(rows - 2, 0))
+    c0 = np.minimum(fc.astype(np.int64), max(cols - 2, 0))
+    r1 = np.minimum(r0 + 1, rows - 1)
+    c1 = np.minimum(c0 + 1, cols - 1)
+    tr = fr - r0
+    tc = fc - c0
+    w00, w01, w10, w11 = (1.0 - tr) * (1.0 - tc), (1.0 - tr) * tc, tr * (1.0 - tc), tr * tc
+    s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
+         + w11 * surface_tol[r1, c1, 0])
+    t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
+         + w11 * surface_tol[r1, c1, 1])
+    d = z - s
+    ground = keep & (d <= t) & (d >= -below * t)
+    sums = np.zeros((rows * cols, 4))
+    j = idx[ground]
+    jr = j // cols
+    np.add.at(sums[:, 0], j, 1.0)
+    np.add.at(sums[:, 1], j, z[ground])
+    np.add.at(sums[:, 2], j, fr_raw[ground] - jr)
+    np.add.at(sums[:, 3], j, fc_raw[ground] - (j - jr * cols))
+    return ground, sums
+
+
+@settings(max_examples=80, deadline=None)
+@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.sampled_from([1.0, 2.0]), st.booleans())
+def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_exact):
+    cell = 1.5
+    rng = np.random.default_rng(seed)
+    x, y, idx, col0, row0 = _points(n, shape, seed, cell)
+    surface = _raster(shape, seed, ties=seed % 3 == 0)
+    tol = 0.3 + np.abs(rng.normal(0.0, 0.1, shape))
+    st_ = np.stack([surface, tol], axis=-1)
+    # elevations around the surface, some right at the band's edges (decided by interpolating)
+    s = bilinear(surface, x, y, col0 + 0.5, row0 + 0.5, 1.0 / cell)
+    t = bilinear(tol, x, y, col0 + 0.5, row0 + 0.5, 1.0 / cell)
+    z = s + rng.uniform(-3.0, 3.0, x.size) * t
+    edge = rng.random(x.size) < 0.2
+    z[edge] = (s + rng.choice([1.0, -below], x.size) * t)[edge]
+    keep = rng.random(x.size) < 0.9
+    args = (col0 + 0.5, row0 + 0.5, 1.0 / cell)
+    margin = 1e-9 * (1.0 + np.abs(z).max(initial=0.0) + np.abs(surface).max() + (1.0 + below) * tol.max())
+    ground = np.zeros(x.size, dtype=bool)
+    sums = near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground)
+    ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, below)
+    assert np.array_equal(ground, ref_ground)
+    assert np.array_equal(sums, ref_sums)
+    assert np.array_equal(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact,
+                                            np.zeros(0, dtype=bool)), ref_sums)
+
+
+@settings(max_examples=60, deadline=None)
+@given(shapes, st.integers(1, 300), st.integers(0, 10_000))
+def test_cell_minimum_and_low_flags_equal_numpy(shape, n, seed):
+    cell = 1.5
+    rng = np.random.default_rng(seed)
+    x, y, idx, col0, row0 = _points(n, shape, seed, cell)
+    z = np.round(rng.uniform(5.0, 15.0, x.size), 1)  # ties, no signed zeros
+    zmin = cell_minimum_of(idx, z, shape[0] * shape[1])
+    want = np.full(shape[0] * shape[1], np.inf)
+    np.minimum.at(want, idx, z)
+    assert np.array_equal(zmin, want)
+    ref = np.where(rng.random(want.size) < 0.5, want + rng.uniform(0.0, 3.0, want.size), -np.inf)
+    flags = rng.random(x.size) < 0.1
+    before = flags.copy()
+    n_new, kept_min = flag_below_minimum(idx, z, ref, 1.0, flags, want.size)
+    want_flags = before | (z < ref[idx] - 1.0)
+    assert np.array_equal(flags, want_flags)
+    assert n_new == int((want_flags & ~before).sum())
+    want_min = np.full(want.size, np.inf)
+    np.minimum.at(want_min, idx[~want_flags], z[~want_flags])
+    assert np.array_equal(kept_min, want_min)
+
+
+def test_near_surface_sums_checks_every_point_without_exact_cell_indices():
+    # a point at z = 0 far below a surface at 10 m: rejected whichever path decides it
+    st_ = np.stack([np.full((3, 3), 10.0), np.full((3, 3), 0.3)], axis=-1)
+    x = np.array([1.6, 2.0])
+    y = np.array([-1.6, -2.0])
+    z = np.array([0.0, 10.1])
+    idx = cell_index(x, y, 1.0, 0, 0, 3, 3)
+    for exact in (False, True):
+        ground = np.zeros(2, dtype=bool)
+        sums = near_surface_sums(st_, x, y, z, np.ones(2, dtype=bool), idx, 0.5, 0.5, 1.0, 1.0, 1e-8, exact,
+                                 ground)
+        assert ground.tolist() == [False, True]
+        assert sums[:, 0].sum() == 1.0 and sums[:, 1].sum() == 10.1
