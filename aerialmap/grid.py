@@ -152,9 +152,11 @@ class Grid:
         if np.size(x) >= 65536:  # large clouds: one compiled pass instead of ten point-sized temporaries
             from .features._cell_kernels import flat_cell_index
 
-            return flat_cell_index(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
-                                   float(self.cell_size), int(self.row0), int(self.col0), int(self.rows),
-                                   int(self.cols))
+            out = np.empty(np.size(x), dtype=np.int64)  # numpy's allocation: huge pages (see _sort_kernels)
+            flat_cell_index(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                            float(self.cell_size), int(self.row0), int(self.col0), int(self.rows), int(self.cols),
+                            out)
+            return out
         r, c = self.world_to_cell(x, y)
         inside = self.contains_cell(r, c)
         return np.where(inside, r * self.cols + c, -1)

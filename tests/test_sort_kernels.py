@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerialmap.features._sort_kernels import gather, gather_rows
+from aerialmap.features._sort_kernels import gather
 
 
 @settings(max_examples=30, deadline=None)
@@ -17,5 +17,5 @@ def test_gathers_equal_fancy_indexing(seed, n, m, dtype):
     order = rng.integers(0, n, m if n else 0).astype(np.int32)
     got = gather(a, order)
     assert got.dtype == a.dtype and np.array_equal(got, a[order])
-    got = gather_rows(rows, order)
+    got = gather(rows, order)
     assert got.dtype == rows.dtype and got.shape == (order.size, 3) and np.array_equal(got, rows[order])

@@ -13,21 +13,27 @@ if nb.config.THREADING_LAYER == "default":
     nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
-@nb.njit(cache=True, nogil=True)
 def counting_sort(idx: np.ndarray, n_cells: int):
-    """Order of points sorted by cell (stable) and the start offset of every cell (length n_cells + 1)."""
+    """Order of points sorted by cell (stable) and the start offset of every cell (length n_cells + 1).
+
+    The arrays are allocated by numpy (huge pages: see :mod:`aerialmap.features._sort_kernels`)."""
     start = np.zeros(n_cells + 1, dtype=np.int64)
+    order = np.empty(idx.size, dtype=np.int32)  # callers keep clouds below 2**31 points
+    _counting_sort(idx, n_cells, start, order, np.empty(n_cells, dtype=np.int64))
+    return order, start
+
+
+@nb.njit(cache=True, nogil=True)
+def _counting_sort(idx, n_cells, start, order, fill):
     for i in range(idx.size):
         start[idx[i] + 1] += 1
     for c in range(n_cells):
         start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    order = np.empty(idx.size, dtype=np.int32)  # callers keep clouds below 2**31 points
+    fill[:] = start[:-1]
     for i in range(idx.size):
         c = idx[i]
         order[fill[c]] = i
         fill[c] += 1
-    return order, start
 
 
 @nb.njit(cache=True, inline="always")

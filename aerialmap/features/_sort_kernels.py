@@ -9,20 +9,26 @@ import numpy as np
 from . import _pca_kernels  # noqa: F401  (sets numba's threading layer preference)
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
 def gather(a: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """``a[order]`` for a 1-D array, on every core."""
-    out = np.empty(order.size, dtype=a.dtype)
-    for i in nb.prange(order.size):
-        out[i] = a[order[i]]
+    """``a[order]`` (rows of a 2-D array), on every core. The result is allocated by numpy, which asks the
+    kernel for huge pages: first touching fresh memory costs about four times less than in the 4 KB pages
+    of an allocation made inside compiled code (measured on this project's VMs)."""
+    out = np.empty((order.size,) + a.shape[1:], dtype=a.dtype)
+    if a.ndim == 1:
+        _gather(a, order, out)
+    else:
+        _gather_rows(a, order, out)
     return out
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def gather_rows(a: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """``a[order]`` for a 2-D array (rows gathered), on every core."""
-    out = np.empty((order.size, a.shape[1]), dtype=a.dtype)
+def _gather(a, order, out):
+    for i in nb.prange(order.size):
+        out[i] = a[order[i]]
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _gather_rows(a, order, out):
     for i in nb.prange(order.size):
         for j in range(a.shape[1]):
             out[i, j] = a[order[i], j]
-    return out

@@ -162,7 +162,7 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
     then be its inside cloud). With ``release`` the cloud's arrays are dropped as soon as their sorted copies
     exist (the caller's cloud is emptied), so sorting a large cloud needs one extra array at a time.
     """
-    from ._sort_kernels import gather, gather_rows
+    from ._sort_kernels import gather
 
     if order is None:
         part, perm, start = cell_order(cloud, grid)
@@ -176,7 +176,7 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
         if a is None:
             return None
         a = np.ascontiguousarray(a)
-        out = gather(a, perm) if a.ndim == 1 else gather_rows(a, perm)
+        out = gather(a, perm)
         if release:
             setattr(cloud, name, _released(name))
         return out
