@@ -11,7 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerialmap.features._cell_kernels import cell_channels, neighbour_mean, window_features, window_project
+from aerialmap.features._cell_kernels import (
+    cell_channels,
+    log1p_table,
+    neighbour_mean,
+    window_features,
+    window_project,
+)
 from aerialmap.features._pca_kernels import counting_sort, radius_features_rows
 from aerialmap.features.color import rgb_to_hsv_features
 from aerialmap.features.geometry import pca_open3d, pca_radius
@@ -42,7 +48,12 @@ def _tiny_cells():
 
 def _channels(start, hag, rgb, intensity, ret_num, n_ret, row_lo=0, row_hi=2, offsets=(0, 6, 10, 11), fill=np.nan):
     out = np.full((row_hi - row_lo, 3, 13), fill, dtype=np.float32)
-    cell_channels(start, row_lo, row_hi, 3, hag, BANDS, rgb, 255.0, intensity, ret_num, n_ret, out, *offsets)
+    cell_channels(start, row_lo, row_hi, 3, hag, BANDS, rgb, 255.0, intensity, ret_num, n_ret, out, *offsets,
+                  np.zeros(0))
+    with_table = np.full_like(out, fill)
+    cell_channels(start, row_lo, row_hi, 3, hag, BANDS, rgb, 255.0, intensity, ret_num, n_ret, with_table, *offsets,
+                  log1p_table())
+    assert np.array_equal(_bits(with_table), _bits(out))  # the log1p table gives the same numbers
     return out
 
 
@@ -82,7 +93,7 @@ def test_cell_channels_colour_equals_rgb_to_hsv_features():
     # 16-bit colour with its own scale gives the same features
     out16 = np.full((2, 3, 13), np.nan, dtype=np.float32)
     cell_channels(start, 0, 2, 3, hag, BANDS, rgb * np.uint16(257), 65535.0, intensity, ret_num, n_ret, out16,
-                  0, 6, 10, 11)
+                  0, 6, 10, 11, log1p_table())
     np.testing.assert_allclose(out16[..., 6:10], out.reshape(2, 3, 13)[..., 6:10], atol=1e-6)
 
 

@@ -19,6 +19,10 @@ NAN32 = np.float32(np.nan)
 _COLS = 128  # columns per task of window_project (its working set stays in the core's cache)
 
 
+_SECTOR_SIN = (0.0, math.sqrt(3.0) / 2.0, math.sqrt(3.0) / 2.0, 0.0, -math.sqrt(3.0) / 2.0, -math.sqrt(3.0) / 2.0)
+_SECTOR_COS = (1.0, 0.5, -0.5, -1.0, -0.5, 0.5)
+
+
 @nb.njit(cache=True, inline="always")
 def _hsv(r, g, b):
     """(hue_sin, hue_cos, saturation, value) of a colour in [0, 1] (grey: hue components 0)."""
@@ -34,20 +38,34 @@ def _hsv(r, g, b):
         h = (b - r) / delta + 2.0
     else:
         h = (r - g) / delta + 4.0
-    a = h * (math.pi / 3.0)
-    return math.sin(a), math.cos(a), sat, mx
+    # sin and cos of the hue angle h * 60 degrees: the sector's exact values (k * 60 degrees) rotated by
+    # the rest, whose sine and cosine (t < 60 degrees) are Taylor series to t**17 / t**18 (relative
+    # error below 1e-15); several times cheaper than the C library's sin and cos at every point
+    k = min(int(h), 5)
+    t = (h - k) * (math.pi / 3.0)
+    t2 = t * t
+    st = t * (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0 * (
+        1.0 - t2 / 156.0 * (1.0 - t2 / 210.0 * (1.0 - t2 / 272.0))))))))
+    ct = 1.0 - t2 / 2.0 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (
+        1.0 - t2 / 132.0 * (1.0 - t2 / 182.0 * (1.0 - t2 / 240.0 * (1.0 - t2 / 306.0))))))))
+    sk = _SECTOR_SIN[k]
+    ck = _SECTOR_COS[k]
+    return sk * ct + ck * st, ck * ct - sk * st, sat, mx
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, intensity, ret_num, n_ret,
-                  out, o_height, o_color, o_intensity, o_returns):
+                  out, o_height, o_color, o_intensity, o_returns, log_lut):
     """Per-cell means of the point channels for grid rows ``row_lo .. row_hi - 1`` into ``out``.
 
     ``out`` is (row_hi - row_lo, cols, channels) float32; a channel group is written at its offset
     (``o_*``, -1 = not computed). Cells without points get NaN in every computed group. Groups:
     height (mean and max height above ground, shares of the four height bands), colour (mean HSV
     features), intensity (mean log1p), returns (share of multi-return points, mean return ratio).
+    ``log_lut``: ``log1p`` of every intensity value (:func:`log1p_table`, the same numbers as computing it
+    per point), or an empty array to compute it per point.
     """
+    use_lut = log_lut.shape[0] > 0
     inv_scale = 1.0 / rgb_scale
     for rr in nb.prange(row_hi - row_lo):
         row = row_lo + rr
@@ -111,8 +129,12 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
                 out[rr, c, o_color + 3] = s3 * inv
             if o_intensity >= 0:
                 s = 0.0
-                for i in range(a, b):
-                    s += math.log1p(intensity[i])
+                if use_lut:
+                    for i in range(a, b):
+                        s += log_lut[intensity[i]]
+                else:
+                    for i in range(a, b):
+                        s += math.log1p(intensity[i])
                 out[rr, c, o_intensity] = s * inv
             if o_returns >= 0:
                 multi = 0
@@ -124,6 +146,27 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
                     ratio += ret_num[i] / nr if nr > 0 else 1.0
                 out[rr, c, o_returns] = multi * inv
                 out[rr, c, o_returns + 1] = ratio * inv
+
+
+def log1p_table() -> np.ndarray:
+    """``log1p(v)`` for every 16-bit intensity ``v`` (float64, computed once): a table lookup is several
+    times cheaper than the logarithm for every point."""
+    global _LOG1P_U16
+    if _LOG1P_U16 is None:
+        _LOG1P_U16 = np.empty(65536)
+        _log1p_into(_LOG1P_U16)
+    return _LOG1P_U16
+
+
+_LOG1P_U16 = None
+
+
+@nb.njit(cache=True, nogil=True)
+def _log1p_into(out):
+    """The compiled kernels' own ``log1p`` (numpy's may differ in the last bit), so table and per-point
+    values are identical."""
+    for v in range(out.shape[0]):
+        out[v] = math.log1p(v)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")

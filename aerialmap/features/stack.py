@@ -233,6 +233,7 @@ def channel_layout(groups: tuple[str, ...]) -> tuple[list[str], dict[str, int]]:
 
 _EMPTY_U16 = np.zeros(0, dtype=np.uint16)
 _EMPTY_U8 = np.zeros(0, dtype=np.uint8)
+_NO_LUT = np.zeros(0)
 
 
 def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, *,
@@ -240,7 +241,7 @@ def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
     """Raw per-cell channels of grid rows ``row_lo .. row_hi - 1``: (rows, cols, channels) float32, NaN where
     a cell has no value (no point; for PCA also no point with enough neighbours). ``out``: a buffer to fill;
     ``pca``: the whole grid's PCA channels when computed beforehand (:func:`pca_rows`)."""
-    from ._cell_kernels import cell_channels
+    from ._cell_kernels import cell_channels, log1p_table
 
     names, off = channel_layout(sp.groups)
     g = sp.grid
@@ -253,9 +254,10 @@ def raw_rows(sp: SortedPoints, config: FeatureConfig, row_lo: int, row_hi: int, 
     inten = sp.intensity if sp.intensity is not None else _EMPTY_U16
     rn = sp.return_number if sp.return_number is not None else _EMPTY_U8
     nr = sp.number_of_returns if sp.number_of_returns is not None else _EMPTY_U8
+    lut = log1p_table() if inten.dtype == np.uint16 and inten.size > 65536 else _NO_LUT
     cell_channels(sp.start, row_lo, row_hi, g.cols, hag, np.asarray(config.height_bands_m, dtype=np.float64),
                   rgb, float(sp.rgb_scale), inten, rn, nr, out, off["height"], off["color"], off["intensity"],
-                  off["returns"])
+                  off["returns"], lut)
     if off["pca"] >= 0:
         if pca is not None:
             out[:, :, off["pca"]:off["pca"] + 3] = pca[row_lo:row_hi]
