@@ -320,8 +320,8 @@ def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, v
 
 def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid, voter, all_iterations: bool):
     """The chain for one-hidden-layer networks, in a compiled kernel (no per-chunk framework calls)."""
-    from ..features._cell_kernels import mlp_head
-    from ..features._cell_kernels import neighbour_mean as nm_kernel
+    from ._chain_kernels import mlp_head
+    from ._chain_kernels import neighbour_mean as nm_kernel
 
     if not isinstance(pieces, list):
         pieces = [(0, pieces)]

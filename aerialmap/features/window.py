@@ -9,7 +9,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ._cell_kernels import neighbour_mean as _neighbour_mean_kernel
 from ._cell_kernels import window_features
 
 
@@ -62,6 +61,8 @@ def neighbour_mean(values: np.ndarray, valid: np.ndarray, *, size: int = 5, incl
 
     Cells whose window holds no other valid cell get the cell's own value.
     """
+    from ..classify._chain_kernels import neighbour_mean as _neighbour_mean_kernel
+
     half = _check_window(size)
     v = np.ascontiguousarray(values, dtype=np.float32)
     out = np.empty(v.shape, dtype=np.float32)
