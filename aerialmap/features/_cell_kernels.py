@@ -261,6 +261,10 @@ def window_features(raw, half, min_valid, row_lo, row_hi, out, o_mean, o_std, o_
 def neighbour_mean(values, voter, half, include_centre, row_lo, row_hi, out):
     """Mean of ``values`` (rows, cols, K) over the voting cells of each cell's window (context features).
 
+    The scalar reference: the pipeline uses the vectorised kernel of the same name in
+    :mod:`aerialmap.classify._chain_kernels` (bit-identical; this one is the baseline of
+    ``scripts/bench_chain.py`` and of its tests).
+
     ``voter`` (rows, cols) bool marks the cells that vote. A cell whose window holds no (other) voting cell
     gets its own value. Rows ``row_lo .. row_hi - 1`` are written to ``out`` (row_hi - row_lo, cols, K).
     """
@@ -298,6 +302,10 @@ def neighbour_mean(values, voter, half, include_centre, row_lo, row_hi, out):
 @nb.njit(parallel=True, cache=True, nogil=True)
 def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
     """Class probabilities of a one-hidden-layer network from first-layer projections, per valid cell.
+
+    The scalar reference (with the C library's ``exp``): the pipeline uses the vectorised kernel of the
+    same name in :mod:`aerialmap.classify._chain_kernels` (this one is the baseline of
+    ``scripts/bench_chain.py`` and of its tests).
 
     ``pre = proj[..., off:off + h] + 2 * ctx - 1 @ w_ctx`` (ctx: (rows, cols, k) neighbour means of the
     previous probabilities, or an empty array for the first network), hidden = act(pre) (0 sigmoid,
