@@ -2,14 +2,17 @@
 
 Generates a synthetic survey (``aerialmap.synth.aerial``, ~18 pulses/m², terrain, buildings, trees), sorts
 its points by 0.3 m cell as the pipeline does, then times ``ground_surface`` + ``height_above_ground``
-(float32 heights) and their stages: CPU seconds of this process (the filter is serial; CPU time is
-steadier than wall time on a shared machine), best of ``--repeat`` runs.
+(float32 heights) and their stages: CPU seconds of this process (all its threads; steadier than wall time
+on a shared machine) and wall seconds, best of ``--repeat`` runs. ``--laz PATH`` reads a survey instead
+(``read_points(path, classification=False)``, as ``aerialmap classify``); ``--threads 1,2`` runs
+everything once per numba thread count (the kernels' results do not depend on it: checked).
 
 ``--baseline DIR`` also loads ``aerialmap/features/ground.py`` and ``_ground_kernels.py`` from another
 checkout (e.g. ``git worktree add /tmp/ground_base <commit>``), runs both alternately in this process,
 checks that the DTM and the heights are equal bit for bit, and prints the ratios.
 
-Usage: ``python scripts/bench_ground.py [--points 2000000] [--repeat 3] [--baseline DIR]``
+Usage: ``python scripts/bench_ground.py [--points 2000000 | --laz PATH] [--repeat 3] [--threads 1,2]
+[--baseline DIR]``
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import time
 import types
 from pathlib import Path
 
+import numba
 import numpy as np
 
 import aerialmap.features.ground as current
@@ -76,40 +80,70 @@ def instrument(mod: types.ModuleType, seconds: dict) -> None:
                 continue
 
             def timed(*a, _fn=fn, _label=label, **k):
-                t0 = time.process_time()
+                t0, w0 = time.process_time(), time.perf_counter()
                 try:
                     return _fn(*a, **k)
                 finally:
                     seconds[_label] = seconds.get(_label, 0.0) + time.process_time() - t0
+                    wall = "wall " + _label
+                    seconds[wall] = seconds.get(wall, 0.0) + time.perf_counter() - w0
 
             setattr(holder, attr, timed)
 
 
 def run(mod, x, y, z, grid, config, seconds: dict) -> tuple[np.ndarray, np.ndarray]:
     seconds.clear()
-    t0 = time.process_time()
+    t0, w0 = time.process_time(), time.perf_counter()
     dtm = mod.ground_surface(x, y, z, grid, config)
-    t1 = time.process_time()
+    t1, w1 = time.process_time(), time.perf_counter()
     hag = mod.height_above_ground(x, y, z, dtm, grid, dtype=np.float32)
-    seconds["ground_surface"] = t1 - t0
-    seconds["height_above_ground"] = time.process_time() - t1
-    seconds["total"] = time.process_time() - t0
+    t2, w2 = time.process_time(), time.perf_counter()
+    seconds.update({"ground_surface": t1 - t0, "height_above_ground": t2 - t1, "total": t2 - t0,
+                    "wall ground_surface": w1 - w0, "wall height_above_ground": w2 - w1, "wall total": w2 - w0})
     return dtm, hag
+
+
+def load_points(args, fc):
+    """Sorted x, y, z of the bench survey (synthetic, or ``--laz``) and the 0.3 m grid, as the pipeline."""
+    if args.laz:
+        from aerialmap.io.pointcloud import read_points
+        cloud = read_points(args.laz, classification=False)
+    else:
+        cloud = make_survey(config_for_points(args.points, seed=1)).cloud
+    grid = grid_for(cloud, fc.cell_size)
+    part, order, start = cell_order(cloud, grid)
+    sp = sort_points(part, grid, fc, ("height",), None, release=True, order=(order, start))
+    return sp.x, sp.y, sp.z, grid
+
+
+def report(best: dict, mods: dict, repeat: int, threads: int, baseline: bool) -> None:
+    names = ["total", "ground_surface", *STAGES, "height_above_ground"]
+    print(f"\n{threads} numba thread(s); CPU s | wall s, best of {repeat}")
+    print(f"{'':28}" + "".join(f"{t + ' CPU':>13}{'wall':>8}" for t in mods)
+          + ("   CPU ratio  wall ratio" if baseline else "     share"))
+    for k in names:
+        row = "".join(f"{best[t].get(k, 0.0):13.3f}{best[t].get('wall ' + k, 0.0):8.3f}" for t in mods)
+        if baseline:
+            b, c = best["baseline"].get(k), best["current"].get(k)
+            bw, cw = best["baseline"].get("wall " + k), best["current"].get("wall " + k)
+            extra = (f"{b / c:11.2f}x" if b and c else " " * 12) + (f"{bw / cw:11.2f}x" if bw and cw else "")
+        else:
+            extra = f"{100 * best['current'].get(k, 0.0) / best['current']['total']:9.1f}%"
+        print(f"{k:28}{row} {extra}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=2_000_000)
+    ap.add_argument("--laz", help="read this survey instead of generating one")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--threads", default=str(numba.get_num_threads()),
+                    help="comma-separated numba thread counts to run with (default: all)")
     ap.add_argument("--baseline", help="checkout of aerialmap to compare with (same process)")
     args = ap.parse_args()
     keep_freed_memory()  # as the CLI: freed memory is reused, not faulted in again
-    cloud = make_survey(config_for_points(args.points, seed=1)).cloud
     fc = FeatureConfig()
-    grid = grid_for(cloud, fc.cell_size)
-    part, order, start = cell_order(cloud, grid)
-    sp = sort_points(part, grid, fc, ("height",), None, release=True, order=(order, start))
-    x, y, z = sp.x, sp.y, sp.z
+    x, y, z, grid = load_points(args, fc)
     print(f"{x.size:,} points, grid {grid.rows} x {grid.cols} cells of {grid.cell_size} m")
     mods = {"current": current}
     if args.baseline:
@@ -118,30 +152,24 @@ def main() -> None:
     for tag, mod in mods.items():
         instrument(mod, seconds[tag])
         mod.ground_surface(x[:20_000], y[:20_000], z[:20_000], grid, fc.ground)  # compile outside the timing
-    best: dict[str, dict[str, float]] = {tag: {} for tag in mods}
-    for _ in range(args.repeat):
-        results = {}
-        for tag, mod in mods.items():
-            results[tag] = run(mod, x, y, z, grid, fc.ground, seconds[tag])
-            for k, v in seconds[tag].items():
-                best[tag][k] = min(best[tag].get(k, np.inf), v)
-        if args.baseline:
-            (d0, h0), (d1, h1) = results["baseline"], results["current"]
-            if not (np.array_equal(d0, d1) and np.array_equal(h0, h1)):
-                raise SystemExit("the DTM or the heights differ from the baseline")
-    names = ["total", "ground_surface", *STAGES, "height_above_ground"]
-    print(f"{'CPU s (best of ' + str(args.repeat) + ')':28}" + "".join(f"{t:>10}" for t in mods)
-          + ("     ratio" if args.baseline else "     share"))
-    for k in names:
-        row = "".join(f"{best[t].get(k, 0.0):10.3f}" for t in mods)
-        if args.baseline:
-            b, c = best["baseline"].get(k), best["current"].get(k)
-            extra = f"{b / c:9.2f}x" if b and c else ""
-        else:
-            extra = f"{100 * best['current'].get(k, 0.0) / best['current']['total']:9.1f}%"
-        print(f"{k:28}{row} {extra}")
-    if args.baseline:
-        print("DTM and heights equal to the baseline bit for bit")
+    reference = None
+    for threads in [int(t) for t in args.threads.split(",")]:
+        numba.set_num_threads(threads)
+        best: dict[str, dict[str, float]] = {tag: {} for tag in mods}
+        for _ in range(args.repeat):
+            results = {}
+            for tag, mod in mods.items():
+                results[tag] = run(mod, x, y, z, grid, fc.ground, seconds[tag])
+                for k, v in seconds[tag].items():
+                    best[tag][k] = min(best[tag].get(k, np.inf), v)
+            if reference is None:
+                reference = results["current"]
+            for d, h in results.values():
+                if not (np.array_equal(d, reference[0]) and np.array_equal(h, reference[1])):
+                    raise SystemExit("the DTM or the heights differ (between versions or thread counts)")
+        report(best, mods, args.repeat, threads, bool(args.baseline))
+    print("\nDTM and heights equal bit for bit" + (" to the baseline" if args.baseline else "")
+          + " at every thread count")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
@@ -10,6 +12,7 @@ from scipy import ndimage
 from aerialmap.features._ground_kernels import (
     _cholesky_band,
     bilinear,
+    cell_blocks,
     cell_index,
     cell_minimum_of,
     flag_below_minimum,
@@ -42,7 +45,8 @@ def test_opening_objects_equals_scipy_openings(shape, n_win, seed, ties):
         cur = ndimage.grey_opening(z, size=(2 * r + 1, 2 * r + 1), mode="nearest")
         ref |= (last - cur) > thresholds[r - 1]
         last = cur
-    assert np.array_equal(opening_objects(z, thresholds), ref)
+    assert np.array_equal(opening_objects(z, thresholds, 1), ref)
+    assert np.array_equal(opening_objects(z, thresholds, 3), ref)
 
 
 @settings(max_examples=60, deadline=None)
@@ -96,7 +100,7 @@ def test_thin_plate_blocks_of_a_plane_are_the_plane():
     values = truth.copy()
     cells = np.flatnonzero(((r - 10) ** 2 + (c - 12) ** 2 < 30).ravel())
     values.ravel()[cells] = 0.0
-    thin_plate_blocks(values, cells.astype(np.int64), np.array([0, cells.size], dtype=np.int64))
+    thin_plate_blocks(values, cells.astype(np.int64), np.array([0, cells.size], dtype=np.int64), 2)
     np.testing.assert_allclose(values, truth, atol=1e-9)
 
 
@@ -186,12 +190,19 @@ def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_
     args = (col0 + 0.5, row0 + 0.5, 1.0 / cell)
     margin = 1e-9 * (1.0 + np.abs(z).max(initial=0.0) + np.abs(surface).max() + (1.0 + below) * tol.max())
     ground = np.zeros(x.size, dtype=bool)
-    sums = near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground)
+    one = np.array([0, x.size], dtype=np.int64)
+    sums = near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground, one)
     ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, below)
     assert np.array_equal(ground, ref_ground)
     assert np.array_equal(sums, ref_sums)
     assert np.array_equal(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact,
-                                            np.zeros(0, dtype=bool)), ref_sums)
+                                            np.zeros(0, dtype=bool), one), ref_sums)
+    # in parallel over runs of points that share no cell: the same bits
+    many = cell_blocks(idx, shape[0] * shape[1], shape[1], 5, 1)
+    ground2 = np.zeros(x.size, dtype=bool)
+    assert np.array_equal(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground2,
+                                            many), ref_sums)
+    assert np.array_equal(ground2, ref_ground)
 
 
 @settings(max_examples=60, deadline=None)
@@ -201,20 +212,117 @@ def test_cell_minimum_and_low_flags_equal_numpy(shape, n, seed):
     rng = np.random.default_rng(seed)
     x, y, idx, col0, row0 = _points(n, shape, seed, cell)
     z = np.round(rng.uniform(5.0, 15.0, x.size), 1)  # ties, no signed zeros
-    zmin = cell_minimum_of(idx, z, shape[0] * shape[1])
+    one = np.array([0, x.size], dtype=np.int64)
+    zmin = cell_minimum_of(idx, z, shape[0] * shape[1], one)
     want = np.full(shape[0] * shape[1], np.inf)
     np.minimum.at(want, idx, z)
     assert np.array_equal(zmin, want)
     ref = np.where(rng.random(want.size) < 0.5, want + rng.uniform(0.0, 3.0, want.size), -np.inf)
     flags = rng.random(x.size) < 0.1
     before = flags.copy()
-    n_new, kept_min = flag_below_minimum(idx, z, ref, 1.0, flags, want.size)
+    n_new, kept_min = flag_below_minimum(idx, z, ref, 1.0, flags, want.size, one)
     want_flags = before | (z < ref[idx] - 1.0)
     assert np.array_equal(flags, want_flags)
     assert n_new == int((want_flags & ~before).sum())
     want_min = np.full(want.size, np.inf)
     np.minimum.at(want_min, idx[~want_flags], z[~want_flags])
     assert np.array_equal(kept_min, want_min)
+    many = cell_blocks(idx, want.size, shape[1], 4, 1)
+    assert np.array_equal(cell_minimum_of(idx, z, want.size, many), want)
+    flags2 = before.copy()
+    n2, kept2 = flag_below_minimum(idx, z, ref, 1.0, flags2, want.size, many)
+    assert n2 == n_new and np.array_equal(flags2, want_flags) and np.array_equal(kept2, want_min)
+
+
+@settings(max_examples=100, deadline=None)
+@given(shapes, st.integers(0, 500), st.integers(0, 10_000), st.integers(1, 8), st.integers(1, 50))
+def test_cell_blocks_share_no_cell(shape, n, seed, n_blocks, min_points):
+    rng = np.random.default_rng(seed)
+    size = shape[0] * shape[1]
+    idx = rng.integers(-1, size, n).astype(np.int32)
+    if seed % 3:
+        idx.sort()
+        if seed % 3 == 2 and n > 2:  # a few points out of order, as rounding puts them near cell edges
+            k = rng.integers(0, n, 3)
+            idx[k] = idx[np.minimum(k + 2, n - 1)]
+    b = cell_blocks(idx, size, shape[1], n_blocks, min_points)
+    assert b[0] == 0 and b[-1] == n and b.size >= 2
+    assert n == 0 or np.all(np.diff(b) > 0)
+    assert b.size - 1 <= max(1, n_blocks)
+    wrapped = np.where(idx < 0, idx + size, idx)
+    run = np.searchsorted(b, np.arange(n), side="right") - 1
+    for j in np.unique(wrapped):
+        assert np.unique(run[wrapped == j]).size == 1
+
+
+def test_cell_blocks_of_sorted_points_are_as_many_as_asked():
+    idx = np.repeat(np.arange(100 * 50, dtype=np.int32), 3)  # 100 rows of 50 cells, 3 points each
+    for k in (1, 2, 3, 7):
+        b = cell_blocks(idx, 100 * 50, 50, k, 10)
+        assert b.size == k + 1 and np.all(np.diff(b) > 0)
+        assert np.all(idx[b[1:-1]] % 50 == 0)  # cut where a row of cells starts
+    assert cell_blocks(idx[::-1].copy(), 100 * 50, 50, 4, 10).tolist() == [0, idx.size]  # not sorted: one run
+
+
+def _with_threads(k: int, fn):
+    prev = numba.get_num_threads()
+    numba.set_num_threads(k)
+    try:
+        return fn()
+    finally:
+        numba.set_num_threads(prev)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 numba threads")
+@pytest.mark.parametrize("sort", [True, False])
+def test_ground_filter_same_bits_with_1_and_2_threads(sort):
+    from aerialmap.features.ground import GroundConfig, ground_model, ground_surface, height_above_ground
+    from aerialmap.grid import Grid
+
+    # a rolling terrain with boxes and gaps; enough points for several runs of MIN_BLOCK_POINTS
+    rng = np.random.default_rng(5)
+    n = 400_000
+    x = rng.uniform(0.0, 300.0, n)
+    y = rng.uniform(0.0, 300.0, n)
+    z = 100.0 + 5.0 * np.sin(x / 40.0) + 3.0 * np.cos(y / 25.0) + rng.normal(0.0, 0.05, n)
+    box = ((x % 60.0) < 20.0) & ((y % 70.0) < 25.0)
+    z[box] += 8.0
+    z[rng.random(n) < 0.001] -= 10.0  # low outliers
+    gap = (np.hypot(x - 150.0, y - 150.0) < 30.0) | ((x > 200.0) & (x < 215.0))  # thin-plate gaps
+    x, y, z = x[~gap], y[~gap], z[~gap]
+    grid = Grid.from_bounds(0.0, 0.0, 300.0 - 1e-9, 300.0 - 1e-9, 0.3)
+    if sort:
+        order = np.argsort(grid.flat_index(x, y), kind="stable")
+        x, y, z = x[order], y[order], z[order]
+    cfg = GroundConfig()
+
+    def run():
+        dtm = ground_surface(x, y, z, grid, cfg)
+        m = ground_model(x, y, z, cfg)
+        return dtm, height_above_ground(x, y, z, dtm, grid, dtype=np.float32), m.dtm, m.ground, m.low_outlier
+
+    one = _with_threads(1, run)
+    two = _with_threads(2, run)
+    assert one[4].any() and one[3].any() and not one[3].all()
+    for a, b in zip(one, two, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 numba threads")
+def test_raster_kernels_same_bits_with_1_and_2_threads():
+    rng = np.random.default_rng(3)
+    z = np.cumsum(rng.normal(0.0, 0.3, (97, 131)), axis=1) + rng.normal(0.0, 0.2, (97, 131))
+    known = rng.random(z.shape) < 0.3
+    known[20:60, 30:90] = False  # a gap solved in windows
+    thresholds = 0.15 * 1.5 * np.arange(1, 9) + 0.05
+
+    def run():
+        filled = fill_gaps(z, known, iterations=30)
+        objects = opening_objects(z, thresholds, numba.get_num_threads())
+        return filled, fill_gaps_biharmonic(filled, known, reach=8), objects, *gradients(z, 1.5)
+
+    for a, b in zip(_with_threads(1, run), _with_threads(2, run), strict=True):
+        assert np.array_equal(a, b)
 
 
 def test_near_surface_sums_checks_every_point_without_exact_cell_indices():
@@ -227,6 +335,6 @@ def test_near_surface_sums_checks_every_point_without_exact_cell_indices():
     for exact in (False, True):
         ground = np.zeros(2, dtype=bool)
         sums = near_surface_sums(st_, x, y, z, np.ones(2, dtype=bool), idx, 0.5, 0.5, 1.0, 1.0, 1e-8, exact,
-                                 ground)
+                                 ground, np.array([0, 2], dtype=np.int64))
         assert ground.tolist() == [False, True]
         assert sums[:, 0].sum() == 1.0 and sums[:, 1].sum() == 10.1

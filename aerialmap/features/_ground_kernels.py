@@ -1,9 +1,96 @@
-"""numba kernels of the ground filter: raster loops that numpy would do with many full-array passes."""
+"""numba kernels of the ground filter: raster loops that numpy would do with many full-array passes.
+
+The heavy kernels run in parallel (``prange``) over pieces whose arithmetic is independent: points (one
+result each), raster rows, gaps of the thin-plate fill, and runs of points sorted by cell that share no
+cell (:func:`cell_blocks`: each cell's sums and minima are taken over the same points in the same order
+as in one serial pass). Every result is therefore the same bit for bit whatever the number of threads.
+"""
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+
+# as in _pca_kernels: OpenMP before TBB (an old TBB warns); a user's NUMBA_THREADING_LAYER still wins.
+# OpenMP also lets this filter's kernels run in a thread beside other parallel kernels (the PCA).
+if numba.config.THREADING_LAYER == "default":
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+MIN_BLOCK_POINTS = 65_536  # runs of fewer points are not worth a thread
+# No loop fusion, and at most one prange loop per function whose results reach the next loop only
+# through memory written in place: numba 0.68 reordered two such loops of one function (a Jacobi sweep
+# then read its output buffer before it was written). Such passes are functions of their own here,
+# called in sequence from a serial function.
+PARALLEL = {"fusion": False}
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _run_cell_ranges(idx: np.ndarray, cuts: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest (wrapped) cell index of each run ``cuts[b]:cuts[b + 1]``."""
+    nb = cuts.shape[0] - 1
+    lo_cell = np.empty(nb, dtype=np.int64)
+    hi_cell = np.empty(nb, dtype=np.int64)
+    for b in numba.prange(nb):
+        mn = size
+        mx = -1
+        for i in range(cuts[b], cuts[b + 1]):
+            j = idx[i]
+            if j < 0:
+                j += size
+            mn = min(mn, j)
+            mx = max(mx, j)
+        lo_cell[b] = mn
+        hi_cell[b] = mx
+    return lo_cell, hi_cell
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_blocks(idx: np.ndarray, size: int, cols: int, n_blocks: int, min_points: int) -> np.ndarray:
+    """Boundaries of at most ``n_blocks`` consecutive runs of points that share no cell.
+
+    ``idx`` is the flat cell index of each point (row-major, ``size`` cells, ``cols`` per row; a negative
+    index counts as ``idx + size``, as numba's indexing wraps it). The runs are cut where the raster row
+    of consecutive points changes near ``k n / n_blocks``, and a cut is kept only when every cell before it
+    is below every cell after it, so a per-cell reduction over the points of one run sees all of that
+    cell's points in their order. Points sorted by a finer row-major lattice give ``n_blocks`` runs;
+    other orders may give fewer (one: the serial pass); runs hold at least about ``min_points`` points.
+    Returns ``(m + 1,)`` int64 offsets, ``m >= 1``.
+    """
+    n = idx.shape[0]
+    nb = max(1, min(n_blocks, n // max(min_points, 1)))
+    cuts = np.empty(nb + 1, dtype=np.int64)
+    cuts[0] = 0
+    cuts[nb] = n
+    for k in range(1, nb):
+        p = max(k * n // nb, cuts[k - 1])
+        while 0 < p < n:
+            a = idx[p - 1]
+            b = idx[p]
+            if a < 0:
+                a += size
+            if b < 0:
+                b += size
+            if a // cols != b // cols:
+                break
+            p += 1
+        cuts[k] = p
+    lo_cell, hi_cell = _run_cell_ranges(idx, cuts, size)
+    # keep cut k when the largest cell of runs < k is below the smallest cell of runs >= k
+    suffix_min = np.empty(nb + 1, dtype=np.int64)
+    suffix_min[nb] = size
+    for b in range(nb - 1, -1, -1):
+        suffix_min[b] = min(suffix_min[b + 1], lo_cell[b])
+    out = np.empty(nb + 1, dtype=np.int64)
+    out[0] = 0
+    m = 1
+    prefix_max = -1
+    for k in range(1, nb):
+        prefix_max = max(prefix_max, hi_cell[k - 1])
+        if prefix_max < suffix_min[k] and out[m - 1] < cuts[k] < n:
+            out[m] = cuts[k]
+            m += 1
+    out[m] = n
+    return out[:m + 1].copy()
 
 
 @numba.njit(cache=True, nogil=True)
@@ -18,26 +105,33 @@ def jacobi_relax(values: np.ndarray, unknown_rc: np.ndarray, iterations: int) ->
     unknown_rc : (k, 2) int64
         ``(row, col)`` of the cells to relax.
     iterations : int
-        Sweeps; each reads the previous sweep's values only (order independent).
+        Sweeps; each reads the previous sweep's values only (order independent): the new values of a
+        sweep are computed in parallel, then written back.
     """
-    rows, cols = values.shape
-    k = unknown_rc.shape[0]
+    rc = unknown_rc
+    k = rc.shape[0]
     new = np.empty(k)
     for _ in range(iterations):
+        _jacobi_new(values, rc, new)  # in parallel
         for i in range(k):
-            r = unknown_rc[i, 0]
-            c = unknown_rc[i, 1]
-            v = values[r, c]
-            up = values[r - 1, c] if r > 0 else v
-            dn = values[r + 1, c] if r < rows - 1 else v
-            lf = values[r, c - 1] if c > 0 else v
-            rt = values[r, c + 1] if c < cols - 1 else v
-            new[i] = 0.25 * (up + dn + lf + rt)
-        for i in range(k):
-            values[unknown_rc[i, 0], unknown_rc[i, 1]] = new[i]
+            values[rc[i, 0], rc[i, 1]] = new[i]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _jacobi_new(values: np.ndarray, rc: np.ndarray, new: np.ndarray) -> None:
+    rows, cols = values.shape
+    for i in numba.prange(rc.shape[0]):
+        r = rc[i, 0]
+        c = rc[i, 1]
+        v = values[r, c]
+        up = values[r - 1, c] if r > 0 else v
+        dn = values[r + 1, c] if r < rows - 1 else v
+        lf = values[r, c - 1] if c > 0 else v
+        rt = values[r, c + 1] if c < cols - 1 else v
+        new[i] = 0.25 * (up + dn + lf + rt)
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def third_lowest(zmin: np.ndarray, half: int) -> np.ndarray:
     """Third-lowest finite value in the ``(2 half + 1)^2`` window of each finite cell (``inf`` otherwise).
 
@@ -45,7 +139,7 @@ def third_lowest(zmin: np.ndarray, half: int) -> np.ndarray:
     """
     rows, cols = zmin.shape
     out = np.full((rows, cols), np.inf)
-    for r in range(rows):
+    for r in numba.prange(rows):
         for c in range(cols):
             if not np.isfinite(zmin[r, c]):
                 continue
@@ -99,17 +193,17 @@ def bilinear(raster: np.ndarray, x: np.ndarray, y: np.ndarray, col_origin: float
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def height_above(raster: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, col_origin: float,
                  row_origin: float, inv_cell: float, out: np.ndarray) -> np.ndarray:
     """``z - bilinear(raster)`` at every point into ``out`` (float64 or float32), in one pass."""
     n = x.shape[0]
-    for i in range(n):
+    for i in numba.prange(n):
         out[i] = z[i] - _bilinear_at(raster, row_origin - y[i] * inv_cell, x[i] * inv_cell - col_origin)
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
     """Per bilinear square: min and max of the surface and of the tolerance over its corners.
 
@@ -120,7 +214,7 @@ def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
     """
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
     out = np.empty((rows + 1, cols + 1, 4))
-    for a in range(rows + 1):
+    for a in numba.prange(rows + 1):
         ra = max(a - 1, 0)
         rb = min(a, rows - 1)
         for b in range(cols + 1):
@@ -145,11 +239,33 @@ def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _cell_thresholds(bnd: np.ndarray, below: float, margin: float, idx_exact: bool) -> np.ndarray:
+    """Per cell, the bounds of :func:`square_bounds` over the four squares around its centre as
+    thresholds on z: accepted within ``[thr 0, thr 1]``, rejected outside ``[thr 2, thr 3]``."""
+    rows = bnd.shape[0] - 1
+    cols = bnd.shape[1] - 1
+    thr = np.empty((rows * cols if idx_exact else 0, 4))
+    if idx_exact:
+        for jr in numba.prange(rows):
+            for jc in range(cols):
+                smin = min(min(bnd[jr, jc, 0], bnd[jr, jc + 1, 0]), min(bnd[jr + 1, jc, 0], bnd[jr + 1, jc + 1, 0]))
+                smax = max(max(bnd[jr, jc, 1], bnd[jr, jc + 1, 1]), max(bnd[jr + 1, jc, 1], bnd[jr + 1, jc + 1, 1]))
+                tmin = min(min(bnd[jr, jc, 2], bnd[jr, jc + 1, 2]), min(bnd[jr + 1, jc, 2], bnd[jr + 1, jc + 1, 2]))
+                tmax = max(max(bnd[jr, jc, 3], bnd[jr, jc + 1, 3]), max(bnd[jr + 1, jc, 3], bnd[jr + 1, jc + 1, 3]))
+                j = jr * cols + jc
+                thr[j, 0] = (smax - below * tmin) + 3.0 * margin
+                thr[j, 1] = (smin + tmin) - 3.0 * margin
+                thr[j, 2] = (smin - below * tmax) - 3.0 * margin
+                thr[j, 3] = (smax + tmax) + 3.0 * margin
+    return thr
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                       inv_cell: float, below: float, margin: float, idx_exact: bool,
-                      ground: np.ndarray) -> np.ndarray:
+                      ground: np.ndarray, blocks: np.ndarray) -> np.ndarray:
     """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
 
     Parameters
@@ -171,6 +287,8 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
         square is then one of its cell's four without checking.
     ground : (n,) bool or (0,) bool
         Receives the accepted points (all others left as they are); an empty array skips this.
+    blocks : (m + 1,) int64
+        Runs of points that share no cell (:func:`cell_blocks` of ``idx``), processed in parallel.
 
     Returns
     -------
@@ -185,139 +303,127 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
     point's cell (from ``z`` alone), then those of its square (:func:`square_bounds`). Only points within
     ``margin`` of a bound are interpolated, with exactly the arithmetic of :func:`bilinear`, so the result
     equals testing every point exactly. A cell's sums are kept in registers while consecutive points fall
-    in it (the same additions in the same order as straight into the array).
+    in it (the same additions in the same order as straight into the array). The runs of ``blocks``
+    share no cell, so each cell's sums are the same additions in the same order as in one serial pass.
     """
     n = x.shape[0]
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
     bnd = square_bounds(surface_tol)
-    thr = np.empty((rows * cols if idx_exact else 0, 4))
-    if idx_exact:
-        # per cell, the bounds over the four squares around its centre as thresholds on z: accepted
-        # within [thr 0, thr 1], rejected outside [thr 2, thr 3]
-        for jr in range(rows):
-            for jc in range(cols):
-                smin = min(min(bnd[jr, jc, 0], bnd[jr, jc + 1, 0]), min(bnd[jr + 1, jc, 0], bnd[jr + 1, jc + 1, 0]))
-                smax = max(max(bnd[jr, jc, 1], bnd[jr, jc + 1, 1]), max(bnd[jr + 1, jc, 1], bnd[jr + 1, jc + 1, 1]))
-                tmin = min(min(bnd[jr, jc, 2], bnd[jr, jc + 1, 2]), min(bnd[jr + 1, jc, 2], bnd[jr + 1, jc + 1, 2]))
-                tmax = max(max(bnd[jr, jc, 3], bnd[jr, jc + 1, 3]), max(bnd[jr + 1, jc, 3], bnd[jr + 1, jc + 1, 3]))
-                j = jr * cols + jc
-                thr[j, 0] = (smax - below * tmin) + 3.0 * margin
-                thr[j, 1] = (smin + tmin) - 3.0 * margin
-                thr[j, 2] = (smin - below * tmax) - 3.0 * margin
-                thr[j, 3] = (smax + tmax) + 3.0 * margin
+    thr = _cell_thresholds(bnd, below, margin, idx_exact)
     sums = np.zeros((rows * cols, 4))
     record = ground.shape[0] == n
-    last = -1
-    jr = 0
-    jc = 0
-    fjr = 0.0
-    fjc = 0.0
-    a0 = a1 = a2 = a3 = 0.0
-    acc_lo = np.inf  # the sure intervals stay empty without idx_exact
-    acc_hi = -np.inf
-    rej_lo = -np.inf
-    rej_hi = np.inf
-    for i in range(n):
-        if not keep[i]:
-            continue
-        j = idx[i]
-        if j != last:
-            if last >= 0:
-                sums[last, 0] = a0
-                sums[last, 1] = a1
-                sums[last, 2] = a2
-                sums[last, 3] = a3
-            last = j
-            jr = j // cols  # one integer division per run of points in a cell
-            jc = j - jr * cols
-            fjr = float(jr)
-            fjc = float(jc)
-            a0 = sums[j, 0]
-            a1 = sums[j, 1]
-            a2 = sums[j, 2]
-            a3 = sums[j, 3]
-            if idx_exact:
-                acc_lo = thr[j, 0]
-                acc_hi = thr[j, 1]
-                rej_lo = thr[j, 2]
-                rej_hi = thr[j, 3]
-        zi = z[i]
-        if zi > rej_hi or zi < rej_lo:
-            continue
-        fr_raw = row_origin - y[i] * inv_cell
-        fc_raw = x[i] * inv_cell - col_origin
-        sure = False
-        acc = False
-        if acc_lo <= zi <= acc_hi:
-            sure = True
-            acc = True
-        elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
-            # the point's square: the quarter of its cell it lies in
-            qa = jr + 1 if fr_raw >= fjr else jr
-            qb = jc + 1 if fc_raw >= fjc else jc
-            lo_d = zi - bnd[qa, qb, 1]
-            hi_d = zi - bnd[qa, qb, 0]
-            tmin = bnd[qa, qb, 2]
-            tmax = bnd[qa, qb, 3]
-            if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
+    for blk in numba.prange(blocks.shape[0] - 1):
+        last = -1
+        jr = 0
+        jc = 0
+        fjr = 0.0
+        fjc = 0.0
+        a0 = a1 = a2 = a3 = 0.0
+        acc_lo = np.inf  # the sure intervals stay empty without idx_exact
+        acc_hi = -np.inf
+        rej_lo = -np.inf
+        rej_hi = np.inf
+        for i in range(blocks[blk], blocks[blk + 1]):
+            if not keep[i]:
+                continue
+            j = idx[i]
+            if j != last:
+                if last >= 0:
+                    sums[last, 0] = a0
+                    sums[last, 1] = a1
+                    sums[last, 2] = a2
+                    sums[last, 3] = a3
+                last = j
+                jr = j // cols  # one integer division per run of points in a cell
+                jc = j - jr * cols
+                fjr = float(jr)
+                fjc = float(jc)
+                a0 = sums[j, 0]
+                a1 = sums[j, 1]
+                a2 = sums[j, 2]
+                a3 = sums[j, 3]
+                if idx_exact:
+                    acc_lo = thr[j, 0]
+                    acc_hi = thr[j, 1]
+                    rej_lo = thr[j, 2]
+                    rej_hi = thr[j, 3]
+            zi = z[i]
+            if zi > rej_hi or zi < rej_lo:
+                continue
+            fr_raw = row_origin - y[i] * inv_cell
+            fc_raw = x[i] * inv_cell - col_origin
+            sure = False
+            acc = False
+            if acc_lo <= zi <= acc_hi:
                 sure = True
                 acc = True
-            elif lo_d > tmax + margin or hi_d < -below * tmax - margin:
-                sure = True
-        if not sure:
-            fr = min(max(fr_raw, 0.0), rows - 1.0)
-            fc = min(max(fc_raw, 0.0), cols - 1.0)
-            r0 = min(int(fr), max(rows - 2, 0))
-            c0 = min(int(fc), max(cols - 2, 0))
-            r1 = min(r0 + 1, rows - 1)
-            c1 = min(c0 + 1, cols - 1)
-            tr = fr - r0
-            tc = fc - c0
-            w00 = (1.0 - tr) * (1.0 - tc)
-            w01 = (1.0 - tr) * tc
-            w10 = tr * (1.0 - tc)
-            w11 = tr * tc
-            s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
-                 + w11 * surface_tol[r1, c1, 0])
-            t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
-                 + w11 * surface_tol[r1, c1, 1])
-            d = zi - s
-            acc = d <= t and d >= -below * t
-        if acc:
-            if record:
-                ground[i] = True
-            a0 += 1.0
-            a1 += zi
-            a2 += fr_raw - jr
-            a3 += fc_raw - jc
-    if last >= 0:
-        sums[last, 0] = a0
-        sums[last, 1] = a1
-        sums[last, 2] = a2
-        sums[last, 3] = a3
+            elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
+                # the point's square: the quarter of its cell it lies in
+                qa = jr + 1 if fr_raw >= fjr else jr
+                qb = jc + 1 if fc_raw >= fjc else jc
+                lo_d = zi - bnd[qa, qb, 1]
+                hi_d = zi - bnd[qa, qb, 0]
+                tmin = bnd[qa, qb, 2]
+                tmax = bnd[qa, qb, 3]
+                if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
+                    sure = True
+                    acc = True
+                elif lo_d > tmax + margin or hi_d < -below * tmax - margin:
+                    sure = True
+            if not sure:
+                fr = min(max(fr_raw, 0.0), rows - 1.0)
+                fc = min(max(fc_raw, 0.0), cols - 1.0)
+                r0 = min(int(fr), max(rows - 2, 0))
+                c0 = min(int(fc), max(cols - 2, 0))
+                r1 = min(r0 + 1, rows - 1)
+                c1 = min(c0 + 1, cols - 1)
+                tr = fr - r0
+                tc = fc - c0
+                w00 = (1.0 - tr) * (1.0 - tc)
+                w01 = (1.0 - tr) * tc
+                w10 = tr * (1.0 - tc)
+                w11 = tr * tc
+                s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
+                     + w11 * surface_tol[r1, c1, 0])
+                t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
+                     + w11 * surface_tol[r1, c1, 1])
+                d = zi - s
+                acc = d <= t and d >= -below * t
+            if acc:
+                if record:
+                    ground[i] = True
+                a0 += 1.0
+                a1 += zi
+                a2 += fr_raw - jr
+                a3 += fc_raw - jc
+        if last >= 0:
+            sums[last, 0] = a0
+            sums[last, 1] = a1
+            sums[last, 2] = a2
+            sums[last, 3] = a3
     return sums
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def cell_index(x: np.ndarray, y: np.ndarray, cell: float, col0: int, row0: int, rows: int,
                cols: int) -> np.ndarray:
     """Flat row-major cell index of each point in a lattice grid (as :meth:`Grid.flat_index`, -1 outside)."""
     n = x.shape[0]
     out = np.empty(n, dtype=np.int32)  # rasters stay below 2**31 cells (MAX_RASTER_CELLS)
-    for i in range(n):
+    for i in numba.prange(n):
         c = int(np.floor(x[i] / cell)) - col0
         r = row0 - int(np.floor(y[i] / cell))
         out[i] = r * cols + c if (0 <= r < rows and 0 <= c < cols) else -1
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def resample_separable(raster: np.ndarray, r0: np.ndarray, r1: np.ndarray, tr: np.ndarray, c0: np.ndarray,
                        c1: np.ndarray, tc: np.ndarray) -> np.ndarray:
     """Bilinear resampling with per-row and per-column indices and weights (one output allocation)."""
     rows, cols = r0.shape[0], c0.shape[0]
     out = np.empty((rows, cols))
-    for i in range(rows):
+    for i in numba.prange(rows):
         a = raster[r0[i]]
         b = raster[r1[i]]
         t = tr[i]
@@ -407,8 +513,8 @@ def _cholesky_band(ab: np.ndarray, bw: int) -> None:
         ab[i, 0] = np.sqrt(s)
 
 
-@numba.njit(cache=True, nogil=True)
-def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray) -> None:
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray, n_threads: int) -> None:
     """In place: each block of cells takes the thin-plate (biharmonic) fill, the other cells held fixed.
 
     The cells of block ``b`` are ``cells[block_ptr[b]:block_ptr[b + 1]]`` (flat indices into ``values``),
@@ -416,114 +522,142 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
     (edge replication) with every other cell held at its value before the call: ``(L^T L) u = 0`` on the
     block, solved by a banded Cholesky factorisation in the given order. Blocks read only the input
     values, so the result depends neither on the order of the blocks nor on the raster beyond them; two
-    parts of a block that share no stencil get exactly the values they would get apart.
+    parts of a block that share no stencil get exactly the values they would get apart. The blocks are
+    shared out among ``n_threads`` tasks run in parallel (largest first, each to the least loaded task;
+    each task with its own scratch), which changes no value.
     """
     rows, cols = values.shape
     flat_src = values.copy().ravel()
     flat_out = values.ravel()
-    local = np.full(values.size, -1, dtype=np.int64)
-    cell_k = np.empty(5, dtype=np.int64)
-    coef_k = np.empty(5)
-    cand = np.empty(5, dtype=np.int64)
-    cand_r = np.empty(5, dtype=np.int64)
-    cand_c = np.empty(5, dtype=np.int64)
-    for b in range(block_ptr.shape[0] - 1):
-        lo = block_ptr[b]
-        n = block_ptr[b + 1] - lo
-        if n == 0:
-            continue
-        for li in range(n):
-            local[cells[lo + li]] = li
-        # bandwidth: the largest distance in elimination order between two cells of one stencil
-        bw = 0
-        for li in range(n):
-            i = cells[lo + li]
-            r = i // cols
-            c = i - r * cols
-            for dr in range(-2, 3):
-                for dc in range(-2, 3):
-                    if abs(dr) + abs(dc) > 2:
-                        continue
-                    rr = r + dr
-                    cc = c + dc
-                    if 0 <= rr < rows and 0 <= cc < cols:
-                        lj = local[rr * cols + cc]
-                        if lj >= 0 and abs(lj - li) > bw:
-                            bw = abs(lj - li)
-        ab = np.zeros((n, bw + 1))
-        rhs = np.zeros(n)
-        for li in range(n):
-            i = cells[lo + li]
-            r = i // cols
-            c = i - r * cols
-            # the Laplacian rows that hold cell i: its own and its neighbours' (distinct)
-            nc = 0
-            for t in range(5):
-                kr = r
-                kc = c
-                if t == 1 and r > 0:
-                    kr = r - 1
-                elif t == 2 and r < rows - 1:
-                    kr = r + 1
-                elif t == 3 and c > 0:
-                    kc = c - 1
-                elif t == 4 and c < cols - 1:
-                    kc = c + 1
-                k = kr * cols + kc
-                dup = False
+    n_blk = block_ptr.shape[0] - 1
+    nt = max(1, min(n_threads, n_blk))
+    # share the blocks out: a block's work grows about as its cells squared (bandwidth ~ its short side)
+    cost = np.empty(n_blk)
+    for bb in range(n_blk):
+        size_b = block_ptr[bb + 1] - block_ptr[bb]
+        cost[bb] = float(size_b) * float(size_b)
+    by_cost = np.argsort(-cost)
+    owner = np.empty(n_blk, dtype=np.int64)
+    load = np.zeros(nt)
+    for q in range(n_blk):
+        bb = by_cost[q]
+        tt = np.argmin(load)
+        owner[bb] = tt
+        load[tt] += cost[bb]
+    scratch = np.full((nt, values.size), -1, dtype=np.int64)
+    for task in numba.prange(nt):
+        local = scratch[task]
+        cell_k = np.empty(5, dtype=np.int64)
+        coef_k = np.empty(5)
+        cand = np.empty(5, dtype=np.int64)
+        cand_r = np.empty(5, dtype=np.int64)
+        cand_c = np.empty(5, dtype=np.int64)
+        for b in range(n_blk):
+            if owner[b] != task:
+                continue
+            lo = block_ptr[b]
+            n = block_ptr[b + 1] - lo
+            if n == 0:
+                continue
+            for li in range(n):
+                local[cells[lo + li]] = li
+            # bandwidth: the largest distance in elimination order between two cells of one stencil
+            bw = 0
+            for li in range(n):
+                i = cells[lo + li]
+                r = i // cols
+                c = i - r * cols
+                for dr in range(-2, 3):
+                    for dc in range(-2, 3):
+                        if abs(dr) + abs(dc) > 2:
+                            continue
+                        rr = r + dr
+                        cc = c + dc
+                        if 0 <= rr < rows and 0 <= cc < cols:
+                            lj = local[rr * cols + cc]
+                            if lj >= 0 and abs(lj - li) > bw:
+                                bw = abs(lj - li)
+            ab = np.zeros((n, bw + 1))
+            rhs = np.zeros(n)
+            for li in range(n):
+                i = cells[lo + li]
+                r = i // cols
+                c = i - r * cols
+                # the Laplacian rows that hold cell i: its own and its neighbours' (distinct)
+                nc = 0
+                for t in range(5):
+                    kr = r
+                    kc = c
+                    if t == 1 and r > 0:
+                        kr = r - 1
+                    elif t == 2 and r < rows - 1:
+                        kr = r + 1
+                    elif t == 3 and c > 0:
+                        kc = c - 1
+                    elif t == 4 and c < cols - 1:
+                        kc = c + 1
+                    k = kr * cols + kc
+                    dup = False
+                    for q in range(nc):
+                        if cand[q] == k:
+                            dup = True
+                            break
+                    if not dup:
+                        cand[nc] = k
+                        cand_r[nc] = kr
+                        cand_c[nc] = kc
+                        nc += 1
                 for q in range(nc):
-                    if cand[q] == k:
-                        dup = True
-                        break
-                if not dup:
-                    cand[nc] = k
-                    cand_r[nc] = kr
-                    cand_c[nc] = kc
-                    nc += 1
-            for q in range(nc):
-                m = _lap_row(cand[q], cand_r[q], cand_c[q], rows, cols, cell_k, coef_k)
-                a_ki = 0.0
-                for p in range(m):
-                    if cell_k[p] == i:
-                        a_ki = coef_k[p]
-                if a_ki == 0.0:
-                    continue
-                for p in range(m):
-                    j = cell_k[p]
-                    lj = local[j]
-                    if lj >= 0:
-                        if lj <= li:
-                            ab[li, li - lj] += a_ki * coef_k[p]
-                    else:
-                        rhs[li] -= a_ki * coef_k[p] * flat_src[j]
-        # banded Cholesky, ab[i, k] = L[i, i - k]; then L y = rhs, L^T u = y
-        _cholesky_band(ab, bw)
-        for i in range(n):
-            s = rhs[i]
-            for p in range(max(i - bw, 0), i):
-                s -= ab[i, i - p] * rhs[p]
-            rhs[i] = s / ab[i, 0]
-        for i in range(n - 1, -1, -1):
-            s = rhs[i]
-            for p in range(i + 1, min(i + bw, n - 1) + 1):
-                s -= ab[p, p - i] * rhs[p]
-            rhs[i] = s / ab[i, 0]
-        for li in range(n):
-            flat_out[cells[lo + li]] = rhs[li]
-            local[cells[lo + li]] = -1
+                    m = _lap_row(cand[q], cand_r[q], cand_c[q], rows, cols, cell_k, coef_k)
+                    a_ki = 0.0
+                    for p in range(m):
+                        if cell_k[p] == i:
+                            a_ki = coef_k[p]
+                    if a_ki == 0.0:
+                        continue
+                    for p in range(m):
+                        j = cell_k[p]
+                        lj = local[j]
+                        if lj >= 0:
+                            if lj <= li:
+                                ab[li, li - lj] += a_ki * coef_k[p]
+                        else:
+                            rhs[li] -= a_ki * coef_k[p] * flat_src[j]
+            # banded Cholesky, ab[i, k] = L[i, i - k]; then L y = rhs, L^T u = y
+            _cholesky_band(ab, bw)
+            for i in range(n):
+                s = rhs[i]
+                for p in range(max(i - bw, 0), i):
+                    s -= ab[i, i - p] * rhs[p]
+                rhs[i] = s / ab[i, 0]
+            for i in range(n - 1, -1, -1):
+                s = rhs[i]
+                for p in range(i + 1, min(i + bw, n - 1) + 1):
+                    s -= ab[p, p - i] * rhs[p]
+                rhs[i] = s / ab[i, 0]
+            for li in range(n):
+                flat_out[cells[lo + li]] = rhs[li]
+                local[cells[lo + li]] = -1
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _running_max_rows(a: np.ndarray, r: int, out: np.ndarray, n_chunks: int) -> None:
+    """``out[i, j]`` = max of ``a[i, j - r .. j + r]`` (the columns that exist): van Herk / Gil-Werman,
+    three comparisons per cell whatever ``r``. Rows in parallel (``n_chunks`` chunks of rows)."""
+    rows = a.shape[0]
+    for chunk in numba.prange(n_chunks):
+        _running_max_chunk(a, r, out, chunk * rows // n_chunks, (chunk + 1) * rows // n_chunks)
 
 
 @numba.njit(cache=True, nogil=True)
-def _running_max_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
-    """``out[i, j]`` = max of ``a[i, j - r .. j + r]`` (the columns that exist): van Herk / Gil-Werman,
-    three comparisons per cell whatever ``r``."""
-    rows, cols = a.shape
+def _running_max_chunk(a: np.ndarray, r: int, out: np.ndarray, i0: int, i1: int) -> None:
+    cols = a.shape[1]
     w = 2 * r + 1
     m = cols + 2 * r
     nb = (m + w - 1) // w
     g = np.empty(nb * w)  # prefix maxima within blocks of w of the row padded by r cells of -inf
     h = np.empty(nb * w)  # suffix maxima within the blocks
-    for i in range(rows):
+    for i in range(i0, i1):
         for k in range(nb * w):
             j = k - r
             g[k] = a[i, j] if 0 <= j < cols else -np.inf
@@ -540,9 +674,14 @@ def _running_max_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True)
 def _min3(a: np.ndarray) -> np.ndarray:
     """Minimum over the 3 x 3 window of each cell (the cells that exist), rows then columns."""
+    return _min3_cols(_min3_rows(a))
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _min3_rows(a: np.ndarray) -> np.ndarray:
     rows, cols = a.shape
     t = np.empty((rows, cols))
-    for i in range(rows):
+    for i in numba.prange(rows):
         for j in range(cols):
             v = a[i, j]
             if j > 0:
@@ -550,8 +689,14 @@ def _min3(a: np.ndarray) -> np.ndarray:
             if j < cols - 1:
                 v = min(v, a[i, j + 1])
             t[i, j] = v
+    return t
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _min3_cols(t: np.ndarray) -> np.ndarray:
+    rows, cols = t.shape
     out = np.empty((rows, cols))
-    for i in range(rows):
+    for i in numba.prange(rows):
         for j in range(cols):
             v = t[i, j]
             if i > 0:
@@ -563,65 +708,90 @@ def _min3(a: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def opening_objects(z: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+def opening_objects(z: np.ndarray, thresholds: np.ndarray, n_threads: int) -> np.ndarray:
     """Cells lowered by more than ``thresholds[r - 1]`` from the opening at ``r - 1`` to the one at ``r``.
 
     The opening at ``r`` is the maximum over the ``(2 r + 1)^2`` window of the minimum over that window
     (windows clipped at the raster's edge, as scipy's ``grey_opening(mode="nearest")``; the opening at 0 is
     ``z``), for ``r = 1 .. len(thresholds)``. The erosion at ``r`` is the one at ``r - 1`` eroded by
     3 x 3; the dilation runs along rows, then columns, with van Herk's running maximum. Minima and maxima
-    are exact, so this equals the direct windows bit for bit. ``z`` must be finite.
+    are exact, so this equals the direct windows bit for bit. ``z`` must be finite. Rows (and columns)
+    in parallel, in up to ``n_threads`` chunks: the same result for any count.
     """
     rows, cols = z.shape
+    n_chunks = max(1, min(n_threads, rows, cols))
     objects = np.zeros((rows, cols), dtype=np.bool_)
     last = z.copy()
     ero = z
     tmp = np.empty((rows, cols))
-    cur = np.empty((rows, cols))
+    cur_t = np.empty((cols, rows))  # the opening, transposed (parallel kernels read and write C order)
     for k in range(thresholds.shape[0]):
         r = k + 1
         ero = _min3(ero)
-        _running_max_rows(ero, r, tmp)
-        _running_max_rows(tmp.T.copy(), r, cur.T)
-        thr = thresholds[k]
-        for i in range(rows):
-            for j in range(cols):
-                if last[i, j] - cur[i, j] > thr:
-                    objects[i, j] = True
-                last[i, j] = cur[i, j]
+        _running_max_rows(ero, r, tmp, n_chunks)
+        _running_max_rows(np.ascontiguousarray(tmp.T), r, cur_t, n_chunks)
+        _mark_lowered(last, cur_t, thresholds[k], objects)
     return objects
 
 
-@numba.njit(cache=True, nogil=True)
-def cell_minimum_of(idx: np.ndarray, z: np.ndarray, size: int) -> np.ndarray:
-    """Minimum of ``z`` per flat cell index (``+inf`` for empty cells); ``np.minimum.at`` in one pass. (The
-    cell index is a pass of its own: fused with this one it no longer vectorises and costs more.)"""
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _mark_lowered(last: np.ndarray, cur_t: np.ndarray, thr: float, objects: np.ndarray) -> None:
+    """``objects |= last - cur > thr`` and ``last = cur`` (``cur_t`` is ``cur`` transposed)."""
+    rows, cols = last.shape
+    for i in numba.prange(rows):
+        for j in range(cols):
+            if last[i, j] - cur_t[j, i] > thr:
+                objects[i, j] = True
+            last[i, j] = cur_t[j, i]
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def cell_minimum_of(idx: np.ndarray, z: np.ndarray, size: int, blocks: np.ndarray) -> np.ndarray:
+    """Minimum of ``z`` per flat cell index (``+inf`` for empty cells); ``np.minimum.at`` in one pass, the
+    runs of :func:`cell_blocks` in parallel. (The cell index is a pass of its own: fused with this one it
+    no longer vectorises and costs more.)"""
     out = np.full(size, np.inf)
-    for i in range(idx.shape[0]):
-        j = idx[i]
-        if z[i] < out[j]:
-            out[j] = z[i]
+    for b in numba.prange(blocks.shape[0] - 1):
+        for i in range(blocks[b], blocks[b + 1]):
+            j = idx[i]
+            if z[i] < out[j]:
+                out[j] = z[i]
     return out
 
 
 @numba.njit(cache=True, nogil=True)
 def flag_below_minimum(idx: np.ndarray, z: np.ndarray, ref: np.ndarray, margin: float, flags: np.ndarray,
-                       size: int) -> tuple[int, np.ndarray]:
+                       size: int, blocks: np.ndarray) -> tuple[int, np.ndarray]:
     """Set ``flags[i]`` for points more than ``margin`` below their cell's ``ref``; returns how many were
-    newly set and the minimum of ``z`` per cell over the points left unflagged (``+inf`` where none)."""
+    newly set and the minimum of ``z`` per cell over the points left unflagged (``+inf`` where none). The
+    runs of :func:`cell_blocks` in parallel."""
+    counts, zmin = _flag_below_runs(idx, z, ref, margin, flags, size, blocks)
     n_new = 0
-    zmin = np.full(size, np.inf)
-    for i in range(idx.shape[0]):
-        j = idx[i]
-        if not flags[i] and z[i] < ref[j] - margin:
-            flags[i] = True
-            n_new += 1
-        if not flags[i] and z[i] < zmin[j]:
-            zmin[j] = z[i]
+    for b in range(counts.shape[0]):
+        n_new += counts[b]
     return n_new, zmin
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _flag_below_runs(idx: np.ndarray, z: np.ndarray, ref: np.ndarray, margin: float, flags: np.ndarray,
+                     size: int, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    nb = blocks.shape[0] - 1
+    counts = np.zeros(nb, dtype=np.int64)
+    zmin = np.full(size, np.inf)
+    for b in numba.prange(nb):
+        n_new = 0
+        for i in range(blocks[b], blocks[b + 1]):
+            j = idx[i]
+            if not flags[i] and z[i] < ref[j] - margin:
+                flags[i] = True
+                n_new += 1
+            if not flags[i] and z[i] < zmin[j]:
+                zmin[j] = z[i]
+        counts[b] = n_new
+    return counts, zmin
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``np.gradient`` of a raster along rows and columns, for ``spacing`` and for spacing 1, in one pass.
 
@@ -636,7 +806,7 @@ def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     gr1 = np.zeros((rows, cols))
     gc1 = np.zeros((rows, cols))
     if rows > 1:
-        for i in range(rows):
+        for i in numba.prange(rows):
             lo = max(i - 1, 0)
             hi = min(i + 1, rows - 1)
             central = 0 < i < rows - 1
@@ -649,7 +819,7 @@ def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
                     gr[i, j] = d / spacing
                     gr1[i, j] = d / 1.0
     if cols > 1:
-        for i in range(rows):
+        for i in numba.prange(rows):
             for j in range(cols):
                 lo = max(j - 1, 0)
                 hi = min(j + 1, cols - 1)

@@ -32,6 +32,8 @@ Two methods, selected by :class:`GroundConfig` ``method``:
 Raster work uses scipy.ndimage (distance transforms, labels) and compiled kernels (openings, gradients,
 relaxation, thin-plate solves); per-point work is compiled passes over the points (binning, the outlier
 test, the refinement's point test, which most points pass or fail on bounds without interpolating).
+The kernels run on all numba threads, split so that every cell's and point's arithmetic is the serial
+one (points sorted by cell are cut into runs that share no cell): the same bits for any thread count.
 A cell's result depends only on points within :func:`required_halo_m` of it (up to the interpolation of
 gaps wider than that), so tiles processed with that halo and cropped match the whole-survey run.
 """
@@ -43,6 +45,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from pydantic import Field
 from scipy import ndimage
@@ -51,7 +54,9 @@ from ..config import StrictModel
 from ..errors import InputError
 from ..grid import Grid
 from ._ground_kernels import (
+    MIN_BLOCK_POINTS,
     bilinear,
+    cell_blocks,
     cell_index,
     cell_minimum_of,
     flag_below_minimum,
@@ -152,9 +157,9 @@ class GroundModel:
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _check_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    x = np.asarray(x, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    z = np.asarray(z, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)  # the parallel kernels take C-ordered arrays
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    z = np.ascontiguousarray(z, dtype=np.float64)
     if not (x.ndim == y.ndim == z.ndim == 1) or not (x.shape == y.shape == z.shape):
         raise InputError(f"x, y, z must be 1-D arrays of one length, got shapes {x.shape}, {y.shape}, "
                          f"{z.shape}")
@@ -224,7 +229,7 @@ def _fill_plan(known: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] |
     if not known.any():
         raise InputError("cannot fill a raster with no known cell; the ground filter found no ground")
     ri, ci = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
-    return ri, ci, np.argwhere(~known).astype(np.int64)
+    return ri, ci, np.ascontiguousarray(np.argwhere(~known), dtype=np.int64)
 
 
 def _fill_apply(values: np.ndarray, plan, iterations: int) -> np.ndarray:
@@ -280,7 +285,7 @@ def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,
     out = np.array(filled, dtype=np.float64)
     plan = _biharmonic_plan(np.asarray(known, dtype=bool), reach, origin, shift)
     if plan is not None:
-        thin_plate_blocks(out, *plan)
+        thin_plate_blocks(out, *plan, numba.get_num_threads())
     return out
 
 
@@ -340,7 +345,7 @@ class _FillCache:
             hit = self._biharmonic[key] = (known, _biharmonic_plan(known, reach, origin, shift))
         out = np.array(filled, dtype=np.float64)
         if hit[1] is not None:
-            thin_plate_blocks(out, *hit[1])
+            thin_plate_blocks(out, *hit[1], numba.get_num_threads())
         return out
 
 
@@ -417,14 +422,21 @@ def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None)
 
 
 # ---------------------------------------------------------------------------------------------- smrf
-def _low_outliers(idx: np.ndarray, zmin: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConfig
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def _point_blocks(idx: np.ndarray, grid: Grid) -> np.ndarray:
+    """Runs of points that share no cell of ``grid`` (one per numba thread for points sorted by cell, as
+    ``aerialmap classify`` passes them; fewer, down to one, otherwise): the per-point passes that sum or
+    take minima per cell run them in parallel with each cell's arithmetic in the serial order."""
+    return cell_blocks(idx, int(grid.size), int(grid.cols), int(numba.get_num_threads()), MIN_BLOCK_POINTS)
+
+
+def _low_outliers(idx: np.ndarray, zmin: np.ndarray, z: np.ndarray, grid: Grid, config: GroundConfig,
+                  blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per point: far below the third-lowest cell minimum of its window (empty cells do not count).
 
     ``zmin`` is the cell minimum over all points. Returns ``(outlier, zmin)``, the second the cell minimum
     over the points that are not outliers. Two rounds; each is one compiled pass over the points that
     flags the outliers and takes the minima of the others (no point-sized temporaries: they cost page
-    faults).
+    faults); ``blocks`` are the runs of points that share no cell (:func:`_point_blocks`).
     """
     outlier = np.zeros(z.size, dtype=bool)
     win = 2 * _cells(config.low_outlier_window_m / 2, grid.cell_size) + 1
@@ -437,7 +449,8 @@ def _low_outliers(idx: np.ndarray, zmin: np.ndarray, z: np.ndarray, grid: Grid, 
         if not bad.any():
             break
         ref = np.where(bad, third, -np.inf).ravel()
-        n_new, zmin_kept = flag_below_minimum(idx, z, ref, float(config.low_outlier_m), outlier, grid.size)
+        n_new, zmin_kept = flag_below_minimum(idx, z, ref, float(config.low_outlier_m), outlier, grid.size,
+                                                blocks)
         if n_new == 0:
             break
         zmin = zmin_kept
@@ -453,11 +466,12 @@ def _object_cells(zfill: np.ndarray, config: GroundConfig, cell: float) -> np.nd
     """
     n_win = _cells(config.max_window_m, cell)
     thresholds = np.array([config.slope * (r * cell) + config.opening_offset_m for r in range(1, n_win + 1)])
-    return opening_objects(np.ascontiguousarray(zfill, dtype=np.float64), thresholds)
+    return opening_objects(np.ascontiguousarray(zfill, dtype=np.float64), thresholds, numba.get_num_threads())
 
 
 def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, grid: Grid,
-            config: GroundConfig, *, want_ground: bool = True) -> tuple[np.ndarray, np.ndarray]:
+            config: GroundConfig, blocks: np.ndarray, *, want_ground: bool = True
+            ) -> tuple[np.ndarray, np.ndarray]:
     """Classify points against the surface, rebuild the surface from the ground points, repeat.
 
     A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
@@ -485,7 +499,7 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + (1.0 + below) * float(tol.max()))
         ground = np.zeros(z.size if want_ground and final else 0, dtype=bool)
         sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below,
-                                 margin, idx_exact, ground)
+                                 margin, idx_exact, ground, blocks)
         cnt = sums[:, 0]
         if not cnt.any():
             return np.zeros(z.size if want_ground else 0, dtype=bool), surface
@@ -507,7 +521,8 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bo
     c = config.cell_size_m
     grid = _raster_grid(x, y, c, extent)
     idx = _flat_index(grid, x, y)
-    outlier, zmin = _low_outliers(idx, cell_minimum_of(idx, z, grid.size), z, grid, config)
+    blocks = _point_blocks(idx, grid)
+    outlier, zmin = _low_outliers(idx, cell_minimum_of(idx, z, grid.size, blocks), z, grid, config, blocks)
     keep = ~outlier
     occupied = np.isfinite(zmin)
     if not occupied.any():
@@ -518,7 +533,7 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bo
     if not ground_cells.any():
         ground_cells = occupied
     surface = fill_gaps(zmin, ground_cells, iterations=config.relax_iterations)
-    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config, want_ground=want_ground)
+    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config, blocks, want_ground=want_ground)
     return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=outlier)
 
 
