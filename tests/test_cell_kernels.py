@@ -279,19 +279,6 @@ def _nm(values, voter, half, include_centre, lo=0, hi=None):
     return out
 
 
-def test_neighbour_mean_hand_computed():
-    values = np.arange(9, dtype=np.float32).reshape(3, 3, 1)
-    voter = np.zeros((3, 3), bool)
-    voter[0, 0] = True
-    out = _nm(values, voter, 1, False)[..., 0]
-    # the corner's neighbours get its 0; the corner itself (no other voter) and cells out of its reach keep theirs
-    assert out.tolist() == [[0, 0, 2], [0, 0, 5], [6, 7, 8]]
-    voter[1, 1] = True
-    out = _nm(values, voter, 1, False)[..., 0]
-    assert out[1, 1] == 0 and out[0, 0] == 4 and out[0, 1] == 2 and out[2, 2] == 4
-    assert _nm(values, voter, 1, True)[1, 1, 0] == 2  # centre included: mean of 0 and 4
-
-
 @SETTINGS
 @given(seed=st.integers(0, 2**31), rows=st.integers(1, 8), cols=st.integers(1, 8), k=st.integers(1, 3),
        half=st.integers(1, 2), include_centre=st.booleans(), share=st.sampled_from([0.1, 0.5, 1.0]))

@@ -8,6 +8,7 @@ the same bits. Widths above the 128-column block size are drawn so that several 
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -85,16 +86,18 @@ def _nm(values, voter, half, include_centre, lo=0, hi=None, kernel=neighbour_mea
     return out
 
 
-def test_neighbour_mean_hand_computed():
+@pytest.mark.parametrize("kernel", [neighbour_mean, old.neighbour_mean], ids=["vectorised", "reference"])
+def test_neighbour_mean_hand_computed(kernel):
     values = np.arange(9, dtype=np.float32).reshape(3, 3, 1)
     voter = np.zeros((3, 3), bool)
     voter[0, 0] = True
-    out = _nm(values, voter, 1, False)[..., 0]
+    out = _nm(values, voter, 1, False, kernel=kernel)[..., 0]
+    # the corner's neighbours get its 0; the corner itself (no other voter) and cells out of its reach keep theirs
     assert out.tolist() == [[0, 0, 2], [0, 0, 5], [6, 7, 8]]
     voter[1, 1] = True
-    out = _nm(values, voter, 1, False)[..., 0]
+    out = _nm(values, voter, 1, False, kernel=kernel)[..., 0]
     assert out[1, 1] == 0 and out[0, 0] == 4 and out[0, 1] == 2 and out[2, 2] == 4
-    assert _nm(values, voter, 1, True)[1, 1, 0] == 2
+    assert _nm(values, voter, 1, True, kernel=kernel)[1, 1, 0] == 2  # centre included: mean of 0 and 4
 
 
 @SETTINGS
