@@ -8,7 +8,7 @@ sum, so the features do not depend on the neighbourhood's size or the survey's d
   neighbour search. Sums are taken about each cell's own reference point and moved exactly to the window's
   centre, so they stay well conditioned and do not depend on the grid's origin.
 * ``radius`` (default): per-point covariance of the points within a 3-D radius, averaged per cell, as in
-  the paper; a compiled (numba) search over the points of the neighbouring cells, in parallel over cells.
+  the paper; a compiled (numba) search over the points of the neighbouring cells, in parallel over blocks of rows.
 * ``open3d``: the same through open3d's KD-tree (the reference implementation; slower).
 """
 
