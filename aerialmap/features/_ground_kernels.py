@@ -164,16 +164,20 @@ def third_lowest(zmin: np.ndarray, half: int) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _bilinear_at(raster: np.ndarray, fr: float, fc: float) -> float:
-    rows, cols = raster.shape
+def _corners(rows: int, cols: int, fr: float, fc: float):
+    """The four cells around fractional position ``(fr, fc)`` (clamped to the raster) and the fractions
+    within them: ``(r0, c0, r1, c1, tr, tc)``."""
     fr = min(max(fr, 0.0), rows - 1.0)
     fc = min(max(fc, 0.0), cols - 1.0)
     r0 = min(int(fr), max(rows - 2, 0))
     c0 = min(int(fc), max(cols - 2, 0))
-    r1 = min(r0 + 1, rows - 1)
-    c1 = min(c0 + 1, cols - 1)
-    tr = fr - r0
-    tc = fc - c0
+    return r0, c0, min(r0 + 1, rows - 1), min(c0 + 1, cols - 1), fr - r0, fc - c0
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear_at(raster: np.ndarray, fr: float, fc: float) -> float:
+    rows, cols = raster.shape
+    r0, c0, r1, c1, tr, tc = _corners(rows, cols, fr, fc)
     top = raster[r0, c0] + (raster[r0, c1] - raster[r0, c0]) * tc
     bot = raster[r1, c0] + (raster[r1, c1] - raster[r1, c0]) * tc
     return top + (bot - top) * tr
@@ -371,14 +375,7 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
                 elif lo_d > tmax + margin or hi_d < -below * tmax - margin:
                     sure = True
             if not sure:
-                fr = min(max(fr_raw, 0.0), rows - 1.0)
-                fc = min(max(fc_raw, 0.0), cols - 1.0)
-                r0 = min(int(fr), max(rows - 2, 0))
-                c0 = min(int(fc), max(cols - 2, 0))
-                r1 = min(r0 + 1, rows - 1)
-                c1 = min(c0 + 1, cols - 1)
-                tr = fr - r0
-                tc = fc - c0
+                r0, c0, r1, c1, tr, tc = _corners(rows, cols, fr_raw, fc_raw)
                 w00 = (1.0 - tr) * (1.0 - tc)
                 w01 = (1.0 - tr) * tc
                 w10 = tr * (1.0 - tc)
