@@ -12,6 +12,7 @@ import pytest
 import rasterio
 from affine import Affine
 
+import aerialmap.io.raster as raster_module
 from aerialmap.grid import Grid
 from aerialmap.io.raster import (
     CLASS_NODATA,
@@ -23,6 +24,7 @@ from aerialmap.io.raster import (
     write_class_raster,
     write_cost_raster,
     write_probability_raster,
+    write_raster,
 )
 
 NAMES = ["road", "grass", "tree", "building"]
@@ -85,6 +87,62 @@ def test_rasters_are_cloud_optimised(class_tif):
         # nearest-neighbour overviews of classes keep class codes (no averaged, meaningless codes)
         ov = src.read(1, out_shape=(src.height // 8, src.width // 8))
         assert set(np.unique(ov)) <= {0, 1, 2, 3, CLASS_NODATA}
+
+
+@pytest.mark.parametrize("shape", [(200, 300), (511, 511), (600, 600), (1100, 1030), (2288, 2288)])
+def test_overview_levels_are_those_of_gdals_cog_driver(tmp_path, shape):
+    from rasterio.transform import from_origin
+
+    path = tmp_path / "cog.tif"
+    with rasterio.open(path, "w", driver="COG", height=shape[0], width=shape[1], count=1, dtype="uint8",
+                       crs=CRS, transform=from_origin(500_000, 6_000_000, 1, 1), blocksize=256) as dst:
+        dst.write(np.zeros((1,) + shape, np.uint8))
+    with rasterio.open(path) as src:
+        assert raster_module.overview_factors(shape, 256) == src.overviews(1)
+
+
+@pytest.mark.parametrize("dtype, resampling", [("uint8", "nearest"), ("float32", "average")])
+def test_staged_and_direct_cog_writers_agree(tmp_path, monkeypatch, big_grid, dtype, resampling):
+    """Rasters staged in memory (the usual path) and written by the COG driver directly (very large ones)
+    give the same file contents: pixels, overviews, nodata, colour table, tags and layout."""
+    rng = np.random.default_rng(3)
+    r, c = np.indices(big_grid.shape)
+    # classes at random; elevations smooth as terrain (averaged overviews of noise depend on the footprints)
+    data = rng.integers(0, 4, big_grid.shape) if dtype == "uint8" else 100 + 0.01 * c + 2 * np.sin(r / 50)
+    data = data.astype(dtype)
+    nodata = 255 if dtype == "uint8" else -9999.0
+    data[:40, :70] = nodata
+    kw = dict(nodata=nodata, resampling=resampling, tags={"k": "v"}, description="d",
+              colormap={0: "#ff0000", 1: "#00ff00"} if dtype == "uint8" else None)
+    staged = write_raster(tmp_path / "staged.tif", data, big_grid, **kw)
+    monkeypatch.setattr(raster_module, "_STAGED_MAX_BYTES", 0)
+    direct = write_raster(tmp_path / "direct.tif", data, big_grid, **kw)
+    with rasterio.open(staged) as a, rasterio.open(direct) as b:
+        assert a.tags(ns="IMAGE_STRUCTURE") == b.tags(ns="IMAGE_STRUCTURE")
+        assert a.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        assert a.profile == b.profile and a.tags() == b.tags() and a.descriptions == b.descriptions
+        assert a.overviews(1) == b.overviews(1) == [2, 4, 8]
+        if dtype == "uint8":
+            assert a.colormap(1) == b.colormap(1)
+        np.testing.assert_array_equal(a.read(1), data)
+        np.testing.assert_array_equal(b.read(1), data)
+        for f in a.overviews(1):
+            shape = (-(-a.height // f), -(-a.width // f))
+            ova, ovb = a.read(1, out_shape=shape), b.read(1, out_shape=shape)
+            if resampling == "average":  # the block means of the terrain, nodata left out
+                # (where the sides do not halve evenly, the two place the footprints a little differently)
+                for ov in (ova, ovb):
+                    seen = ov[ov != nodata]
+                    assert seen.min() >= data[data != nodata].min() and seen.max() <= data.max()
+                if f == 2:  # the sides halve evenly: each overview cell is the mean of its 2 x 2 block
+                    blocks = data.reshape(shape[0], 2, shape[1], 2)
+                    inside = (blocks != nodata).all(axis=(1, 3))
+                    for ov in (ova, ovb):
+                        np.testing.assert_allclose(ov[inside], blocks.mean(axis=(1, 3))[inside], rtol=1e-6)
+                        assert (ov[~(blocks != nodata).any(axis=(1, 3))] == nodata).all()
+            else:  # nearest: the two may pick another cell of a footprint where the sides do not halve evenly
+                assert set(np.unique(ova)) <= {0, 1, 2, 3, 255}
+                assert (ova == ovb).mean() > 0.95
 
 
 def test_cost_raster_on_disk_conventions(tmp_path, big_grid):
