@@ -12,7 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from aerialmap.features._cell_kernels import (
+    _hsv,
     cell_channels,
+    hsv_points,
     log1p_table,
     neighbour_mean,
     window_features,
@@ -95,6 +97,27 @@ def test_cell_channels_colour_equals_rgb_to_hsv_features():
     cell_channels(start, 0, 2, 3, hag, BANDS, rgb * np.uint16(257), 65535.0, intensity, ret_num, n_ret, out16,
                   0, 6, 10, 11, log1p_table())
     np.testing.assert_allclose(out16[..., 6:10], out.reshape(2, 3, 13)[..., 6:10], atol=1e-6)
+
+
+def _scalar_hsv(rgb: np.ndarray, inv: float) -> np.ndarray:
+    return np.array([_hsv.py_func(float(r) * inv, float(g) * inv, float(b) * inv) for r, g, b in rgb]).T
+
+
+def test_vectorised_hsv_equals_the_scalar_one_bit_for_bit():
+    """The branch-free colour conversion of every point equals :func:`_hsv` (the per-cell definition), on
+    greys, black, ties between channels, every sector and random 8- and 16-bit colours."""
+    rng = np.random.default_rng(11)
+    v = [0, 1, 2, 127, 128, 254, 255]
+    edge = np.array([(r, g, b) for r in v for g in v for b in v], dtype=np.uint16)  # ties, greys, sectors
+    cases = [(edge, 1 / 255.0), (rng.integers(0, 256, (20_000, 3)).astype(np.uint16), 1 / 255.0),
+             (rng.integers(0, 65536, (20_000, 3)).astype(np.uint16), 1 / 65535.0),
+             (edge * np.uint16(257), 1 / 65535.0)]
+    for rgb, inv in cases:
+        a, b = 3, len(rgb) - 2  # a slice of the points, as cell_channels asks for one row's points
+        out = np.empty((4, b - a))
+        hsv_points(rgb, a, b, inv, out)
+        want = _scalar_hsv(rgb[a:b], inv)
+        assert np.array_equal(out.view(np.uint64), want.view(np.uint64))
 
 
 def test_cell_channels_row_range_and_absent_groups():

@@ -21,6 +21,8 @@ _COLS = 128  # columns per task of window_project (its working set stays in the 
 
 _SECTOR_SIN = (0.0, math.sqrt(3.0) / 2.0, math.sqrt(3.0) / 2.0, 0.0, -math.sqrt(3.0) / 2.0, -math.sqrt(3.0) / 2.0)
 _SECTOR_COS = (1.0, 0.5, -0.5, -1.0, -0.5, 0.5)
+_S0, _S1, _S2, _S3, _S4, _S5 = _SECTOR_SIN
+_K0, _K1, _K2, _K3, _K4, _K5 = _SECTOR_COS
 
 
 @nb.njit(cache=True, inline="always")
@@ -53,6 +55,64 @@ def _hsv(r, g, b):
     return sk * ct + ck * st, ck * ct - sk * st, sat, mx
 
 
+_PI_3 = math.pi / 3.0
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def hsv_points(rgb, a, b, inv_scale, out):
+    """:func:`_hsv` of points ``a .. b - 1`` of ``rgb`` (n, 3) scaled by ``inv_scale``, bit for bit, into
+    ``out`` (4, >= b - a): hue sine, hue cosine, saturation, value.
+
+    The same arithmetic without branches: every case is computed and the right one selected, so the loop
+    compiles to vector instructions (the branches of :func:`_hsv` cost most of the cell channels' time).
+    For red as the maximum, ``q % 6`` with ``q`` in [-1, 1] is ``q + 6`` for ``q < 0`` and ``q + 0`` otherwise
+    (``+0`` where ``q`` is ``-0``, as Python's modulo gives).
+    """
+    o0 = out[0]
+    o1 = out[1]
+    o2 = out[2]
+    o3 = out[3]
+    n = b - a
+    # the scaled channels first, contiguous (loads of an (n, 3) array's columns do not vectorise)
+    for j in range(n):
+        o0[j] = rgb[a + j, 0] * inv_scale
+        o1[j] = rgb[a + j, 1] * inv_scale
+        o2[j] = rgb[a + j, 2] * inv_scale
+    for j in range(n):
+        r = o0[j]
+        g = o1[j]
+        bl = o2[j]
+        mx = r if r >= g else g
+        mx = mx if mx >= bl else bl
+        mn = r if r <= g else g
+        mn = mn if mn <= bl else bl
+        delta = mx - mn
+        sat = delta / (mx if mx > 0 else 1.0)
+        sat = sat if mx > 0 else 0.0
+        grey = delta <= 0
+        is_r = mx == r
+        is_g = (mx != r) & (mx == g)
+        num = g - bl if is_r else (bl - r if is_g else r - g)
+        q = num / (1.0 if grey else delta)
+        off = (6.0 if q < 0 else 0.0) if is_r else (2.0 if is_g else 4.0)
+        h = q + off
+        k = min(np.floor(h), 5.0)  # h >= 0: the integer part, as a float (int conversions do not vectorise)
+        t = (h - k) * _PI_3
+        t2 = t * t
+        st = t * (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0 * (
+            1.0 - t2 / 156.0 * (1.0 - t2 / 210.0 * (1.0 - t2 / 272.0))))))))
+        ct = 1.0 - t2 / 2.0 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (
+            1.0 - t2 / 132.0 * (1.0 - t2 / 182.0 * (1.0 - t2 / 240.0 * (1.0 - t2 / 306.0))))))))
+        sk = _S0 if k < 0.5 else (_S1 if k < 1.5 else (_S2 if k < 2.5 else (
+            _S3 if k < 3.5 else (_S4 if k < 4.5 else _S5))))
+        ck = _K0 if k < 0.5 else (_K1 if k < 1.5 else (_K2 if k < 2.5 else (
+            _K3 if k < 3.5 else (_K4 if k < 4.5 else _K5))))
+        o0[j] = 0.0 if grey else sk * ct + ck * st
+        o1[j] = 0.0 if grey else ck * ct - sk * st
+        o2[j] = sat
+        o3[j] = mx
+
+
 @nb.njit(parallel=True, cache=True, nogil=True)
 def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, intensity, ret_num, n_ret,
                   out, o_height, o_color, o_intensity, o_returns, log_lut):
@@ -69,6 +129,13 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
     inv_scale = 1.0 / rgb_scale
     for rr in nb.prange(row_hi - row_lo):
         row = row_lo + rr
+        # the colour features of the row's points in one vectorised pass (the row's points are contiguous)
+        p0 = start[row * cols]
+        if o_color >= 0:
+            hsv = np.empty((4, start[(row + 1) * cols] - p0))
+            hsv_points(rgb, p0, start[(row + 1) * cols], inv_scale, hsv)
+        else:
+            hsv = np.empty((4, 0))
         for c in range(cols):
             cell = row * cols + c
             a, b = start[cell], start[cell + 1]
@@ -117,12 +184,11 @@ def cell_channels(start, row_lo, row_hi, cols, hag, bands, rgb, rgb_scale, inten
                 s1 = 0.0
                 s2 = 0.0
                 s3 = 0.0
-                for i in range(a, b):
-                    h0, h1, h2, h3 = _hsv(rgb[i, 0] * inv_scale, rgb[i, 1] * inv_scale, rgb[i, 2] * inv_scale)
-                    s0 += h0
-                    s1 += h1
-                    s2 += h2
-                    s3 += h3
+                for i in range(a - p0, b - p0):
+                    s0 += hsv[0, i]
+                    s1 += hsv[1, i]
+                    s2 += hsv[2, i]
+                    s3 += hsv[3, i]
                 out[rr, c, o_color] = s0 * inv
                 out[rr, c, o_color + 1] = s1 * inv
                 out[rr, c, o_color + 2] = s2 * inv
