@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerialmap.classify._chain_kernels import _COLS, exp_inplace, mlp_head, neighbour_mean
+from aerialmap.classify._chain_kernels import _COLS, classes_and_nan, exp_inplace, mlp_head, neighbour_mean
 from aerialmap.features import _cell_kernels as old
 
 SETTINGS = settings(max_examples=30, deadline=None)
@@ -190,3 +190,22 @@ def test_mlp_head_equals_old_kernel_on_a_large_grid():
     differ = np.argmax(new, axis=2) != np.argmax(ref, axis=2)
     top = np.sort(ref, axis=2)
     assert np.all(top[differ][:, -1] == top[differ][:, -2])
+
+
+# ---------------------------------------------------------------------------------------------- classes
+@SETTINGS
+@given(seed=st.integers(0, 2**31), rows=st.integers(1, 9), cols=st.integers(1, 40), k=st.integers(1, 6),
+       share=st.sampled_from([0.0, 0.5, 1.0]), in_place=st.booleans())
+def test_classes_and_nan_equal_numpy_argmax_and_masks(seed, rows, cols, k, share, in_place):
+    rng = np.random.default_rng(seed)
+    probs = rng.integers(0, 4, (rows, cols, k)).astype(np.float32) / 4  # many ties: the first maximum wins
+    valid = rng.random((rows, cols)) < share
+    want_cls = np.argmax(probs, axis=2).astype(np.int16)
+    want_cls[~valid] = -1
+    want = probs.copy()
+    want[~valid] = np.nan
+    cls = np.full((rows, cols), 99, dtype=np.int16)
+    out = probs if in_place else np.empty_like(probs)
+    classes_and_nan(probs, valid, cls, out)
+    assert np.array_equal(cls, want_cls)
+    assert np.array_equal(out, want, equal_nan=True)

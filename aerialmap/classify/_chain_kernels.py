@@ -293,3 +293,35 @@ def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
                 for i in range(nc):
                     oj[i] = dst[i] if vr[i] else 0.0
     return
+
+
+# ---------------------------------------------------------------------------------------------- classes
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def classes_and_nan(probs, valid, classes, out):
+    """Most likely class of every valid cell into ``classes`` (int16; -1 elsewhere), and ``out`` = ``probs``
+    with NaN for invalid cells (``out`` may be ``probs`` itself).
+
+    The class is ``np.argmax`` of the cell's probabilities (the first of equal maxima); one parallel pass
+    instead of numpy's serial argmax over a short last axis and two masked assignments.
+    """
+    rows, cols, k = probs.shape
+    nan = np.float32(np.nan)
+    for r in nb.prange(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                best = 0
+                top = probs[r, c, 0]
+                for j in range(1, k):
+                    v = probs[r, c, j]
+                    if v > top:
+                        top = v
+                        best = j
+                classes[r, c] = best
+                for j in range(k):
+                    out[r, c, j] = probs[r, c, j]
+            else:
+                classes[r, c] = -1
+                for j in range(k):
+                    out[r, c, j] = nan

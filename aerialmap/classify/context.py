@@ -320,7 +320,7 @@ def run_chain_projected(model: CellModel, proj: np.ndarray, valid: np.ndarray, v
 
 def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid, voter, all_iterations: bool):
     """The chain for one-hidden-layer networks, in a compiled kernel (no per-chunk framework calls)."""
-    from ._chain_kernels import mlp_head
+    from ._chain_kernels import classes_and_nan, mlp_head
     from ._chain_kernels import neighbour_mean as nm_kernel
 
     if not isinstance(pieces, list):
@@ -348,10 +348,9 @@ def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid,
                      probs[lo:hi])
         offset += st.b.size
         if all_iterations or it == len(stages) - 1:
-            cls = np.argmax(probs, axis=2).astype(np.int16)
-            cls[~valid] = -1
-            out = probs.copy() if all_iterations and it < len(stages) - 1 else probs
-            out[~valid] = np.nan
+            cls = np.empty((rows, cols), dtype=np.int16)
+            out = np.empty_like(probs) if all_iterations and it < len(stages) - 1 else probs
+            classes_and_nan(probs, valid, cls, out)
             results.append((cls, out))
     return results if all_iterations else results[-1]
 
