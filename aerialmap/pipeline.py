@@ -286,6 +286,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         pieces.append((lo, piece))
         if fused:
             # window features, scaling and first layers in one pass: H numbers per cell are written
+            # (the kernel also clears ``valid`` where a projection is not finite)
             window_project(raw, fc.window // 2, float(fc.min_valid), lo - lo2, hi - lo2, len(names) > 2 * raw.shape[2],
                            take, scale, shift, w, b, piece, valid[lo:hi])
         else:
@@ -293,7 +294,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
             flat = values.reshape(-1, values.shape[2])
             project_features(model, flat if identity else flat[:, take], stages=stages,
                              out=piece.reshape(-1, width))
-        valid[lo:hi] &= np.isfinite(piece).all(axis=2)
+            valid[lo:hi] &= np.isfinite(piece).all(axis=2)
         if progress and n_strips > 1 and (i + 1) % max(1, n_strips // 10) == 0:
             progress(f"features of strip {i + 1}/{n_strips}")
     del raw_buf, val_buf, raw

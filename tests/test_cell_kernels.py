@@ -229,6 +229,32 @@ def test_window_project_equals_features_then_affine(seed, rows, cols, nf, half, 
     assert np.array_equal(_bits(strip), _bits(out[lo:hi])) and np.array_equal(valid, ok)
 
 
+def test_window_project_marks_non_finite_projections_invalid():
+    """An infinite input value makes the projections of the cells whose window holds it non-finite: those
+    cells come out invalid with NaN, the others as without it."""
+    rows, cols, nf, half = 9, 9, 2, 1
+    raw = _raster(5, rows, cols, nf, 0.0)
+    take = np.arange(2 * nf, dtype=np.int64)
+    scale, shift = np.full(take.size, 0.5), np.zeros(take.size)
+    w, b = np.ones((take.size, 2)), np.zeros(2)
+
+    def project(r):
+        out = np.empty((rows, cols, 2), dtype=np.float32)
+        valid = np.empty((rows, cols), dtype=np.bool_)
+        window_project(r, half, 1.0, 0, rows, False, take, scale, shift, w, b, out, valid)
+        return out, valid
+
+    clean, clean_valid = project(raw)
+    assert clean_valid.all()
+    raw[4, 4, 1] = np.inf  # its windows' mean is inf and std NaN: clipped mean 1, NaN std
+    out, valid = project(raw)
+    reached = np.zeros((rows, cols), bool)
+    reached[3:6, 3:6] = True
+    assert np.array_equal(valid, ~reached)
+    assert np.isnan(out[reached]).all()
+    assert np.array_equal(_bits(out[~reached]), _bits(clean[~reached]))
+
+
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 2**31), cols=st.integers(120, 400), shift=st.integers(1, 200),
        half=st.integers(1, 2), hole=st.sampled_from([0.0, 0.3]))

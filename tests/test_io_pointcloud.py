@@ -29,6 +29,17 @@ def test_every_point_format_round_trips(tmp_path, fmt, suffix):
     las.x, las.y, las.z = c.x, c.y, c.z
     las.intensity = c.intensity
     las.classification = c.classification
+    # return numbers share a byte with each other and with flags (and, before format 6, classes with flags):
+    # random values everywhere so that any wrong bit mask shows
+    rng = np.random.default_rng(fmt)
+    top = 7 if fmt < 6 else 15
+    n_ret = rng.integers(1, top + 1, len(c.x)).astype(np.uint8)
+    las.number_of_returns = n_ret
+    las.return_number = (rng.integers(0, 2**16, len(c.x)) % n_ret + 1).astype(np.uint8)
+    las.scan_direction_flag = rng.integers(0, 2, len(c.x)).astype(bool)
+    las.edge_of_flight_line = rng.integers(0, 2, len(c.x)).astype(bool)
+    las.synthetic = rng.integers(0, 2, len(c.x)).astype(bool)
+    las.withheld = rng.integers(0, 2, len(c.x)).astype(bool)
     has_rgb = "red" in las.point_format.dimension_names
     if has_rgb:
         las.red, las.green, las.blue = c.rgb.T
@@ -41,6 +52,9 @@ def test_every_point_format_round_trips(tmp_path, fmt, suffix):
     assert np.allclose(got.x, c.x) and np.allclose(got.y, c.y) and np.allclose(got.z, c.z)
     assert np.array_equal(got.intensity, c.intensity)
     assert np.array_equal(got.classification, c.classification)
+    assert np.array_equal(got.number_of_returns, n_ret)
+    assert np.array_equal(got.return_number, np.asarray(las.return_number))
+    assert (got.return_number >= 1).all() and (got.return_number <= n_ret).all()
     assert (got.rgb is not None) == has_rgb
     if has_rgb:
         assert np.array_equal(got.rgb, c.rgb)
@@ -49,6 +63,8 @@ def test_every_point_format_round_trips(tmp_path, fmt, suffix):
     assert lean.classification is None
     assert np.array_equal(lean.x, got.x) and np.array_equal(lean.z, got.z)
     assert np.array_equal(lean.intensity, got.intensity)
+    assert np.array_equal(lean.return_number, got.return_number)
+    assert np.array_equal(lean.number_of_returns, got.number_of_returns)
     assert (lean.rgb is None) == (got.rgb is None)
 
 

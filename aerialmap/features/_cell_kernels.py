@@ -425,7 +425,8 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
     ``q < F``, the std of channel ``q - F`` for ``q < 2F``, the cell value of channel ``q - 2F`` when
     ``with_cell``). Model feature ``j`` is feature ``take[j]``, scaled as ``clip(v * scale[j] + shift[j],
     -1, 1)``; ``out`` (row_hi - row_lo, cols, H) receives ``x @ w + b`` per cell, so only H numbers per cell
-    are written instead of every feature. Invalid cells (see :func:`window_features`) get NaN.
+    are written instead of every feature. Invalid cells (see :func:`window_features`), and cells whose
+    projections are not all finite (non-finite input values), get NaN and ``valid`` False.
 
     The window statistics are those of :func:`window_features` bit for bit: every sum adds the same terms
     in the same order (absent values and the zero padding beyond the grid's edge add exact zeros). The
@@ -489,6 +490,9 @@ def window_project(raw, half, min_valid, row_lo, row_hi, with_cell, take, scale,
         acc = np.dot(wt, xs)
         for c in range(nc):
             good = n_ok[c] >= min_valid
+            for u in range(n_out):
+                v = np.float32(acc[u, c] + b[u])
+                good = good and math.isfinite(v)
             valid[rr, c0 + c] = good
             for u in range(n_out):
                 out[rr, c0 + c, u] = acc[u, c] + b[u] if good else NAN32

@@ -18,3 +18,11 @@ def copy_into(src, out):
     """``out[:] = src`` (``src`` may be a strided field; ``out`` a column of a 2-D array)."""
     for i in nb.prange(src.shape[0]):
         out[i] = src[i]
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def bits_into(src, mask, shift, out):
+    """``out[:] = (src & mask) >> shift``: a bit field of the records (e.g. the return number) on every
+    core (laspy's extraction runs serially with temporaries)."""
+    for i in nb.prange(src.shape[0]):
+        out[i] = (src[i] & mask) >> shift

@@ -274,7 +274,9 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
 def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
     """All points of a file into arrays allocated once from the header's count (no concatenation copy),
     filled straight from the decoded records (coordinates scaled in place)."""
-    from ._read_kernels import copy_into, scale_into
+    from laspy.point.dims import COMPOSED_FIELDS
+
+    from ._read_kernels import bits_into, copy_into, scale_into
 
     override = normalise_crs(crs)
     reader = _open(p, classification)
@@ -287,6 +289,9 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
         total = int(h.point_count)
         scales, offsets = np.asarray(h.scales, dtype=np.float64), np.asarray(h.offsets, dtype=np.float64)
         has_rgb = {"red", "green", "blue"} <= dims
+        # values packed in a byte with others (return numbers; classes of formats 0-5): (record field, mask)
+        bit_fields = {sub.name: (field, sub.mask) for field, subs in COMPOSED_FIELDS.get(h.point_format.id, {}).items()
+                      for sub in subs}
         cloud = PointCloud(
             x=np.empty(total), y=np.empty(total), z=np.empty(total),
             intensity=np.empty(total, dtype=np.uint16) if "intensity" in dims else None,
@@ -313,7 +318,11 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
                 for name in ("return_number", "number_of_returns", "classification"):
                     out = getattr(cloud, name)
                     if out is not None:
-                        out[n:n + m] = np.asarray(getattr(pts, name))
+                        field, mask = bit_fields.get(name, (name, 0))
+                        if mask:
+                            bits_into(rec[field], mask, (mask & -mask).bit_length() - 1, out[n:n + m])
+                        else:
+                            copy_into(rec[field], out[n:n + m])
                 n += m
                 del pts, rec
         except _READ_ERRORS as err:

@@ -145,8 +145,9 @@ def write_class_raster(path, classes: np.ndarray, grid: Grid, class_names: list[
     """Write class indices (``-1`` or ``CLASS_NODATA`` for unknown) as a styled uint8 GeoTIFF."""
     if len(class_names) >= CLASS_NODATA:
         raise InputError(f"at most {CLASS_NODATA - 1} classes fit a uint8 class raster")
-    out = np.asarray(classes).astype(np.int64)
-    out = np.where((out < 0) | (out >= len(class_names)), CLASS_NODATA, out).astype(np.uint8)
+    c = np.asarray(classes)
+    out = c.astype(np.uint8)
+    out[(c < 0) | (c >= len(class_names))] = CLASS_NODATA
     cmap = {CLASS_NODATA: (0, 0, 0, 0)}
     if colors:
         cmap.update({i: c for i, c in enumerate(colors)})
