@@ -271,12 +271,17 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
             raise _open_error(p, err) from None
 
 
+_NO_U8 = np.zeros(0, dtype=np.uint8)  # placeholders of fields a file lacks (fill_records skips them)
+_NO_U16 = np.zeros(0, dtype=np.uint16)
+_NO_RGB = np.zeros((0, 3), dtype=np.uint16)
+
+
 def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
     """All points of a file into arrays allocated once from the header's count (no concatenation copy),
     filled straight from the decoded records (coordinates scaled in place)."""
     from laspy.point.dims import COMPOSED_FIELDS
 
-    from ._read_kernels import bits_into, copy_into, scale_into
+    from ._read_kernels import fill_records
 
     override = normalise_crs(crs)
     reader = _open(p, classification)
@@ -308,21 +313,19 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
                     raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
                                           f"header is corrupt (re-export the file)")
                 rec = pts.array
-                for j, (name, out) in enumerate((("X", cloud.x), ("Y", cloud.y), ("Z", cloud.z))):
-                    scale_into(rec[name], scales[j], offsets[j], out[n:n + m])
-                if cloud.intensity is not None:
-                    copy_into(rec["intensity"], cloud.intensity[n:n + m])
-                if cloud.rgb is not None:
-                    for j, name in enumerate(("red", "green", "blue")):
-                        copy_into(rec[name], cloud.rgb[n:n + m, j])
+                sl = slice(n, n + m)
+                args = []
                 for name in ("return_number", "number_of_returns", "classification"):
                     out = getattr(cloud, name)
-                    if out is not None:
-                        field, mask = bit_fields.get(name, (name, 0))
-                        if mask:
-                            bits_into(rec[field], mask, (mask & -mask).bit_length() - 1, out[n:n + m])
-                        else:
-                            copy_into(rec[field], out[n:n + m])
+                    field, mask = bit_fields.get(name, (name, 0xFF))
+                    args += ([rec[field], mask, (mask & -mask).bit_length() - 1, out[sl]] if out is not None
+                             else [_NO_U8, 0, 0, _NO_U8])
+                fill_records(rec["X"], rec["Y"], rec["Z"], scales, offsets, cloud.x[sl], cloud.y[sl], cloud.z[sl],
+                             *((rec["intensity"], cloud.intensity[sl]) if cloud.intensity is not None
+                               else (_NO_U16, _NO_U16)),
+                             *((rec["red"], rec["green"], rec["blue"], cloud.rgb[sl]) if cloud.rgb is not None
+                               else (_NO_U16, _NO_U16, _NO_U16, _NO_RGB)),
+                             *args)
                 n += m
                 del pts, rec
         except _READ_ERRORS as err:
