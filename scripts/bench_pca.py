@@ -1,20 +1,25 @@
-"""Seconds and CPU seconds of the radius PCA kernel against the previous kernel, in one process.
+"""Seconds and CPU seconds of the radius PCA kernel against earlier kernels, in one process.
 
 Reads a LAS/LAZ file (default: the 10 M point synthetic tile of ``scripts/bench_pipeline.py``), sorts its
-points by 0.3 m cell as ``aerialmap classify`` does, then runs alternately the current
-``radius_features_rows`` and the kernel it replaced (a per-point scan with a branch per candidate and
-libm's acos/cos, copied below as the baseline) on the whole grid into pre-touched buffers, best of
-``--repeat`` runs. Prints wall and CPU seconds (all threads), the ratios, and the largest difference of the
-three features between the two (they may differ by rounding only).
+points by 0.3 m cell as ``aerialmap classify`` does, then runs in turn the current ``radius_features_rows``,
+the kernel the band scan replaced (a per-point scan with a branch per candidate and libm's acos/cos, copied
+below as the baseline) and, with ``--against REV`` (repeatable), the kernel module of a git revision
+(``aerialmap/features/_pca_kernels.py`` as committed there, e.g. ``HEAD``), on the whole grid into
+pre-touched buffers, best of ``--repeat`` runs. Prints wall and CPU seconds (all threads), the ratios of
+each kernel to the current one, and the largest difference of the three features from the current kernel
+(they may differ by rounding only; ``bit-equal`` says whether the float32 outputs are identical).
 
-Usage: ``python scripts/bench_pca.py [FILE ...] [--repeat 3] [--radius 0.6]``
+Usage: ``python scripts/bench_pca.py [FILE ...] [--repeat 3] [--radius 0.6] [--against HEAD] [--threads 1]``
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +32,23 @@ from aerialmap.grid import Grid
 from aerialmap.io.pointcloud import read_points
 
 DEFAULT = "out/bench/survey_10000000.laz"
+KERNEL_PATH = "aerialmap/features/_pca_kernels.py"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def kernel_at(rev: str, tmp: str):
+    """``radius_features_rows`` of the kernel module as committed at git revision ``rev``, imported from a copy
+    in ``tmp`` (registered in ``sys.modules`` first, so numba's cache of it loads)."""
+    src = subprocess.run(["git", "show", f"{rev}:{KERNEL_PATH}"], cwd=REPO, check=True, capture_output=True,
+                         text=True).stdout
+    name = "bench_pca_kernels_" + "".join(c if c.isalnum() else "_" for c in rev)
+    path = Path(tmp) / f"{name}.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod.radius_features_rows
 
 
 @nb.njit(parallel=True, nogil=True)
@@ -111,14 +133,14 @@ def baseline_radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols,
                 out[rr, col, o_pca + 2] = acc2 / used
 
 
-def bench_file(path: str, repeat: int, radius: float) -> dict:
-    """Best-of-``repeat`` seconds of both kernels on one file, their ratios and largest difference."""
+def bench_file(path: str, repeat: int, radius: float, against: dict) -> dict:
+    """Best-of-``repeat`` seconds of every kernel on one file and the largest difference from the current one."""
     cloud = read_points(path)
     cfg = FeatureConfig(pca_radius_m=radius)
     grid = Grid.from_points(cloud.x, cloud.y, cfg.cell_size, cloud.crs)
     sp = sort_points(cloud, grid, cfg, ("pca",), None, release=True)
     reach = int(np.ceil(radius / grid.cell_size))
-    kernels = {"baseline": baseline_radius_features_rows, "current": radius_features_rows}
+    kernels = {"current": radius_features_rows, "baseline": baseline_radius_features_rows, **against}
     outs = {k: np.zeros(grid.shape + (3,), dtype=np.float32) for k in kernels}  # touched before timing
     best = {k: (math.inf, math.inf) for k in kernels}
 
@@ -134,15 +156,18 @@ def bench_file(path: str, repeat: int, radius: float) -> dict:
             run(kernel, outs[name], 0, grid.rows)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             best[name] = (min(best[name][0], wall), min(best[name][1], cpu))
-    a, b = outs["baseline"], outs["current"]
-    same_nan = bool(np.array_equal(np.isnan(a), np.isnan(b)))
-    diff = float(np.nanmax(np.abs(a.astype(np.float64) - b))) if same_nan and (~np.isnan(a)).any() else math.nan
-    return {"file": Path(path).name, "points": len(sp.x), "cells": grid.size,
-            "baseline_s": best["baseline"][0], "baseline_cpu_s": best["baseline"][1],
-            "current_s": best["current"][0], "current_cpu_s": best["current"][1],
-            "ratio_s": best["baseline"][0] / best["current"][0],
-            "ratio_cpu": best["baseline"][1] / best["current"][1],
-            "same_nan": same_nan, "max_abs_diff": diff}
+    cur = outs["current"]
+    rows = []
+    for name in kernels:
+        a = outs[name]
+        same_nan = bool(np.array_equal(np.isnan(a), np.isnan(cur)))
+        diff = (float(np.nanmax(np.abs(a.astype(np.float64) - cur))) if same_nan and (~np.isnan(a)).any()
+                else math.nan)
+        rows.append({"kernel": name, "s": best[name][0], "cpu_s": best[name][1],
+                     "ratio_s": best[name][0] / best["current"][0], "ratio_cpu": best[name][1] / best["current"][1],
+                     "same_nan": same_nan, "max_abs_diff": diff,
+                     "bit_equal": bool(np.array_equal(a.view(np.uint32), cur.view(np.uint32)))})
+    return {"file": Path(path).name, "points": len(sp.x), "cells": grid.size, "kernels": rows}
 
 
 def main(argv=None) -> int:
@@ -150,21 +175,30 @@ def main(argv=None) -> int:
     ap.add_argument("files", nargs="*", default=[DEFAULT])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--radius", type=float, default=0.6)
+    ap.add_argument("--against", action="append", default=[], metavar="REV",
+                    help=f"also time {KERNEL_PATH} as committed at this git revision (repeatable)")
+    ap.add_argument("--threads", type=int, default=None, help="numba threads (at most NUMBA_NUM_THREADS)")
     a = ap.parse_args(argv)
-    print(f"numba threads: {nb.get_num_threads()}; best of {a.repeat}")
-    print("| file | points | baseline s (CPU s) | current s (CPU s) | ratio s | ratio CPU | M points/s | max diff |")
-    print("|---|---|---|---|---|---|---|---|")
-    worst = 0.0
-    for f in a.files:
-        r = bench_file(f, a.repeat, a.radius)
-        print(f"| {r['file']} | {r['points']:,} | {r['baseline_s']:.3f} ({r['baseline_cpu_s']:.3f}) | "
-              f"{r['current_s']:.3f} ({r['current_cpu_s']:.3f}) | {r['ratio_s']:.2f} | {r['ratio_cpu']:.2f} | "
-              f"{r['points'] / r['current_s'] / 1e6:.2f} | {r['max_abs_diff']:.2e} |", flush=True)
-        if not r["same_nan"]:
-            print(f"{r['file']}: the kernels disagree on which cells are NaN", file=sys.stderr)
-            return 1
-        worst = max(worst, r["max_abs_diff"])
-    print(f"largest difference of the features: {worst:.2e}")
+    if a.threads:
+        nb.set_num_threads(a.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        against = {rev: kernel_at(rev, tmp) for rev in a.against}
+        print(f"numba threads: {nb.get_num_threads()}; best of {a.repeat}; ratios: kernel / current")
+        print("| file | points | kernel | s | CPU s | ratio s | ratio CPU | M points/s | max diff | bit-equal |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        worst = 0.0
+        for f in a.files:
+            r = bench_file(f, a.repeat, a.radius, against)
+            for k in r["kernels"]:
+                print(f"| {r['file']} | {r['points']:,} | {k['kernel']} | {k['s']:.3f} | {k['cpu_s']:.3f} | "
+                      f"{k['ratio_s']:.2f} | {k['ratio_cpu']:.2f} | {r['points'] / k['s'] / 1e6:.2f} | "
+                      f"{k['max_abs_diff']:.2e} | {'yes' if k['bit_equal'] else 'no'} |", flush=True)
+                if not k["same_nan"]:
+                    print(f"{r['file']}: {k['kernel']} and the current kernel disagree on which cells are NaN",
+                          file=sys.stderr)
+                    return 1
+                worst = max(worst, k["max_abs_diff"])
+    print(f"largest difference of the features from the current kernel: {worst:.2e}")
     return 0
 
 

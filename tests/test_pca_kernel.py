@@ -145,6 +145,33 @@ def test_radius_kernel_counts_exact_on_a_lattice(cell, radii):
             assert np.array_equal(np.isnan(got), expect_nan), (radius, k)
 
 
+@pytest.mark.parametrize("radius", [0.6, 0.6 - 1e-9, 0.45, 0.6 + 1e-9])
+def test_radius_kernel_points_on_column_edges(radius):
+    """Points on the column edges of a grid far from the origin and one ulp either side of them, in rows at
+    one y and two z, so many pairs lie about one radius apart in x. With the radius a whole number of cells
+    (0.6, and 0.6 - 1e-9 within the margin) every point of a cell scans the same run of whole columns; with
+    0.45 and 0.6 + 1e-9 each point scans the columns its ball reaches. Both give the brute force's
+    neighbours: features, and a cell is NaN at ``min_points = k`` exactly when none of its points has k
+    neighbours."""
+    cell = 0.3
+    grid = Grid.from_bounds(652000.0, 6862000.0, 652000.0 + 12 * cell, 6862000.0 + 6 * cell, cell)
+    edges = grid.xmin + np.arange(1, grid.cols) * cell
+    xv = np.concatenate([edges, np.nextafter(edges, -np.inf), np.nextafter(edges, np.inf)])
+    yv = grid.ymin + (np.arange(grid.rows) + 0.5) * cell
+    x, y = (a.ravel() for a in np.meshgrid(xv, yv))
+    z = np.where(np.arange(x.size) % 3 == 0, 0.01, 0.0)
+    got = _kernel(x, y, z, grid, radius)
+    want, counts = _brute(x, y, z, grid, radius)
+    assert counts.max() > 3
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, atol=2e-6, equal_nan=True)
+    most = np.zeros(grid.size, dtype=np.int64)  # the largest neighbour count of each cell's points
+    np.maximum.at(most, grid.flat_index(x, y), counts)
+    for k in sorted(set(counts.tolist())):
+        nan = np.isnan(_kernel(x, y, z, grid, radius, min_points=k)[..., 0].ravel())
+        assert np.array_equal(nan, most < max(k, 2)), k
+
+
 def test_radius_kernel_across_column_blocks():
     """A strip wider than a band block (``_BLOCK`` columns): block edges change nothing."""
     rng = np.random.default_rng(5)

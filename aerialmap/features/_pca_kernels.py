@@ -160,6 +160,11 @@ def radius_features_rows(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach, r
     vectorised by LLVM; the sums are reassociated and use FMA, hence rounding differences of ~1e-16 against
     a sequential scan), but the ball test itself is the plain ``dx * dx + dy * dy + dz * dz <= r2`` in
     float64 (:func:`_dist2`), so the neighbours are exactly those of a scan of the full square of cells.
+    When the radius is ``reach`` cells (the default 0.6 m on 0.3 m cells), every point's ball reaches all
+    the window's columns, so the points of a cell scan one run computed once per cell: no per-point floors,
+    and the run's length (the vector loop's trip count and remainder) repeats from point to point of the
+    cell, which the branch predictor learns (same sums; 13-24 % less CPU on one thread, a few % on two
+    threads sharing the cores, against per-point runs: scripts/bench_pca.py --against).
     The eigenvalue features of the block's points then come from one vectorised pass
     (:func:`_sums_features`). A point's result depends only on the grid and the points, not on
     ``row_lo``/``row_hi``: strips give the whole grid's values bit for bit.
@@ -177,6 +182,10 @@ def _radius_features_tasks(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach,
     r2 = radius * radius
     eps = 1e-6
     inv_cell = 1.0 / cell_size
+    # radius = reach cells (the default 0.6 m on 0.3 m cells): from anywhere in its cell, the x extent of a
+    # point's ball reaches all 2 reach + 1 columns of the window (the floors below would give c_a and c_b - 1;
+    # the margin eps / 2 is far above the rounding of coordinates), so every point of a cell scans the same run
+    whole = radius >= reach * cell_size - 0.5 * eps
     n_rows = row_hi - row_lo
     n_blocks = (cols + _BLOCK - 1) // _BLOCK
     n_all = np.uint64(xs.size)
@@ -246,14 +255,20 @@ def _radius_features_tasks(xs, ys, zs, start, row_lo, row_hi, rows, cols, reach,
                     cell = row * cols + col
                     c_a = max(0, col - reach)
                     c_b = min(cols, col + reach + 1)
+                    j_a = band_col[c_a - e_lo]  # the run of the whole window, shared by the cell's points
+                    j_b = band_col[c_b - e_lo]
                     for i in range(start[cell], start[cell + 1]):
                         px, py, pz = xs[i], ys[i], zs[i]
-                        lo = max(c_a, int(math.floor((px - x0 - radius - eps) * inv_cell))) - e_lo
-                        hi = min(c_b - 1, int(math.floor((px - x0 + radius + eps) * inv_cell))) - e_lo
+                        j0, j1 = j_a, j_b
+                        if not whole:  # only the columns the ball's x extent reaches
+                            lo = max(c_a, int(math.floor((px - x0 - radius - eps) * inv_cell))) - e_lo
+                            hi = min(c_b - 1, int(math.floor((px - x0 + radius + eps) * inv_cell))) - e_lo
+                            j0 = band_col[lo]
+                            j1 = band_col[hi + 1]
                         n = 0
                         sx = sy = sz = 0.0
                         sxx = sxy = sxz = syy = syz = szz = 0.0
-                        for j in range(band_col[lo], band_col[hi + 1]):
+                        for j in range(j0, j1):
                             dx = bx[j] - px
                             dy = by[j] - py
                             dz = bz[j] - pz
