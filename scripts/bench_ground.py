@@ -42,9 +42,11 @@ STAGES = {
     "openings": ("_object_cells",),
     "refine passes (all)": ("_refine",),
     "  point tests + sums": ("near_surface_sums",),
-    "  harmonic fills": ("fill_gaps", "_FillCache.harmonic"),
-    "  thin-plate fills": ("fill_gaps_biharmonic", "_FillCache.biharmonic"),
-    "    thin-plate solves": ("thin_plate_blocks",),
+    "  run list": ("cell_runs",),
+    "  harmonic fills": ("fill_gaps", "_FillCache.harmonic", "_FillCache.harmonic_where_read"),
+    "  thin-plate fills": ("fill_gaps_biharmonic", "_FillCache.biharmonic", "_FillCache.plan_thin_plate",
+                           "_FillCache.solve_thin_plate"),
+    "    thin-plate solves": ("thin_plate_blocks", "thin_plate_blocks_stored", "thin_plate_layout"),
     "resample to 0.3 m": ("_resample_to",),
 }
 

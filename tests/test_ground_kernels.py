@@ -15,8 +15,10 @@ from aerialmap.features._ground_kernels import (
     cell_blocks,
     cell_index,
     cell_minimum_of,
+    cell_runs,
     flag_below_minimum,
     gradients,
+    near_surface_state,
     near_surface_sums,
     opening_objects,
     thin_plate_blocks,
@@ -117,8 +119,34 @@ def test_fill_cache_equals_the_fills(shape, seed):
         for shift in (0, 12):
             want = fill_gaps(values, known, iterations=5)
             assert np.array_equal(cache.harmonic(values, known, 5), want)
-            assert np.array_equal(cache.biharmonic(want, known, reach=4, origin=(7, -3), shift=shift),
-                                  fill_gaps_biharmonic(want, known, reach=4, origin=(7, -3), shift=shift))
+            both = fill_gaps_biharmonic(want, known, reach=4, origin=(7, -3), shift=shift)
+            assert np.array_equal(cache.biharmonic(want, known, reach=4, origin=(7, -3), shift=shift), both)
+            # the harmonic fill only where the thin-plate fill reads or keeps it, factors kept: the same bits
+            assert np.array_equal(cache.rebuild(values, known, 5, reach=4, origin=(7, -3), shift=shift), both)
+
+
+@pytest.mark.parametrize("factor_entries", [16, 0])
+def test_fill_cache_rebuild_equals_the_fills_with_windowed_gaps(monkeypatch, factor_entries):
+    # a gap solved in windows (their plan depends on the shift) with cells beyond the thin-plate reach,
+    # small gaps solved whole, a mask that changes once; thin-plate factors kept (16) or not (0)
+    import aerialmap.features.ground as ground
+
+    monkeypatch.setattr(ground, "THIN_PLATE_FACTOR_ENTRIES", factor_entries)
+    rng = np.random.default_rng(11)
+    shape = (110, 130)
+    known = rng.random(shape) < 0.5
+    known[10:100, 20:120] = False
+    cache = _FillCache()
+    for step in range(5):
+        if step == 3:
+            known = known.copy()
+            known[50, 60] = True
+        values = _raster(shape, step)
+        for shift in (0, 12):
+            want = fill_gaps_biharmonic(fill_gaps(values, known, iterations=30), known, reach=8, origin=(5, 9),
+                                        shift=shift)
+            got = cache.rebuild(values, known, 30, reach=8, origin=(5, 9), shift=shift)
+            assert np.array_equal(got, want)
 
 
 # ---------------------------------------------------------------------------------------------- points
@@ -171,15 +199,20 @@ def _near_surface_reference(surface_tol, x, y, z, keep, idx, col_origin, row_ori
     return ground, sums
 
 
-@settings(max_examples=80, deadline=None)
-@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.sampled_from([1.0, 2.0]), st.booleans())
-def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_exact):
+def _sums_once(st_, x, y, z, keep, idx, args, below, margin, idx_exact, ground, blocks, *, listed=True):
+    """One pass of :func:`near_surface_sums` from the state before any pass."""
+    sums, bands = near_surface_state(st_.shape[0] * st_.shape[1])
+    runs = cell_runs(idx, blocks, idx.size if listed else -1)
+    near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground, blocks, runs, sums, bands)
+    return sums
+
+
+def _surface_case(shape, n, seed, below):
     cell = 1.5
     rng = np.random.default_rng(seed)
     x, y, idx, col0, row0 = _points(n, shape, seed, cell)
     surface = _raster(shape, seed, ties=seed % 3 == 0)
     tol = 0.3 + np.abs(rng.normal(0.0, 0.1, shape))
-    st_ = np.stack([surface, tol], axis=-1)
     # elevations around the surface, some right at the band's edges (decided by interpolating)
     s = bilinear(surface, x, y, col0 + 0.5, row0 + 0.5, 1.0 / cell)
     t = bilinear(tol, x, y, col0 + 0.5, row0 + 0.5, 1.0 / cell)
@@ -188,21 +221,101 @@ def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_
     z[edge] = (s + rng.choice([1.0, -below], x.size) * t)[edge]
     keep = rng.random(x.size) < 0.9
     args = (col0 + 0.5, row0 + 0.5, 1.0 / cell)
-    margin = 1e-9 * (1.0 + np.abs(z).max(initial=0.0) + np.abs(surface).max() + (1.0 + below) * tol.max())
+    return rng, x, y, z, keep, idx, surface, tol, args
+
+
+def _margin(z, surface, tol, below):
+    return 1e-9 * (1.0 + np.abs(z).max(initial=0.0) + np.abs(surface).max() + (1.0 + below) * tol.max())
+
+
+@settings(max_examples=80, deadline=None)
+@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.sampled_from([1.0, 2.0]), st.booleans())
+def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_exact):
+    rng, x, y, z, keep, idx, surface, tol, args = _surface_case(shape, n, seed, below)
+    st_ = np.stack([surface, tol], axis=-1)
+    margin = _margin(z, surface, tol, below)
     ground = np.zeros(x.size, dtype=bool)
     one = np.array([0, x.size], dtype=np.int64)
-    sums = near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground, one)
+    sums = _sums_once(st_, x, y, z, keep, idx, args, below, margin, idx_exact, ground, one)
     ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, below)
     assert np.array_equal(ground, ref_ground)
     assert np.array_equal(sums, ref_sums)
-    assert np.array_equal(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact,
-                                            np.zeros(0, dtype=bool), one), ref_sums)
+    for listed in (True, False):  # runs listed or found by scanning
+        assert np.array_equal(_sums_once(st_, x, y, z, keep, idx, args, below, margin, idx_exact,
+                                         np.zeros(0, dtype=bool), one, listed=listed), ref_sums)
     # in parallel over runs of points that share no cell: the same bits
     many = cell_blocks(idx, shape[0] * shape[1], shape[1], 5, 1)
     ground2 = np.zeros(x.size, dtype=bool)
-    assert np.array_equal(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, idx_exact, ground2,
-                                            many), ref_sums)
+    assert np.array_equal(_sums_once(st_, x, y, z, keep, idx, args, below, margin, idx_exact, ground2, many),
+                          ref_sums)
     assert np.array_equal(ground2, ref_ground)
+
+
+@settings(max_examples=80, deadline=None)
+@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.booleans(), st.booleans())
+def test_near_surface_sums_over_passes_equal_testing_every_point(shape, n, seed, listed, many_blocks):
+    # passes over the same points with surfaces that move a little, a lot or not at all: the cells not
+    # tested again keep the sums and decisions of the last pass, which must equal testing every point
+    rng, x, y, z, keep, idx, surface, tol, args = _surface_case(shape, n, seed, 1.0)
+    size = shape[0] * shape[1]
+    blocks = cell_blocks(idx, size, shape[1], 5 if many_blocks else 1, 1)
+    runs = cell_runs(idx, blocks, idx.size if listed else -1)
+    sums, bands = near_surface_state(size)
+    tested = []
+    for step in range(6):
+        below = 2.0 if step == 5 else 1.0
+        if step in (1, 4):  # a small change of some cells
+            pick = rng.random(shape) < 0.3
+            surface = surface + pick * rng.normal(0.0, 0.05, shape)
+            tol = tol + pick * np.abs(rng.normal(0.0, 0.01, shape))
+        elif step == 2:  # a large change
+            surface = surface + rng.normal(0.0, 1.0, shape)
+        st_ = np.stack([surface, tol], axis=-1)
+        ground = np.zeros(x.size if step % 2 else 0, dtype=bool)
+        tested.append(near_surface_sums(st_, x, y, z, keep, idx, *args, below, _margin(z, surface, tol, below),
+                                        True, ground, blocks, runs, sums, bands))
+        ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, below)
+        assert np.array_equal(sums, ref_sums)
+        if step % 2:
+            assert np.array_equal(ground, ref_ground)
+    assert tested[0] == size and tested[3] <= size
+
+
+def test_near_surface_sums_retest_only_the_cells_whose_decisions_may_change():
+    # a flat surface, ground points 5 cm from it and roof points 5 m above: every decision is sure, so a
+    # second pass on the same surface tests no cell, nor does raising one cell by 0.1 m; raising it by
+    # 0.3 m in all puts the ground points of its 3 x 3 cells outside their sure bounds: those are retested
+    rng = np.random.default_rng(0)
+    shape = (10, 12)
+    x, y, idx, col0, row0 = _points(3000, shape, 1, 1.5)
+    z = 10.0 + np.where(rng.random(x.size) < 0.7, rng.uniform(-0.05, 0.05, x.size), 5.0)
+    keep = np.ones(x.size, dtype=bool)
+    args = (col0 + 0.5, row0 + 0.5, 1.0 / 1.5)
+    blocks = np.array([0, x.size], dtype=np.int64)
+    runs = cell_runs(idx, blocks, x.size)
+    assert runs[0].size > 1
+    sums, bands = near_surface_state(shape[0] * shape[1])
+    surface = np.full(shape, 10.0)
+    tol = np.full(shape, 0.3)
+    for surface_change, want_tested in ((0.0, 120), (0.0, 0), (0.1, 0), (0.2, 9)):
+        surface[4, 5] += surface_change
+        st_ = np.stack([surface, tol], axis=-1)
+        ground = np.zeros(x.size, dtype=bool)
+        got = near_surface_sums(st_, x, y, z, keep, idx, *args, 1.0, 1e-8, True, ground, blocks, runs, sums,
+                                bands)
+        ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, 1.0)
+        assert got == want_tested
+        assert np.array_equal(ground, ref_ground) and np.array_equal(sums, ref_sums)
+
+
+def test_cell_runs_list_the_runs_of_each_block():
+    idx = np.array([0, 0, 1, 1, 1, 5, 5, 6, 9, 9], dtype=np.int32)
+    blocks = np.array([0, 4, 10], dtype=np.int64)
+    run_ptr, run_cell, run_blocks = cell_runs(idx, blocks, 10)
+    assert run_ptr.tolist() == [0, 2, 4, 5, 7, 8, 10]  # the run of cell 1 is cut where a block starts
+    assert run_cell.tolist() == [0, 1, 1, 5, 6, 9]
+    assert run_blocks.tolist() == [0, 2, 6]
+    assert all(a.size == 0 for a in cell_runs(idx, blocks, 5))  # more runs than allowed: none listed
 
 
 @settings(max_examples=60, deadline=None)
@@ -334,7 +447,7 @@ def test_near_surface_sums_checks_every_point_without_exact_cell_indices():
     idx = cell_index(x, y, 1.0, 0, 0, 3, 3)
     for exact in (False, True):
         ground = np.zeros(2, dtype=bool)
-        sums = near_surface_sums(st_, x, y, z, np.ones(2, dtype=bool), idx, 0.5, 0.5, 1.0, 1.0, 1e-8, exact,
-                                 ground, np.array([0, 2], dtype=np.int64))
+        sums = _sums_once(st_, x, y, z, np.ones(2, dtype=bool), idx, (0.5, 0.5, 1.0), 1.0, 1e-8, exact, ground,
+                          np.array([0, 2], dtype=np.int64))
         assert ground.tolist() == [False, True]
         assert sums[:, 0].sum() == 1.0 and sums[:, 1].sum() == 10.1

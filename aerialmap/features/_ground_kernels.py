@@ -94,6 +94,57 @@ def cell_blocks(idx: np.ndarray, size: int, cols: int, n_blocks: int, min_points
 
 
 @numba.njit(cache=True, nogil=True)
+def cell_runs(idx: np.ndarray, blocks: np.ndarray, max_runs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs of consecutive points with one cell index, within each run of points of ``blocks``.
+
+    Returns ``(run_ptr, run_cell, run_blocks)``: run ``r`` is points ``run_ptr[r]:run_ptr[r + 1]``, all in
+    cell ``run_cell[r]`` (int32); the runs of ``blocks[b]:blocks[b + 1]`` are ``run_blocks[b]:run_blocks[b
+    + 1]``. Three empty arrays when there would be more than ``max_runs`` runs (points not sorted by cell:
+    the list would cost more memory than scanning ``idx`` costs time).
+    """
+    nb = blocks.shape[0] - 1
+    counts = _count_runs(idx, blocks)
+    run_blocks = np.zeros(nb + 1, dtype=np.int64)
+    for b in range(nb):
+        run_blocks[b + 1] = run_blocks[b] + counts[b]
+    total = run_blocks[nb]
+    if total > max_runs:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64)
+    run_ptr = np.empty(total + 1, dtype=np.int64)
+    run_cell = np.empty(total, dtype=np.int32)
+    _list_runs(idx, blocks, run_blocks, run_ptr, run_cell)
+    run_ptr[total] = blocks[nb]
+    return run_ptr, run_cell, run_blocks
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _count_runs(idx: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    nb = blocks.shape[0] - 1
+    counts = np.zeros(nb, dtype=np.int64)
+    for b in numba.prange(nb):
+        a = idx[blocks[b]:blocks[b + 1]]  # a slice: indices from 0 need no wraparound test, so this vectorises
+        k = 0
+        for i in range(1, a.shape[0]):
+            k += a[i] != a[i - 1]
+        counts[b] = k + (a.shape[0] > 0)
+    return counts
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _list_runs(idx: np.ndarray, blocks: np.ndarray, run_blocks: np.ndarray, run_ptr: np.ndarray,
+               run_cell: np.ndarray) -> None:
+    for b in numba.prange(blocks.shape[0] - 1):
+        k = run_blocks[b]
+        lo = blocks[b]
+        a = idx[lo:blocks[b + 1]]
+        for i in range(a.shape[0]):
+            if i == 0 or a[i] != a[i - 1]:
+                run_ptr[k] = lo + i
+                run_cell[k] = a[i]
+                k += 1
+
+
+@numba.njit(cache=True, nogil=True)
 def jacobi_relax(values: np.ndarray, unknown_rc: np.ndarray, iterations: int) -> None:
     """In place: ``iterations`` Jacobi sweeps of the 4-neighbour mean over the listed cells.
 
@@ -244,32 +295,60 @@ def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
-def _cell_thresholds(bnd: np.ndarray, below: float, margin: float, idx_exact: bool) -> np.ndarray:
+def _retest_cells(bnd: np.ndarray, below: float, margin: float, idx_exact: bool, sums: np.ndarray,
+                  bands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per cell, the bounds of :func:`square_bounds` over the four squares around its centre as
-    thresholds on z: accepted within ``[thr 0, thr 1]``, rejected outside ``[thr 2, thr 3]``."""
+    thresholds on z (accepted within ``[thr 0, thr 1]``, rejected outside ``[thr 2, thr 3]``), and whether
+    its points must be tested again: not when the z ranges of its last pass (``bands``, see
+    :func:`near_surface_sums`) put every accepted point inside the first interval and every rejected one
+    outside the second. The sums and bands of the cells to test are reset to those of no point."""
     rows = bnd.shape[0] - 1
     cols = bnd.shape[1] - 1
     thr = np.empty((rows * cols if idx_exact else 0, 4))
-    if idx_exact:
-        for jr in numba.prange(rows):
-            for jc in range(cols):
+    retest = np.ones(rows * cols, dtype=np.bool_)
+    for jr in numba.prange(rows):
+        for jc in range(cols):
+            j = jr * cols + jc
+            if idx_exact:
                 smin = min(min(bnd[jr, jc, 0], bnd[jr, jc + 1, 0]), min(bnd[jr + 1, jc, 0], bnd[jr + 1, jc + 1, 0]))
                 smax = max(max(bnd[jr, jc, 1], bnd[jr, jc + 1, 1]), max(bnd[jr + 1, jc, 1], bnd[jr + 1, jc + 1, 1]))
                 tmin = min(min(bnd[jr, jc, 2], bnd[jr, jc + 1, 2]), min(bnd[jr + 1, jc, 2], bnd[jr + 1, jc + 1, 2]))
                 tmax = max(max(bnd[jr, jc, 3], bnd[jr, jc + 1, 3]), max(bnd[jr + 1, jc, 3], bnd[jr + 1, jc + 1, 3]))
-                j = jr * cols + jc
-                thr[j, 0] = (smax - below * tmin) + 3.0 * margin
-                thr[j, 1] = (smin + tmin) - 3.0 * margin
-                thr[j, 2] = (smin - below * tmax) - 3.0 * margin
-                thr[j, 3] = (smax + tmax) + 3.0 * margin
-    return thr
+                acc_lo = (smax - below * tmin) + 3.0 * margin
+                acc_hi = (smin + tmin) - 3.0 * margin
+                rej_lo = (smin - below * tmax) - 3.0 * margin
+                rej_hi = (smax + tmax) + 3.0 * margin
+                thr[j, 0] = acc_lo
+                thr[j, 1] = acc_hi
+                thr[j, 2] = rej_lo
+                thr[j, 3] = rej_hi
+                # NaN bands (no pass yet) compare false: tested
+                if (bands[j, 0] >= acc_lo and bands[j, 1] <= acc_hi and bands[j, 2] > rej_hi
+                        and bands[j, 3] < rej_lo):
+                    retest[j] = False
+                    continue
+            sums[j, 0] = 0.0
+            sums[j, 1] = 0.0
+            sums[j, 2] = 0.0
+            sums[j, 3] = 0.0
+            bands[j, 0] = np.inf
+            bands[j, 1] = -np.inf
+            bands[j, 2] = np.inf
+            bands[j, 3] = -np.inf
+    return thr, retest
 
 
-@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def near_surface_state(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``sums`` and ``bands`` of :func:`near_surface_sums` before its first pass over ``size`` cells."""
+    return np.zeros((size, 4)), np.full((size, 4), np.nan)
+
+
+@numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                       inv_cell: float, below: float, margin: float, idx_exact: bool,
-                      ground: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+                      ground: np.ndarray, blocks: np.ndarray, runs: tuple, sums: np.ndarray,
+                      bands: np.ndarray) -> int:
     """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
 
     Parameters
@@ -293,12 +372,24 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
         Receives the accepted points (all others left as they are); an empty array skips this.
     blocks : (m + 1,) int64
         Runs of points that share no cell (:func:`cell_blocks` of ``idx``), processed in parallel.
+    runs : tuple
+        :func:`cell_runs` of ``idx`` and ``blocks`` (possibly empty: the runs are then found by scanning
+        ``idx``).
+    sums : (rows * cols, 4) float64
+        In and out: per cell over the accepted points, in point order: count, sum of z, sums of the row
+        and column offsets from the cell centre (in cells).
+    bands : (rows * cols, 4) float64
+        In and out: per cell, the lowest and highest z of its accepted points, the lowest z of the
+        rejected points that lay above the band and the highest of those below it.
+
+    ``sums`` and ``bands`` come from :func:`near_surface_state` before the first pass and from the
+    previous pass over the same points, ``keep``, ``idx`` and raster shape after it (any surface, any
+    ``below``).
 
     Returns
     -------
-    sums : (rows * cols, 4) float64
-        Per cell over the accepted points, in point order: count, sum of z, sums of the row and column
-        offsets from the cell centre (in cells).
+    int
+        The number of cells whose points were tested.
 
     Notes
     -----
@@ -306,99 +397,151 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
     points are decided from bounds without interpolating: first those of the 3 x 3 cells around the
     point's cell (from ``z`` alone), then those of its square (:func:`square_bounds`). Only points within
     ``margin`` of a bound are interpolated, with exactly the arithmetic of :func:`bilinear`, so the result
-    equals testing every point exactly. A cell's sums are kept in registers while consecutive points fall
-    in it (the same additions in the same order as straight into the array). The runs of ``blocks``
-    share no cell, so each cell's sums are the same additions in the same order as in one serial pass.
+    equals testing every point exactly. A cell whose accepted points of the last pass all lie within the
+    first bounds and whose rejected points all lie outside them (``bands``, with ``idx_exact``) keeps
+    every decision, so its sums and bands are those of the last pass and its points are not read
+    (only their ``z`` when recording ``ground``: the accepted points are those within the bounds). The
+    other cells are tested again from zero. A cell's sums stay in registers over each run of consecutive
+    points in it (the same additions in the same order as straight into the array). The runs of
+    ``blocks`` share no cell, so each cell's sums are the same additions in the same order as in one
+    serial pass.
     """
+    bnd = square_bounds(surface_tol)
+    thr, retest = _retest_cells(bnd, below, margin, idx_exact, sums, bands)
+    _near_surface_runs(surface_tol, bnd, thr, retest, x, y, z, keep, idx, col_origin, row_origin, inv_cell,
+                       below, margin, idx_exact, ground, blocks, runs[0], runs[1], runs[2], sums, bands)
+    n_tested = 0
+    for j in range(retest.shape[0]):
+        n_tested += retest[j]
+    return n_tested
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray, retest: np.ndarray,
+                       x: np.ndarray, y: np.ndarray, z: np.ndarray, keep: np.ndarray, idx: np.ndarray,
+                       col_origin: float, row_origin: float, inv_cell: float, below: float, margin: float,
+                       idx_exact: bool, ground: np.ndarray, blocks: np.ndarray, run_ptr: np.ndarray,
+                       run_cell: np.ndarray, run_blocks: np.ndarray, sums: np.ndarray,
+                       bands: np.ndarray) -> None:
+    """The point tests of :func:`near_surface_sums`, the runs of ``blocks`` in parallel."""
     n = x.shape[0]
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
-    bnd = square_bounds(surface_tol)
-    thr = _cell_thresholds(bnd, below, margin, idx_exact)
-    sums = np.zeros((rows * cols, 4))
     record = ground.shape[0] == n
+    listed = run_ptr.shape[0] > 0
     for blk in numba.prange(blocks.shape[0] - 1):
-        last = -1
-        jr = 0
-        jc = 0
-        fjr = 0.0
-        fjc = 0.0
-        a0 = a1 = a2 = a3 = 0.0
-        acc_lo = np.inf  # the sure intervals stay empty without idx_exact
-        acc_hi = -np.inf
-        rej_lo = -np.inf
-        rej_hi = np.inf
-        for i in range(blocks[blk], blocks[blk + 1]):
-            if not keep[i]:
-                continue
-            j = idx[i]
-            if j != last:
-                if last >= 0:
-                    sums[last, 0] = a0
-                    sums[last, 1] = a1
-                    sums[last, 2] = a2
-                    sums[last, 3] = a3
-                last = j
-                jr = j // cols  # one integer division per run of points in a cell
-                jc = j - jr * cols
-                fjr = float(jr)
-                fjc = float(jc)
-                a0 = sums[j, 0]
-                a1 = sums[j, 1]
-                a2 = sums[j, 2]
-                a3 = sums[j, 3]
-                if idx_exact:
+        end = blocks[blk + 1]
+        i = blocks[blk]
+        r = run_blocks[blk] if listed else 0
+        while i < end:
+            if listed:  # the run from the list, else found by scanning idx
+                j = run_cell[r]
+                stop = run_ptr[r + 1]
+                r += 1
+            else:
+                j = idx[i]
+                stop = i + 1
+                while stop < end and idx[np.uint64(stop)] == j:
+                    stop += 1
+            if not retest[j]:
+                if record:  # every decision as in the last pass: accepted = within the sure bounds
                     acc_lo = thr[j, 0]
                     acc_hi = thr[j, 1]
-                    rej_lo = thr[j, 2]
-                    rej_hi = thr[j, 3]
-            zi = z[i]
-            if zi > rej_hi or zi < rej_lo:
+                    for p in range(np.uint64(i), np.uint64(stop)):
+                        if keep[p] and acc_lo <= z[p] <= acc_hi:
+                            ground[p] = True
+                i = stop
                 continue
-            fr_raw = row_origin - y[i] * inv_cell
-            fc_raw = x[i] * inv_cell - col_origin
-            sure = False
-            acc = False
-            if acc_lo <= zi <= acc_hi:
-                sure = True
-                acc = True
-            elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
-                # the point's square: the quarter of its cell it lies in
-                qa = jr + 1 if fr_raw >= fjr else jr
-                qb = jc + 1 if fc_raw >= fjc else jc
-                lo_d = zi - bnd[qa, qb, 1]
-                hi_d = zi - bnd[qa, qb, 0]
-                tmin = bnd[qa, qb, 2]
-                tmax = bnd[qa, qb, 3]
-                if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
+            jr = j // cols  # one integer division per run of points in a cell
+            jc = j - jr * cols
+            fjr = float(jr)
+            fjc = float(jc)
+            a0 = sums[j, 0]
+            a1 = sums[j, 1]
+            a2 = sums[j, 2]
+            a3 = sums[j, 3]
+            lo_a = bands[j, 0]
+            hi_a = bands[j, 1]
+            up = bands[j, 2]
+            dn = bands[j, 3]
+            acc_lo = np.inf  # the sure intervals stay empty without idx_exact
+            acc_hi = -np.inf
+            rej_lo = -np.inf
+            rej_hi = np.inf
+            if idx_exact:
+                acc_lo = thr[j, 0]
+                acc_hi = thr[j, 1]
+                rej_lo = thr[j, 2]
+                rej_hi = thr[j, 3]
+            # an unsigned index: no test for negative indices on every load (~25 % of this loop's time)
+            for p in range(np.uint64(i), np.uint64(stop)):
+                if not keep[p]:
+                    continue
+                zi = z[p]
+                if zi > rej_hi:
+                    up = min(up, zi)
+                    continue
+                if zi < rej_lo:
+                    dn = max(dn, zi)
+                    continue
+                fr_raw = row_origin - y[p] * inv_cell
+                fc_raw = x[p] * inv_cell - col_origin
+                sure = False
+                acc = False
+                high = False
+                if acc_lo <= zi <= acc_hi:
                     sure = True
                     acc = True
-                elif lo_d > tmax + margin or hi_d < -below * tmax - margin:
-                    sure = True
-            if not sure:
-                r0, c0, r1, c1, tr, tc = _corners(rows, cols, fr_raw, fc_raw)
-                w00 = (1.0 - tr) * (1.0 - tc)
-                w01 = (1.0 - tr) * tc
-                w10 = tr * (1.0 - tc)
-                w11 = tr * tc
-                s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
-                     + w11 * surface_tol[r1, c1, 0])
-                t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
-                     + w11 * surface_tol[r1, c1, 1])
-                d = zi - s
-                acc = d <= t and d >= -below * t
-            if acc:
-                if record:
-                    ground[i] = True
-                a0 += 1.0
-                a1 += zi
-                a2 += fr_raw - jr
-                a3 += fc_raw - jc
-        if last >= 0:
-            sums[last, 0] = a0
-            sums[last, 1] = a1
-            sums[last, 2] = a2
-            sums[last, 3] = a3
-    return sums
+                elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
+                    # the point's square: the quarter of its cell it lies in
+                    qa = jr + 1 if fr_raw >= fjr else jr
+                    qb = jc + 1 if fc_raw >= fjc else jc
+                    lo_d = zi - bnd[qa, qb, 1]
+                    hi_d = zi - bnd[qa, qb, 0]
+                    tmin = bnd[qa, qb, 2]
+                    tmax = bnd[qa, qb, 3]
+                    if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
+                        sure = True
+                        acc = True
+                    elif lo_d > tmax + margin:
+                        sure = True
+                        high = True
+                    elif hi_d < -below * tmax - margin:
+                        sure = True
+                if not sure:
+                    r0, c0, r1, c1, tr, tc = _corners(rows, cols, fr_raw, fc_raw)
+                    w00 = (1.0 - tr) * (1.0 - tc)
+                    w01 = (1.0 - tr) * tc
+                    w10 = tr * (1.0 - tc)
+                    w11 = tr * tc
+                    s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0]
+                         + w10 * surface_tol[r1, c0, 0] + w11 * surface_tol[r1, c1, 0])
+                    t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1]
+                         + w10 * surface_tol[r1, c0, 1] + w11 * surface_tol[r1, c1, 1])
+                    d = zi - s
+                    acc = d <= t and d >= -below * t
+                    high = d > t
+                if acc:
+                    if record:
+                        ground[p] = True
+                    a0 += 1.0
+                    a1 += zi
+                    a2 += fr_raw - jr
+                    a3 += fc_raw - jc
+                    lo_a = min(lo_a, zi)
+                    hi_a = max(hi_a, zi)
+                elif high:
+                    up = min(up, zi)
+                else:
+                    dn = max(dn, zi)
+            sums[j, 0] = a0
+            sums[j, 1] = a1
+            sums[j, 2] = a2
+            sums[j, 3] = a3
+            bands[j, 0] = lo_a
+            bands[j, 1] = hi_a
+            bands[j, 2] = up
+            bands[j, 3] = dn
+            i = stop
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
@@ -510,7 +653,7 @@ def _cholesky_band(ab: np.ndarray, bw: int) -> None:
         ab[i, 0] = np.sqrt(s)
 
 
-@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+@numba.njit(cache=True, nogil=True)
 def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray, n_threads: int) -> None:
     """In place: each block of cells takes the thin-plate (biharmonic) fill, the other cells held fixed.
 
@@ -523,6 +666,41 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
     shared out among ``n_threads`` tasks run in parallel (largest first, each to the least loaded task;
     each task with its own scratch), which changes no value.
     """
+    empty = np.zeros(0, dtype=np.int64)
+    _thin_plate_tasks(values, cells, block_ptr, n_threads, 0, empty, np.zeros(0))
+
+
+@numba.njit(cache=True, nogil=True)
+def thin_plate_layout(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray, n_threads: int) -> np.ndarray:
+    """Where the factor of each block of :func:`thin_plate_blocks` starts in one flat array, for
+    :func:`thin_plate_blocks_stored`: ``(blocks + 1,)`` int64 offsets (block ``b`` of ``n`` cells and
+    bandwidth ``bw`` takes ``n (bw + 1)`` entries). The factors depend only on the cells and the raster's
+    shape, not on its values."""
+    n_blk = block_ptr.shape[0] - 1
+    bws = np.zeros(n_blk, dtype=np.int64)
+    _thin_plate_tasks(values, cells, block_ptr, n_threads, 1, bws, np.zeros(0))
+    ab_ptr = np.zeros(n_blk + 1, dtype=np.int64)
+    for b in range(n_blk):
+        ab_ptr[b + 1] = ab_ptr[b] + (block_ptr[b + 1] - block_ptr[b]) * (bws[b] + 1)
+    return ab_ptr
+
+
+@numba.njit(cache=True, nogil=True)
+def thin_plate_blocks_stored(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray, n_threads: int,
+                             ab_ptr: np.ndarray, factors: np.ndarray, factored: bool) -> None:
+    """:func:`thin_plate_blocks` with the blocks' Cholesky factors kept in ``factors`` (zeros, laid out by
+    :func:`thin_plate_layout`): computed there when not ``factored``, else read from there (the same
+    cells and raster shape), so only the right-hand sides and the two triangular solves are computed
+    again. The same values bit for bit."""
+    _thin_plate_tasks(values, cells, block_ptr, n_threads, 3 if factored else 2, ab_ptr, factors)
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _thin_plate_tasks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarray, n_threads: int, mode: int,
+                      ab_ptr: np.ndarray, factors: np.ndarray) -> None:
+    """The blocks of :func:`thin_plate_blocks` in parallel tasks. ``mode`` 0: factor each block and solve;
+    1: only write each block's bandwidth to ``ab_ptr``; 2: factor into ``factors`` (at ``ab_ptr``) and
+    solve; 3: solve with the factors in ``factors``."""
     rows, cols = values.shape
     flat_src = values.copy().ravel()
     flat_out = values.ravel()
@@ -574,7 +752,16 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
                             lj = local[rr * cols + cc]
                             if lj >= 0 and abs(lj - li) > bw:
                                 bw = abs(lj - li)
-            ab = np.zeros((n, bw + 1))
+            if mode == 1:
+                ab_ptr[b] = bw
+                for li in range(n):
+                    local[cells[lo + li]] = -1
+                continue
+            if mode >= 2:
+                ab = factors[ab_ptr[b]:ab_ptr[b + 1]].reshape((n, bw + 1))
+            else:
+                ab = np.zeros((n, bw + 1))
+            build = mode != 3
             rhs = np.zeros(n)
             for li in range(n):
                 i = cells[lo + li]
@@ -616,12 +803,13 @@ def thin_plate_blocks(values: np.ndarray, cells: np.ndarray, block_ptr: np.ndarr
                         j = cell_k[p]
                         lj = local[j]
                         if lj >= 0:
-                            if lj <= li:
+                            if build and lj <= li:
                                 ab[li, li - lj] += a_ki * coef_k[p]
                         else:
                             rhs[li] -= a_ki * coef_k[p] * flat_src[j]
             # banded Cholesky, ab[i, k] = L[i, i - k]; then L y = rhs, L^T u = y
-            _cholesky_band(ab, bw)
+            if build:
+                _cholesky_band(ab, bw)
             for i in range(n):
                 s = rhs[i]
                 for p in range(max(i - bw, 0), i):

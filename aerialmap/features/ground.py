@@ -31,7 +31,8 @@ Two methods, selected by :class:`GroundConfig` ``method``:
 
 Raster work uses scipy.ndimage (distance transforms, labels) and compiled kernels (openings, gradients,
 relaxation, thin-plate solves); per-point work is compiled passes over the points (binning, the outlier
-test, the refinement's point test, which most points pass or fail on bounds without interpolating).
+test, the refinement's point test, which most points pass or fail on bounds without interpolating;
+from the second pass on only the cells whose decisions may have changed are tested again).
 The kernels run on all numba threads, split so that every cell's and point's arithmetic is the serial
 one (points sorted by cell are cut into runs that share no cell): the same bits for any thread count.
 A cell's result depends only on points within :func:`required_halo_m` of it (up to the interpolation of
@@ -43,7 +44,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -59,14 +60,18 @@ from ._ground_kernels import (
     cell_blocks,
     cell_index,
     cell_minimum_of,
+    cell_runs,
     flag_below_minimum,
     gradients,
     height_above,
     jacobi_relax,
+    near_surface_state,
     near_surface_sums,
     opening_objects,
     resample_separable,
     thin_plate_blocks,
+    thin_plate_blocks_stored,
+    thin_plate_layout,
     third_lowest,
 )
 
@@ -285,12 +290,23 @@ def fill_gaps_biharmonic(filled: np.ndarray, known: np.ndarray, *, reach: int,
     out = np.array(filled, dtype=np.float64)
     plan = _biharmonic_plan(np.asarray(known, dtype=bool), reach, origin, shift)
     if plan is not None:
-        thin_plate_blocks(out, *plan, numba.get_num_threads())
+        thin_plate_blocks(out, plan.cells, plan.block_ptr, numba.get_num_threads())
     return out
 
 
-def _biharmonic_plan(known: np.ndarray, reach: int, origin: tuple[int, int],
-                     shift: int) -> tuple[np.ndarray, np.ndarray] | None:
+class _ThinPlatePlan(NamedTuple):
+    """What :func:`fill_gaps_biharmonic` solves for: ``cells`` in elimination order, block ``b`` being
+    ``cells[block_ptr[b]:block_ptr[b + 1]]``; ``whole`` (rows, cols): the cells of gaps solved whole,
+    whose input values nothing reads; ``windowed``: some gap is solved in windows (the plan then depends
+    on the shift)."""
+
+    cells: np.ndarray
+    block_ptr: np.ndarray
+    whole: np.ndarray
+    windowed: bool
+
+
+def _biharmonic_plan(known: np.ndarray, reach: int, origin: tuple[int, int], shift: int) -> _ThinPlatePlan | None:
     """The cells :func:`fill_gaps_biharmonic` solves for, in elimination order, and where blocks start."""
     unknown = ~known
     if reach <= 0 or not unknown.any() or unknown.all():
@@ -315,37 +331,118 @@ def _biharmonic_plan(known: np.ndarray, reach: int, origin: tuple[int, int],
                       + np.floor_divide(origin[1] + c + shift, w), -1)
     major = np.where(large, r, major)
     minor = np.where(large, c, minor)
+    whole = np.zeros(known.shape, dtype=bool)
+    whole.ravel()[cells[~large]] = True
     order = np.lexsort((minor, major, window, lab))
     cells, lab, window = cells[order], lab[order], window[order]
     starts = np.flatnonzero(np.r_[True, (lab[1:] != lab[:-1]) | (window[1:] != window[:-1])])
-    return cells, np.r_[starts, cells.size].astype(np.int64)
+    return _ThinPlatePlan(cells, np.r_[starts, cells.size].astype(np.int64), whole, bool(large.any()))
+
+
+THIN_PLATE_FACTOR_ENTRIES = 16  # thin-plate factors are kept while they hold at most this many numbers per cell
+
+
+class _ThinPlateEntry:
+    """A thin-plate plan of :class:`_FillCache` for one mask, with what is kept of it between passes."""
+
+    def __init__(self, known: np.ndarray, reach: int, origin: tuple[int, int], plan: _ThinPlatePlan | None):
+        self.known = known
+        self.where = (reach, origin)
+        self.plan = plan
+        self.relax: np.ndarray | None = None  # the unknown cells whose harmonic values are read or kept
+        self.ab_ptr: np.ndarray | None = None  # layout of the blocks' Cholesky factors
+        self.factors: np.ndarray | None = None  # the factors, once computed (None: not kept)
+        self.factored = False
 
 
 class _FillCache:
-    """The fills of :func:`_refine`'s passes, reusing the plans of a mask that did not change.
+    """The fills of :func:`_refine`'s passes, reusing what depends only on a mask that did not change.
 
     The ground cells of a rebuild usually settle after a few passes; the distance transforms, labels and
-    orderings of an unchanged mask are then the same, so only the values are filled again.
+    orderings of an unchanged mask are then the same, and so are the Cholesky factors of the thin-plate
+    blocks (they depend on the cells, not on the values), so only the values are filled again. A plan
+    without windows does not depend on the windows' shift and serves both shifts. Every result is the
+    same bit for bit as the fills computed afresh (:func:`fill_gaps`, :func:`fill_gaps_biharmonic`).
     """
 
     def __init__(self) -> None:
         self._harmonic: tuple[np.ndarray, object] | None = None
-        self._biharmonic: dict[tuple, tuple[np.ndarray, object]] = {}
+        self._thin_plate: dict[tuple, _ThinPlateEntry] = {}
 
-    def harmonic(self, values: np.ndarray, known: np.ndarray, iterations: int) -> np.ndarray:
+    def _harmonic_plan(self, known: np.ndarray):
         if self._harmonic is None or not np.array_equal(self._harmonic[0], known):
             self._harmonic = (known, _fill_plan(known))
-        return _fill_apply(values, self._harmonic[1], iterations)
+        return self._harmonic[1]
+
+    def harmonic(self, values: np.ndarray, known: np.ndarray, iterations: int) -> np.ndarray:
+        """:func:`fill_gaps`."""
+        return _fill_apply(values, self._harmonic_plan(known), iterations)
 
     def biharmonic(self, filled: np.ndarray, known: np.ndarray, *, reach: int, origin: tuple[int, int],
                    shift: int) -> np.ndarray:
+        """:func:`fill_gaps_biharmonic`."""
+        return self.solve_thin_plate(self.plan_thin_plate(known, reach, origin, shift), filled)
+
+    def rebuild(self, values: np.ndarray, known: np.ndarray, iterations: int, *, reach: int,
+                origin: tuple[int, int], shift: int) -> np.ndarray:
+        """``biharmonic(harmonic(values, known, iterations), known, ...)``, bit for bit, with the harmonic
+        fill computed only in the gaps whose values the thin-plate fill reads or keeps."""
+        entry = self.plan_thin_plate(known, reach, origin, shift)
+        return self.solve_thin_plate(entry, self.harmonic_where_read(values, known, iterations, entry))
+
+    def plan_thin_plate(self, known: np.ndarray, reach: int, origin: tuple[int, int],
+                        shift: int) -> _ThinPlateEntry:
         key = (reach, origin, shift)
-        hit = self._biharmonic.get(key)
-        if hit is None or not np.array_equal(hit[0], known):
-            hit = self._biharmonic[key] = (known, _biharmonic_plan(known, reach, origin, shift))
+        entry = self._thin_plate.get(key)
+        if entry is not None and np.array_equal(entry.known, known):
+            return entry
+        for other in self._thin_plate.values():  # a plan without windows serves every shift
+            if (other.where == (reach, origin) and (other.plan is None or not other.plan.windowed)
+                    and np.array_equal(other.known, known)):
+                self._thin_plate[key] = other
+                return other
+        entry = self._thin_plate[key] = _ThinPlateEntry(known, reach, origin,
+                                                        _biharmonic_plan(known, reach, origin, shift))
+        return entry
+
+    def harmonic_where_read(self, values: np.ndarray, known: np.ndarray, iterations: int,
+                            entry: _ThinPlateEntry) -> np.ndarray:
+        """The harmonic fill, but in the gaps (4-connected unknown cells: the relaxation couples nothing
+        else) whose cells are all solved whole by ``entry``, whose values nothing reads and the solve
+        replaces, the values are left as they are."""
+        if entry.plan is None:
+            return _fill_apply(values, self._harmonic_plan(known), iterations)
+        if entry.relax is None:
+            unknown = ~known
+            read = unknown & ~entry.plan.whole
+            if read.any():
+                labels, _ = ndimage.label(unknown)
+                read = np.isin(labels, np.unique(labels[read])) & unknown
+            entry.relax = np.ascontiguousarray(np.argwhere(read), dtype=np.int64)
+        if entry.relax.shape[0] == 0:
+            return values  # every unknown cell is solved whole (the solve copies)
+        ri, ci, _ = self._harmonic_plan(known)
+        out = values[ri, ci]
+        if iterations > 0:
+            jacobi_relax(out, entry.relax, int(iterations))
+        return out
+
+    def solve_thin_plate(self, entry: _ThinPlateEntry, filled: np.ndarray) -> np.ndarray:
         out = np.array(filled, dtype=np.float64)
-        if hit[1] is not None:
-            thin_plate_blocks(out, *hit[1], numba.get_num_threads())
+        plan = entry.plan
+        if plan is None:
+            return out
+        threads = numba.get_num_threads()  # the factors do not depend on it
+        if entry.ab_ptr is None:
+            entry.ab_ptr = thin_plate_layout(out, plan.cells, plan.block_ptr, threads)
+            if entry.ab_ptr[-1] <= THIN_PLATE_FACTOR_ENTRIES * out.size:
+                entry.factors = np.zeros(int(entry.ab_ptr[-1]))
+        if entry.factors is None:
+            thin_plate_blocks(out, plan.cells, plan.block_ptr, threads)
+        else:
+            thin_plate_blocks_stored(out, plan.cells, plan.block_ptr, threads, entry.ab_ptr, entry.factors,
+                                     entry.factored)
+            entry.factored = True
         return out
 
 
@@ -480,6 +577,11 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     interpolated. Always ``refine_passes`` rebuilds: stopping once the ground set no longer changes would
     be a test over the whole raster and make a tile's result depend on its extent. Returns
     ``(ground, dtm)``; ``ground`` is empty unless ``want_ground`` (only the last pass's flags are kept).
+
+    Work that a pass would repeat is kept (the same results bit for bit): a cell whose points all lie
+    well inside or outside the new band keeps its sums (:func:`near_surface_sums`), the fills keep what
+    depends only on an unchanged mask, and the harmonic fill skips the gaps that the thin-plate fill
+    solves whole (:class:`_FillCache`).
     """
     origins = _origins(grid)
     z_scale = max(abs(float(z.min())), abs(float(z.max())))
@@ -487,6 +589,9 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     # (plus rounding) of its cell's centre, so the kernel may take its square from idx
     idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
     fills = _FillCache()
+    # the cell sums and z bands of the last pass: cells whose decisions cannot change are not retested
+    sums, bands = near_surface_state(grid.size)
+    runs = cell_runs(idx, blocks, z.size // 4)  # listed when points sorted by cell share runs
     for it in range(1 + config.refine_passes):
         final = it == config.refine_passes
         # the final classification also accepts points further below the refined surface: nothing but
@@ -498,8 +603,8 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         # bound on the rounding of a bilinear value: points this close to a bound are interpolated
         margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + (1.0 + below) * float(tol.max()))
         ground = np.zeros(z.size if want_ground and final else 0, dtype=bool)
-        sums = near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below,
-                                 margin, idx_exact, ground, blocks)
+        near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below, margin,
+                          idx_exact, ground, blocks, runs, sums, bands)
         cnt = sums[:, 0]
         if not cnt.any():
             return np.zeros(z.size if want_ground else 0, dtype=bool), surface
@@ -509,10 +614,12 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         mean = (sums[:, 1] - g_r.ravel() * sums[:, 2] - g_c.ravel() * sums[:, 3]) / n
         mean = mean.reshape(grid.shape)
         known = has.reshape(grid.shape)
-        surface = fills.harmonic(mean, known, config.relax_iterations)
-        if it >= config.biharmonic_from_pass:
-            surface = fills.biharmonic(surface, known, reach=_cells(config.biharmonic_fill_m, grid.cell_size),
-                                       origin=(grid.row0, grid.col0), shift=BIHARMONIC_WINDOW // 2 * (it % 2))
+        if it >= config.biharmonic_from_pass:  # harmonic fill, then thin-plate fill
+            surface = fills.rebuild(mean, known, config.relax_iterations,
+                                    reach=_cells(config.biharmonic_fill_m, grid.cell_size),
+                                    origin=(grid.row0, grid.col0), shift=BIHARMONIC_WINDOW // 2 * (it % 2))
+        else:
+            surface = fills.harmonic(mean, known, config.relax_iterations)
     return ground, surface
 
 
