@@ -528,6 +528,31 @@ def _column_moments(vt, f, r0, r1, e0, e1, k0, s1, s2, cn):
     a = s1[k0:k0 + e1 - e0]
     q = s2[k0:k0 + e1 - e0]
     n = cn[k0:k0 + e1 - e0]
+    if r1 - r0 == 5:
+        # the usual 5 rows (5 x 5 windows away from the grid's edge): the same sums, in the same order, in
+        # registers (one store per column instead of five loads and stores): 1.2-1.5x less CPU per cell
+        x0 = vt[r0, f, e0:e1]
+        x1 = vt[r0 + 1, f, e0:e1]
+        x2 = vt[r0 + 2, f, e0:e1]
+        x3 = vt[r0 + 3, f, e0:e1]
+        x4 = vt[r0 + 4, f, e0:e1]
+        for c in range(x0.shape[0]):
+            v0 = np.float64(x0[c])
+            v1 = np.float64(x1[c])
+            v2 = np.float64(x2[c])
+            v3 = np.float64(x3[c])
+            v4 = np.float64(x4[c])
+            m0, m1, m2, m3, m4 = v0 == v0, v1 == v1, v2 == v2, v3 == v3, v4 == v4
+            v0 = v0 if m0 else 0.0
+            v1 = v1 if m1 else 0.0
+            v2 = v2 if m2 else 0.0
+            v3 = v3 if m3 else 0.0
+            v4 = v4 if m4 else 0.0
+            a[c] = ((((0.0 + v0) + v1) + v2) + v3) + v4
+            q[c] = ((((0.0 + v0 * v0) + v1 * v1) + v2 * v2) + v3 * v3) + v4 * v4
+            n[c] = ((((0.0 + (1.0 if m0 else 0.0)) + (1.0 if m1 else 0.0)) + (1.0 if m2 else 0.0))
+                    + (1.0 if m3 else 0.0)) + (1.0 if m4 else 0.0)
+        return
     for r in range(r0, r1):
         src = vt[r, f, e0:e1]
         for c in range(src.shape[0]):
@@ -542,6 +567,18 @@ def _column_moments(vt, f, r0, r1, e0, e1, k0, s1, s2, cn):
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _window_moments(s1, s2, cn, width, mean, std, n):
     """Window mean and standard deviation from the column sums of :func:`_column_moments`."""
+    if width == 5:  # the default window: the sums of _sum_columns in registers, in the same order
+        for c in range(mean.shape[0]):
+            t1 = ((((0.0 + s1[c]) + s1[c + 1]) + s1[c + 2]) + s1[c + 3]) + s1[c + 4]
+            t2 = ((((0.0 + s2[c]) + s2[c + 1]) + s2[c + 2]) + s2[c + 3]) + s2[c + 4]
+            tn = ((((0.0 + cn[c]) + cn[c + 1]) + cn[c + 2]) + cn[c + 3]) + cn[c + 4]
+            mu = t1 / tn
+            var = t2 / tn - mu * mu
+            var = 0.0 if var < 0.0 else var
+            mean[c] = mu
+            std[c] = math.sqrt(var)
+            n[c] = tn
+        return
     _sum_columns(s1, width, mean)
     _sum_columns(s2, width, std)
     _sum_columns(cn, width, n)
