@@ -102,6 +102,11 @@ def _load_block(vals, vote, c_start, w, pad, dst):
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _rows_sum(src, r0, r1, n, out):
     """``out[i] = src[r0, i] + ... + src[r1 - 1, i]`` (from zero, in row order) for ``i < n``."""
+    if r1 - r0 == 5:  # the default 5 x 5 window: the same sums in registers (one store per value)
+        x0, x1, x2, x3, x4 = src[r0], src[r0 + 1], src[r0 + 2], src[r0 + 3], src[r0 + 4]
+        for i in range(n):
+            out[i] = ((((0.0 + x0[i]) + x1[i]) + x2[i]) + x3[i]) + x4[i]
+        return
     for i in range(n):
         out[i] = 0.0
     for r in range(r0, r1):
@@ -113,6 +118,10 @@ def _rows_sum(src, r0, r1, n, out):
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _window_sum(s, width, n, out):
     """``out[i] = s[i] + ... + s[i + width - 1]`` (from zero, in that order) for ``i < n``."""
+    if width == 5:  # the default window: the same sums in registers
+        for i in range(n):
+            out[i] = ((((0.0 + s[i]) + s[i + 1]) + s[i + 2]) + s[i + 3]) + s[i + 4]
+        return
     for i in range(n):
         out[i] = 0.0
     for d in range(width):
