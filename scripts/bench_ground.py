@@ -7,9 +7,11 @@ on a shared machine) and wall seconds, best of ``--repeat`` runs. ``--laz PATH``
 (``read_points(path, classification=False)``, as ``aerialmap classify``); ``--threads 1,2`` runs
 everything once per numba thread count (the kernels' results do not depend on it: checked).
 
-``--baseline DIR`` also loads ``aerialmap/features/ground.py`` and ``_ground_kernels.py`` from another
-checkout (e.g. ``git worktree add /tmp/ground_base <commit>``), runs both alternately in this process,
-checks that the DTM and the heights are equal bit for bit, and prints the ratios.
+``--baseline DIR`` also loads the ground filter's modules from another checkout
+(e.g. ``git worktree add /tmp/ground_base <commit>``): ``aerialmap/features/ground.py``,
+``_ground_kernels.py`` and, where it has them, ``ground_fill.py`` and ``_fill_kernels.py``; runs both
+versions alternately in this process, checks that the DTM and the heights are equal bit for bit, and
+prints the ratios.
 
 Usage: ``python scripts/bench_ground.py [--points 2000000 | --laz PATH] [--repeat 3] [--threads 1,2]
 [--baseline DIR]``
@@ -19,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import shutil
 import sys
 import tempfile
 import time
@@ -29,12 +30,16 @@ from pathlib import Path
 import numba
 import numpy as np
 
-import aerialmap.features.ground as current
+import aerialmap.features.ground as current_ground
+import aerialmap.features.ground_fill as current_fill
 from aerialmap.features.stack import FeatureConfig, cell_order, sort_points
 from aerialmap.pipeline import grid_for
 from aerialmap.synth.aerial import config_for_points, make_survey
 from aerialmap.util import keep_freed_memory
 
+# the ground filter's modules, in import order (checkouts from before ground_fill.py have no 2nd and 3rd)
+MODULES = ("_ground_kernels", "_fill_kernels", "ground_fill", "ground")
+INSTRUMENTED = ("ground_fill", "ground")  # the Python modules whose stage functions are timed
 # stage label <- functions (module attributes, or Class.method) timed under it, old and new names
 STAGES = {
     "cell index": ("_flat_index",),
@@ -51,46 +56,61 @@ STAGES = {
 }
 
 
-def load_baseline(root: str) -> types.ModuleType:
-    """``ground.py`` of another checkout with its own kernels, under private names, from a temporary copy
-    (numba's cache files stay out of that checkout: they would name the private module)."""
+def load_baseline(root: str) -> dict[str, types.ModuleType]:
+    """The ground filter's modules of another checkout (those of :data:`MODULES` it has), under private
+    names, from a temporary copy (numba's cache files stay out of that checkout: they would name the
+    private modules). Returns module name -> module."""
+    src_dir = Path(root) / "aerialmap" / "features"
+    present = [m for m in MODULES if (src_dir / f"{m}.py").is_file()]
+    if "ground" not in present or "_ground_kernels" not in present:
+        raise SystemExit(f"{src_dir} holds no ground.py and _ground_kernels.py: not an aerialmap checkout")
+
+    def private(m: str) -> str:
+        return f"_{m.lstrip('_')}_baseline"
+
     tmp = Path(tempfile.mkdtemp(prefix="bench_ground_"))
-    for f in ("ground.py", "_ground_kernels.py"):
-        shutil.copy(Path(root) / "aerialmap" / "features" / f, tmp / f)
-    name = "aerialmap.features._ground_kernels_baseline"
-    spec = importlib.util.spec_from_file_location(name, tmp / "_ground_kernels.py")
-    kernels = importlib.util.module_from_spec(spec)
-    sys.modules[name] = kernels
-    spec.loader.exec_module(kernels)
-    mod = types.ModuleType("aerialmap.features._ground_baseline")
-    mod.__package__ = "aerialmap.features"
-    sys.modules[mod.__name__] = mod
-    src = (tmp / "ground.py").read_text().replace("from ._ground_kernels import",
-                                                  "from ._ground_kernels_baseline import")
-    exec(compile(src, str(tmp / "ground.py"), "exec"), mod.__dict__)
-    return mod
+    mods = {}
+    for m in present:  # in import order: each module finds the baseline's modules it imports loaded
+        src = (src_dir / f"{m}.py").read_text()
+        for other in present:
+            src = src.replace(f"from .{other} import", f"from .{private(other)} import")
+        path = tmp / f"{m}.py"
+        path.write_text(src)
+        name = f"aerialmap.features.{private(m)}"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        mods[m] = mod
+    return mods
 
 
-def instrument(mod: types.ModuleType, seconds: dict) -> None:
-    """Wrap the module's stage functions so that each call adds its CPU seconds to ``seconds``."""
+def instrument(mods: dict[str, types.ModuleType], seconds: dict) -> None:
+    """Wrap the stage functions of a version's Python modules so that each call adds its CPU seconds to
+    ``seconds``. A function bound in several modules is wrapped in each (each module calls its own
+    binding); a method of a class that several modules bind, once."""
+    wrapped = set()
     for label, names in STAGES.items():
         for name in names:
             owner, _, attr = name.rpartition(".")
-            holder = getattr(mod, owner, None) if owner else mod
-            fn = getattr(holder, attr, None) if holder is not None else None
-            if fn is None:
-                continue
+            for m in INSTRUMENTED:
+                mod = mods.get(m)
+                holder = getattr(mod, owner, None) if owner else mod
+                fn = getattr(holder, attr, None) if holder is not None else None
+                if fn is None or (id(holder), attr) in wrapped:
+                    continue
+                wrapped.add((id(holder), attr))
 
-            def timed(*a, _fn=fn, _label=label, **k):
-                t0, w0 = time.process_time(), time.perf_counter()
-                try:
-                    return _fn(*a, **k)
-                finally:
-                    seconds[_label] = seconds.get(_label, 0.0) + time.process_time() - t0
-                    wall = "wall " + _label
-                    seconds[wall] = seconds.get(wall, 0.0) + time.perf_counter() - w0
+                def timed(*a, _fn=fn, _label=label, **k):
+                    t0, w0 = time.process_time(), time.perf_counter()
+                    try:
+                        return _fn(*a, **k)
+                    finally:
+                        seconds[_label] = seconds.get(_label, 0.0) + time.process_time() - t0
+                        wall = "wall " + _label
+                        seconds[wall] = seconds.get(wall, 0.0) + time.perf_counter() - w0
 
-            setattr(holder, attr, timed)
+                setattr(holder, attr, timed)
 
 
 def run(mod, x, y, z, grid, config, seconds: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -147,21 +167,21 @@ def main() -> None:
     fc = FeatureConfig()
     x, y, z, grid = load_points(args, fc)
     print(f"{x.size:,} points, grid {grid.rows} x {grid.cols} cells of {grid.cell_size} m")
-    mods = {"current": current}
+    mods = {"current": {"ground": current_ground, "ground_fill": current_fill}}
     if args.baseline:
         mods = {"baseline": load_baseline(args.baseline), **mods}
     seconds = {tag: {} for tag in mods}
-    for tag, mod in mods.items():
-        instrument(mod, seconds[tag])
-        mod.ground_surface(x[:20_000], y[:20_000], z[:20_000], grid, fc.ground)  # compile outside the timing
+    for tag, version in mods.items():
+        instrument(version, seconds[tag])
+        version["ground"].ground_surface(x[:20_000], y[:20_000], z[:20_000], grid, fc.ground)  # compile untimed
     reference = None
     for threads in [int(t) for t in args.threads.split(",")]:
         numba.set_num_threads(threads)
         best: dict[str, dict[str, float]] = {tag: {} for tag in mods}
         for _ in range(args.repeat):
             results = {}
-            for tag, mod in mods.items():
-                results[tag] = run(mod, x, y, z, grid, fc.ground, seconds[tag])
+            for tag, version in mods.items():
+                results[tag] = run(version["ground"], x, y, z, grid, fc.ground, seconds[tag])
                 for k, v in seconds[tag].items():
                     best[tag][k] = min(best[tag].get(k, np.inf), v)
             if reference is None:

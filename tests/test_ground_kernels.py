@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
+from aerialmap.features._fill_kernels import _cholesky_band, thin_plate_blocks
 from aerialmap.features._ground_kernels import (
-    _cholesky_band,
     bilinear,
     cell_blocks,
     cell_index,
@@ -21,9 +21,8 @@ from aerialmap.features._ground_kernels import (
     near_surface_state,
     near_surface_sums,
     opening_objects,
-    thin_plate_blocks,
 )
-from aerialmap.features.ground import _FillCache, fill_gaps, fill_gaps_biharmonic
+from aerialmap.features.ground_fill import _FillCache, fill_gaps, fill_gaps_biharmonic
 
 shapes = st.tuples(st.integers(1, 30), st.integers(1, 30))
 
@@ -129,9 +128,9 @@ def test_fill_cache_equals_the_fills(shape, seed):
 def test_fill_cache_rebuild_equals_the_fills_with_windowed_gaps(monkeypatch, factor_entries):
     # a gap solved in windows (their plan depends on the shift) with cells beyond the thin-plate reach,
     # small gaps solved whole, a mask that changes once; thin-plate factors kept (16) or not (0)
-    import aerialmap.features.ground as ground
+    import aerialmap.features.ground_fill as ground_fill
 
-    monkeypatch.setattr(ground, "THIN_PLATE_FACTOR_ENTRIES", factor_entries)
+    monkeypatch.setattr(ground_fill, "THIN_PLATE_FACTOR_ENTRIES", factor_entries)
     rng = np.random.default_rng(11)
     shape = (110, 130)
     known = rng.random(shape) < 0.5
