@@ -19,7 +19,7 @@ from ..errors import CRSError, MissingPathError, PointCloudError
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CHUNK = 1_000_000  # points decoded at a time: 20 LAZ chunks of 50 k for the cores to share, a 20-40 MB buffer
+DEFAULT_CHUNK = 500_000  # points decoded at a time: enough LAZ chunks (50 k points) for every core, small buffers
 
 try:  # the LAZ backend raises its own error type for truncated or corrupt chunks
     from lazrs import LazrsError as _LazrsError
