@@ -157,25 +157,6 @@ def read_info(path) -> LasInfo:
         raise _open_error(p, err) from None
 
 
-def _chunk_to_cloud(pts, dims: set[str], crs: str | None) -> PointCloud:
-    x = np.asarray(pts.x, dtype=np.float64)
-    y = np.asarray(pts.y, dtype=np.float64)
-    z = np.asarray(pts.z, dtype=np.float64)
-    rgb = None
-    if {"red", "green", "blue"} <= dims:
-        rgb = np.stack([np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)], axis=1).astype(np.uint16)
-    return PointCloud(
-        x=x, y=y, z=z,
-        intensity=np.asarray(pts.intensity, dtype=np.uint16) if "intensity" in dims else None,
-        rgb=rgb,
-        return_number=np.asarray(pts.return_number, dtype=np.uint8) if "return_number" in dims else None,
-        number_of_returns=(np.asarray(pts.number_of_returns, dtype=np.uint8)
-                           if "number_of_returns" in dims else None),
-        classification=np.asarray(pts.classification, dtype=np.uint8) if "classification" in dims else None,
-        crs=crs,
-    )
-
-
 def _laz_backend():
     """lazrs decoding on all cores when the parallel decoder is available (it is with the lazrs wheel)."""
     if laspy.LazBackend.LazrsParallel.is_available():
@@ -261,7 +242,8 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
                 return
         try:
             for pts in _chunks(reader, chunk_size):
-                cloud = _chunk_to_cloud(pts, dims, file_crs)
+                cloud = _empty_cloud(len(pts), dims, file_crs)
+                _fill_from_records(pts.array, h, cloud, slice(0, len(pts)))
                 if bbox is not None:
                     keep = (cloud.x >= bbox[0]) & (cloud.x < bbox[2]) & (cloud.y >= bbox[1]) & (cloud.y < bbox[3])
                     if not keep.all():
@@ -276,13 +258,46 @@ _NO_U16 = np.zeros(0, dtype=np.uint16)
 _NO_RGB = np.zeros((0, 3), dtype=np.uint16)
 
 
-def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
-    """All points of a file into arrays allocated once from the header's count (no concatenation copy),
-    filled straight from the decoded records (coordinates scaled in place)."""
+def _empty_cloud(n: int, dims: set[str], crs: str | None) -> PointCloud:
+    """A cloud of ``n`` uninitialised points with the arrays of the fields in ``dims``."""
+    return PointCloud(
+        x=np.empty(n), y=np.empty(n), z=np.empty(n),
+        intensity=np.empty(n, dtype=np.uint16) if "intensity" in dims else None,
+        rgb=np.empty((n, 3), dtype=np.uint16) if {"red", "green", "blue"} <= dims else None,
+        return_number=np.empty(n, dtype=np.uint8) if "return_number" in dims else None,
+        number_of_returns=np.empty(n, dtype=np.uint8) if "number_of_returns" in dims else None,
+        classification=np.empty(n, dtype=np.uint8) if "classification" in dims else None,
+        crs=crs)
+
+
+def _fill_from_records(rec: np.ndarray, header, cloud: PointCloud, sl: slice) -> None:
+    """Points ``sl`` of ``cloud`` from decoded records ``rec`` (the record array of a chunk), in one parallel
+    pass: coordinates scaled (bit for bit laspy's), attributes copied, packed bit fields unpacked."""
     from laspy.point.dims import COMPOSED_FIELDS
 
     from ._read_kernels import fill_records
 
+    # values packed in a byte with others (return numbers; classes of formats 0-5): (record field, mask)
+    bit_fields = {sub.name: (field, sub.mask)
+                  for field, subs in COMPOSED_FIELDS.get(header.point_format.id, {}).items() for sub in subs}
+    args = []
+    for name in ("return_number", "number_of_returns", "classification"):
+        out = getattr(cloud, name)
+        field, mask = bit_fields.get(name, (name, 0xFF))
+        args += ([rec[field], mask, (mask & -mask).bit_length() - 1, out[sl]] if out is not None
+                 else [_NO_U8, 0, 0, _NO_U8])
+    scales = np.asarray(header.scales, dtype=np.float64)
+    offsets = np.asarray(header.offsets, dtype=np.float64)
+    fill_records(rec["X"], rec["Y"], rec["Z"], scales, offsets, cloud.x[sl], cloud.y[sl], cloud.z[sl],
+                 *((rec["intensity"], cloud.intensity[sl]) if cloud.intensity is not None else (_NO_U16, _NO_U16)),
+                 *((rec["red"], rec["green"], rec["blue"], cloud.rgb[sl]) if cloud.rgb is not None
+                   else (_NO_U16, _NO_U16, _NO_U16, _NO_RGB)),
+                 *args)
+
+
+def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
+    """All points of a file into arrays allocated once from the header's count (no concatenation copy),
+    filled straight from the decoded records (coordinates scaled in place)."""
     override = normalise_crs(crs)
     reader = _open(p, classification)
     with reader:
@@ -292,19 +307,7 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
         if not classification:
             dims.discard("classification")
         total = int(h.point_count)
-        scales, offsets = np.asarray(h.scales, dtype=np.float64), np.asarray(h.offsets, dtype=np.float64)
-        has_rgb = {"red", "green", "blue"} <= dims
-        # values packed in a byte with others (return numbers; classes of formats 0-5): (record field, mask)
-        bit_fields = {sub.name: (field, sub.mask) for field, subs in COMPOSED_FIELDS.get(h.point_format.id, {}).items()
-                      for sub in subs}
-        cloud = PointCloud(
-            x=np.empty(total), y=np.empty(total), z=np.empty(total),
-            intensity=np.empty(total, dtype=np.uint16) if "intensity" in dims else None,
-            rgb=np.empty((total, 3), dtype=np.uint16) if has_rgb else None,
-            return_number=np.empty(total, dtype=np.uint8) if "return_number" in dims else None,
-            number_of_returns=np.empty(total, dtype=np.uint8) if "number_of_returns" in dims else None,
-            classification=np.empty(total, dtype=np.uint8) if "classification" in dims else None,
-            crs=file_crs)
+        cloud = _empty_cloud(total, dims, file_crs)
         n = 0
         try:
             for pts in _chunks_reusing(reader, chunk_size):
@@ -312,22 +315,9 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
                 if n + m > total:
                     raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
                                           f"header is corrupt (re-export the file)")
-                rec = pts.array
-                sl = slice(n, n + m)
-                args = []
-                for name in ("return_number", "number_of_returns", "classification"):
-                    out = getattr(cloud, name)
-                    field, mask = bit_fields.get(name, (name, 0xFF))
-                    args += ([rec[field], mask, (mask & -mask).bit_length() - 1, out[sl]] if out is not None
-                             else [_NO_U8, 0, 0, _NO_U8])
-                fill_records(rec["X"], rec["Y"], rec["Z"], scales, offsets, cloud.x[sl], cloud.y[sl], cloud.z[sl],
-                             *((rec["intensity"], cloud.intensity[sl]) if cloud.intensity is not None
-                               else (_NO_U16, _NO_U16)),
-                             *((rec["red"], rec["green"], rec["blue"], cloud.rgb[sl]) if cloud.rgb is not None
-                               else (_NO_U16, _NO_U16, _NO_U16, _NO_RGB)),
-                             *args)
+                _fill_from_records(pts.array, h, cloud, slice(n, n + m))
                 n += m
-                del pts, rec
+                del pts
         except _READ_ERRORS as err:
             raise _open_error(p, err) from None
     return cloud if n == total else cloud.subset(slice(0, n))
