@@ -26,6 +26,17 @@ _K0, _K1, _K2, _K3, _K4, _K5 = _SECTOR_COS
 
 
 @nb.njit(cache=True, inline="always")
+def _rest_sin_cos(t):
+    """Sine and cosine of ``0 <= t < pi / 3``: Taylor series to t**17 / t**18 (relative error below 1e-15)."""
+    t2 = t * t
+    st = t * (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0 * (
+        1.0 - t2 / 156.0 * (1.0 - t2 / 210.0 * (1.0 - t2 / 272.0))))))))
+    ct = 1.0 - t2 / 2.0 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (
+        1.0 - t2 / 132.0 * (1.0 - t2 / 182.0 * (1.0 - t2 / 240.0 * (1.0 - t2 / 306.0))))))))
+    return st, ct
+
+
+@nb.njit(cache=True, inline="always")
 def _hsv(r, g, b):
     """(hue_sin, hue_cos, saturation, value) of a colour in [0, 1] (grey: hue components 0)."""
     mx = max(r, g, b)
@@ -44,12 +55,8 @@ def _hsv(r, g, b):
     # the rest, whose sine and cosine (t < 60 degrees) are Taylor series to t**17 / t**18 (relative
     # error below 1e-15); several times cheaper than the C library's sin and cos at every point
     k = min(int(h), 5)
-    t = (h - k) * (math.pi / 3.0)
-    t2 = t * t
-    st = t * (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0 * (
-        1.0 - t2 / 156.0 * (1.0 - t2 / 210.0 * (1.0 - t2 / 272.0))))))))
-    ct = 1.0 - t2 / 2.0 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (
-        1.0 - t2 / 132.0 * (1.0 - t2 / 182.0 * (1.0 - t2 / 240.0 * (1.0 - t2 / 306.0))))))))
+    t = (h - k) * _PI_3
+    st, ct = _rest_sin_cos(t)
     sk = _SECTOR_SIN[k]
     ck = _SECTOR_COS[k]
     return sk * ct + ck * st, ck * ct - sk * st, sat, mx
@@ -98,11 +105,7 @@ def hsv_points(rgb, a, b, inv_scale, out):
         h = q + off
         k = min(np.floor(h), 5.0)  # h >= 0: the integer part, as a float (int conversions do not vectorise)
         t = (h - k) * _PI_3
-        t2 = t * t
-        st = t * (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0 * (
-            1.0 - t2 / 156.0 * (1.0 - t2 / 210.0 * (1.0 - t2 / 272.0))))))))
-        ct = 1.0 - t2 / 2.0 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (
-            1.0 - t2 / 132.0 * (1.0 - t2 / 182.0 * (1.0 - t2 / 240.0 * (1.0 - t2 / 306.0))))))))
+        st, ct = _rest_sin_cos(t)
         sk = _S0 if k < 0.5 else (_S1 if k < 1.5 else (_S2 if k < 2.5 else (
             _S3 if k < 3.5 else (_S4 if k < 4.5 else _S5))))
         ck = _K0 if k < 0.5 else (_K1 if k < 1.5 else (_K2 if k < 2.5 else (
