@@ -3,7 +3,9 @@
 Usage: python scripts/bench_pipeline.py [--sizes 1000000,10000000] [--work out/bench]
 
 Synthetic surveys (LAZ, point format 7 with colour) are generated once into --work, and a model is trained
-on each (separate processes, not timed). Each size is then measured in a fresh process: first the
+on each (separate processes, not timed). A warm-up classify of a 200 000-point survey runs first, so that
+numba's one-time compilation after an install (cached from then on) is not charged to the first size.
+Each size is then measured in a fresh process: first the
 baseline, decoding the file with laspy alone (the floor any reader pays), then the whole ``aerialmap
 classify`` job (read -> ground -> features -> 2 context iterations -> classes.tif + dtm.tif) with the
 seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
@@ -23,6 +25,8 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+WARM_UP_POINTS = 200_000
 
 
 class PeakSampler:
@@ -168,6 +172,31 @@ def _child(args: list[str]) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def _prepare(n: int, work: Path) -> tuple[str, Path]:
+    """The survey of ``n`` points and a model trained on it (both made once, kept in ``work``)."""
+    print(f"generating {n:,} points ...", file=sys.stderr, flush=True)
+    path = str(generate(n, work))
+    model = work / f"model_{n}.aerialmap"
+    if not model.exists():
+        print(f"training a model on {n:,} points ...", file=sys.stderr, flush=True)
+        _child(["train", path, str(model)])
+    return path, model
+
+
+def warm_up(work: Path, n: int = WARM_UP_POINTS) -> None:
+    """One classify of a small survey in a fresh process before anything is timed.
+
+    numba compiles every kernel the first time it runs after an install and caches the machine code next to
+    the sources; later processes load it. Without this the first size measured would carry that one-time
+    cost (about 9 s on this VM) instead of the steady state a user sees from the second job on.
+    """
+    path, model = _prepare(n, work)
+    t0 = time.perf_counter()
+    _child(["classify", path, str(model), str(work / f"classify_{n}")])
+    print(f"warm-up: classify of {n:,} points in a fresh process {time.perf_counter() - t0:.2f} s (on the first "
+          "run after an install this includes numba compiling its kernels, cached from then on)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="1000000,10000000")
@@ -183,14 +212,10 @@ def main(argv=None) -> int:
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     sizes = [int(s) for s in a.sizes.split(",")]
+    warm_up(work)
     final = None
     for n in sizes:
-        print(f"generating {n:,} points ...", file=sys.stderr, flush=True)
-        path = str(generate(n, work))
-        model = work / f"model_{n}.aerialmap"
-        if not model.exists():
-            print(f"training a model on {n:,} points ...", file=sys.stderr, flush=True)
-            _child(["train", path, str(model)])
+        path, model = _prepare(n, work)
         cl = _child(["classify", path, str(model), str(work / f"classify_{n}")])
         pts = cl["points"]
         pps = pts / cl["seconds"]
