@@ -1,6 +1,6 @@
 """Benchmark of ``aerialmap classify``: points per second and peak memory, stage by stage.
 
-Usage: python scripts/bench_pipeline.py [--sizes 1000000,10000000] [--work out/bench]
+Usage: python scripts/bench_pipeline.py [--sizes 1000000,10000000] [--work out/bench] [--real DIR]
 
 Synthetic surveys (LAZ, point format 7 with colour) are generated once into --work, and a model is trained
 on each (separate processes, not timed). A warm-up classify of a 200 000-point survey runs first, so that
@@ -11,8 +11,12 @@ classify`` job (read -> ground -> features -> 2 context iterations -> classes.ti
 seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
 included) of every stage. Ratios are against the decode-only baseline of the same process. A second
 table compares the PCA methods (exact radius kernel, cell moments, open3d on the smallest size).
-The last line printed is one JSON object: ``points_per_second`` and ``peak_rss_bytes`` of classify on the
-largest size, plus ``bytes_per_point``.
+Then, when --real names a folder of real tiles (by default the LiDAR HD samples in
+../shared/data/lidar/ign_tiles, skipped when absent), the same job runs on a mosaic of copies of those tiles
+as large as the largest size: real files compress about 2.7 times better than the synthetic survey, whose
+16-bit colours carry independent noise, so their decode floor is lower and their density differs.
+The last line printed is one JSON object: ``points_per_second``, ``peak_rss_bytes`` and ``bytes_per_point``
+of classify on the largest synthetic size, and the same for the real mosaic under ``real_mosaic``.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import time
 from pathlib import Path
 
 WARM_UP_POINTS = 200_000
+REAL_TILES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lidar" / "ign_tiles"
 
 
 class PeakSampler:
@@ -197,10 +202,72 @@ def warm_up(work: Path, n: int = WARM_UP_POINTS) -> None:
           "run after an install this includes numba compiling its kernels, cached from then on)")
 
 
+def mosaic(files: list[str], n: int, path: Path) -> Path:
+    """A tile of at least ``n`` points made of copies of real LAS/LAZ tiles, side by side (made once).
+
+    Real files compress far better than the synthetic survey (their colours and intensities are correlated
+    from point to point), so the decode floor and the density differ; the copies keep that compression.
+    Each copy of the files' union is shifted by whole multiples of its width and height.
+    """
+    if path.exists():
+        return path
+    import laspy
+    import numpy as np
+
+    las = [laspy.read(f) for f in files]
+    h0 = las[0].header
+    if any(x.header.point_format != h0.point_format for x in las):
+        raise SystemExit(f"error: {', '.join(files)} mix point formats; pass tiles of one format")
+    ints = [np.concatenate([np.round((getattr(x, c) - h0.offsets[k]) / h0.scales[k]).astype(np.int64)
+                            for x in las]) for k, c in enumerate("xyz")]
+    recs = np.concatenate([x.points.array for x in las])
+    width = int(ints[0].max() - ints[0].min()) + 1
+    height = int(ints[1].max() - ints[1].min()) + 1
+    copies = -(-n // len(recs))
+    nx = int(np.ceil(np.sqrt(copies)))
+    parts = []
+    for c in range(copies):
+        a = recs.copy()
+        a["X"], a["Y"], a["Z"] = ints[0] + (c % nx) * width, ints[1] + (c // nx) * height, ints[2]
+        parts.append(a)
+    hdr = laspy.LasHeader(point_format=h0.point_format, version=h0.version)
+    hdr.scales, hdr.offsets = h0.scales, h0.offsets
+    hdr.vlrs.extend(v for v in h0.vlrs if not isinstance(v, laspy.vlrs.known.ExtraBytesVlr))
+    out = laspy.LasData(hdr, points=laspy.ScaleAwarePointRecord(np.concatenate(parts), h0.point_format,
+                                                                  h0.scales, h0.offsets))
+    out.update_header()
+    tmp = path.with_suffix(".part.laz")
+    out.write(str(tmp), laz_backend=laspy.LazBackend.LazrsParallel)
+    tmp.replace(path)
+    return path
+
+
+def report(cl: dict, title: str) -> dict:
+    """Print one classify measurement as a table; return its summary."""
+    pts = cl["points"]
+    pps = pts / cl["seconds"]
+    print(f"\n{title}: {pts:,} points, {cl['cells']:,} cells (cpu count {os.cpu_count()}); baseline: laspy "
+          f"decode {cl['baseline_seconds']:.2f} s ({pts / cl['baseline_seconds'] / 1e6:.2f} M points/s)")
+    print(f"{'stage':14s} {'seconds':>8s} {'cpu s':>7s} {'M pts/s':>8s} {'x decode':>9s} {'peak MB':>8s} "
+          f"{'B/point':>8s}")
+    for name, dt, c, peak in cl["rows"]:
+        print(f"{name:14s} {dt:8.2f} {c:7.2f} {pts / max(dt, 1e-9) / 1e6:8.2f} {dt / cl['baseline_seconds']:9.2f} "
+              f"{peak / 2**20:8.0f} {peak / pts:8.0f}")
+    print(f"{'classify*':14s} {cl['seconds']:8.2f} {'':7s} {pps / 1e6:8.2f} "
+          f"{cl['seconds'] / cl['baseline_seconds']:9.2f} {cl['peak_rss_bytes'] / 2**20:8.0f} "
+          f"{cl['peak_rss_bytes'] / pts:8.0f}")
+    print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, rasters written")
+    return {"points": pts, "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
+            "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="1000000,10000000")
     ap.add_argument("--work", default="out/bench")
+    ap.add_argument("--real", default=str(REAL_TILES),
+                    help="folder of real LAS/LAZ tiles: a mosaic of their copies, as large as the largest size, "
+                         "is measured too (skipped when the folder is absent or the value is empty)")
     ap.add_argument("--child", nargs="*")
     a = ap.parse_args(argv)
     if a.child:
@@ -217,26 +284,24 @@ def main(argv=None) -> int:
     for n in sizes:
         path, model = _prepare(n, work)
         cl = _child(["classify", path, str(model), str(work / f"classify_{n}")])
-        pts = cl["points"]
-        pps = pts / cl["seconds"]
-        print(f"\n{pts:,} points, {cl['cells']:,} cells (cpu count {os.cpu_count()}); baseline: laspy decode "
-              f"{cl['baseline_seconds']:.2f} s ({pts / cl['baseline_seconds'] / 1e6:.2f} M points/s)")
-        print(f"{'stage':14s} {'seconds':>8s} {'cpu s':>7s} {'M pts/s':>8s} {'x decode':>9s} {'peak MB':>8s} "
-              f"{'B/point':>8s}")
-        for name, dt, c, peak in cl["rows"]:
-            print(f"{name:14s} {dt:8.2f} {c:7.2f} {pts / max(dt, 1e-9) / 1e6:8.2f} {dt / cl['baseline_seconds']:9.2f} "
-                  f"{peak / 2**20:8.0f} {peak / pts:8.0f}")
-        print(f"{'classify*':14s} {cl['seconds']:8.2f} {'':7s} {pps / 1e6:8.2f} "
-              f"{cl['seconds'] / cl['baseline_seconds']:9.2f} {cl['peak_rss_bytes'] / 2**20:8.0f} "
-              f"{cl['peak_rss_bytes'] / pts:8.0f}")
-        print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, rasters written")
+        final = report(cl, "synthetic survey")
         pc = _child(["pca", path, "1" if n == min(sizes) else "0"])
         base = pc["points_per_second"]["radius (numba)"]
         print("PCA method       M pts/s  x radius (time)")
         for name, rate in pc["points_per_second"].items():
             print(f"{name:15s} {rate / 1e6:8.3f} {base / rate:9.2f}")
-        final = {"points": pts, "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
-                 "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1)}
+    files = sorted(str(f) for f in Path(a.real).glob("*.la[sz]")) if a.real else []
+    if files:
+        n = max(sizes)
+        print(f"mosaic of {len(files)} real tiles in {a.real} to {n:,} points ...", file=sys.stderr, flush=True)
+        path = mosaic(files, n, work / f"real_mosaic_{n}.laz")
+        model = work / f"model_real_{n}.aerialmap"
+        if not model.exists():
+            print("training a model on the mosaic ...", file=sys.stderr, flush=True)
+            _child(["train", str(path), str(model)])
+        real = report(_child(["classify", str(path), str(model), str(work / f"classify_real_{n}")]),
+                      f"mosaic of real tiles ({a.real})")
+        final["real_mosaic"] = real
     print(json.dumps(final))
     return 0
 
