@@ -12,6 +12,18 @@ from .errors import ConfigError
 
 
 class ClassDef(StrictModel):
+    """One class of a class list.
+
+    Attributes
+    ----------
+    name : str
+        Class name, as vehicle profiles and label files refer to it.
+    color : str
+        Colour of the class in previews and in the class raster's colour table (``#rrggbb``).
+    asprs : list of int
+        ASPRS point classification codes that are this class (training with ``--truth asprs``).
+    """
+
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_\-]*$")
     color: str = Field(default="#808080", pattern=r"^#[0-9a-fA-F]{6}$")
     asprs: list[int] = Field(default_factory=list)
@@ -43,7 +55,15 @@ class NamedClasses:
 
 
 class ClassList(NamedClasses, StrictModel):
-    """An ordered class list; a class's index in it is its code in class rasters and models."""
+    """An ordered class list; a class's index in it is its code in class rasters and models.
+
+    Attributes
+    ----------
+    name : str
+        Name of the list, written into models and class rasters.
+    classes : list of ClassDef
+        The classes, at least two, in code order.
+    """
 
     name: str = "custom"
     classes: list[ClassDef]

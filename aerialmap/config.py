@@ -27,10 +27,14 @@ class StrictModel(BaseModel):
 def format_validation_error(err: ValidationError, source: str) -> str:
     """One line naming the first offending key and what is wrong with it."""
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first.get("loc", ())) or "(top level)"
+    # pydantic puts the name of a union's member model (or a validator's tag) into the location; keys of
+    # aerialmap configs are lower case, so only those and list indices are kept
+    loc = ".".join(str(p) for p in first.get("loc", ())
+                   if isinstance(p, int) or (str(p)[:1].islower() or str(p)[:1] == "_")
+                   and "[" not in str(p)) or "(top level)"
     kind = first.get("type", "")
     if kind == "extra_forbidden":
-        return f"{source}: unknown key '{loc}' (check its spelling; see docs/configuration.md for valid keys)"
+        return f"{source}: unknown key '{loc}' (check its spelling; docs/configuration.md lists the valid keys)"
     if kind == "missing":
         return f"{source}: missing required key '{loc}'"
     more = f" (+{err.error_count() - 1} more problems)" if err.error_count() > 1 else ""

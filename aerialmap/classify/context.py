@@ -29,7 +29,23 @@ MODEL_VERSION = 2  # 2: zip of JSON + weight arrays (no torch needed to read); 1
 
 
 class ModelConfig(StrictModel):
-    """Classifier settings: network preset (or explicit MLP settings) and context retraining."""
+    """Classifier settings: network preset (or explicit MLP settings) and context retraining.
+
+    Attributes
+    ----------
+    preset : {"default", "paper", "wide"}
+        Network and training settings by name (``default`` is ``paper``: one hidden layer of 3 sigmoid
+        units, trained by SGD; ``wide``: two tanh layers of 32, Adam).
+    mlp : MLPConfig, optional
+        Explicit network settings instead of the preset.
+    context_iterations : int
+        Context retraining rounds: each network is trained again with its neighbours' mean class
+        probabilities (over ``context_window``) as extra features.
+    context_window : int
+        Side in cells of the window of the context features.
+    scale_percentiles : (float, float)
+        Percentiles of the training cells mapped to -1 and 1 when features are rescaled (then clipped).
+    """
 
     preset: str = "default"
     mlp: MLPConfig | None = None

@@ -32,7 +32,27 @@ log = logging.getLogger(__name__)
 
 
 class MLPConfig(StrictModel):
-    """Network and training settings (see :data:`PRESETS`)."""
+    """Network and training settings (see :data:`PRESETS`).
+
+    Attributes
+    ----------
+    hidden : list of int
+        Units of each hidden layer.
+    activation : {"tanh", "sigmoid", "relu"}
+        Activation of the hidden layers.
+    optimizer : {"sgd", "adam"}
+        Optimiser of the training.
+    lr : float
+        Initial learning rate (cosine decay to 5 % of it).
+    weight_decay : float
+        L2 weight decay.
+    steps : int
+        Optimisation steps.
+    batch_per_class : int
+        Examples of each class drawn per step (class-balanced training).
+    seed : int
+        Seed of the initial weights and the draws.
+    """
 
     hidden: tuple[int, ...] = (32, 32)
     activation: Literal["tanh", "sigmoid", "relu"] = "tanh"

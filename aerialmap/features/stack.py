@@ -32,7 +32,30 @@ GROUP_CHANNELS: dict[str, tuple[str, ...]] = {
 
 
 class FeatureConfig(StrictModel):
-    """How per-cell features are computed. Stored with every model, so tiles are treated like training."""
+    """How per-cell features are computed. Stored with every model, so tiles are treated like training.
+
+    Attributes
+    ----------
+    cell_size : float
+        Edge of a grid cell in metres (of the map CRS).
+    groups : list of str
+        Feature groups: ``height`` (above the ground model), ``color`` (HSV, hue as sine and cosine),
+        ``intensity``, ``pca`` (scatter-ness, linear-ness and surface-ness of the local 3-D neighbourhood),
+        ``returns`` (multiple-return share and return ratio).
+    ground : GroundConfig
+        The ground model that heights are measured from.
+    pca_method : {"radius", "moments", "open3d"}
+        Neighbourhood of the PCA features: the exact ball of ``pca_radius_m`` around every point (default),
+        per-cell moment sums over the cells the ball covers (faster, 2.5-D, less accurate), or open3d's
+        KD-tree (slow; a reference).
+    pca_radius_m : float
+        Radius of the PCA neighbourhood in metres.
+    window : int
+        Side in cells of the window over which every feature's mean and standard deviation are taken.
+    min_valid : int
+        A window needs at least this many cells with points for its cell to get features (else the cell is
+        unclassified).
+    """
 
     cell_size: float = Field(default=0.3, gt=0)
     groups: tuple[FeatureGroup, ...] = ALL_GROUPS

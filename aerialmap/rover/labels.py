@@ -27,6 +27,18 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 class RoverClass(StrictModel):
+    """One class of a rover label set.
+
+    Attributes
+    ----------
+    name : str
+        Class name.
+    color : str
+        Colour in previews (``#rrggbb``).
+    navigable : bool
+        Whether the rover can drive on it (the navigable / not navigable split).
+    """
+
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_\-]*$")
     color: str = Field(default="#808080", pattern=r"^#[0-9a-fA-F]{6}$")
     navigable: bool = True
@@ -35,7 +47,17 @@ class RoverClass(StrictModel):
 
 
 class LabelSet(NamedClasses, StrictModel):
-    """Class list of a rover data set and how its masks encode the classes."""
+    """Class list of a rover data set and how its masks encode the classes.
+
+    Attributes
+    ----------
+    name : str
+        Name of the label set.
+    encoding : {"grey", "rgb"}
+        How label masks store a pixel's class: a grey value (``value``) or a colour (``rgb``) per class.
+    classes : list of RoverClass
+        The classes, at least two.
+    """
 
     name: str
     encoding: str = Field(pattern=r"^(grey|rgb)$")
