@@ -12,8 +12,10 @@ import sys
 import warnings
 
 import typer
+from pydantic import ValidationError
 
 from . import commands
+from .config import format_validation_error
 from .errors import AerialmapError
 
 app = typer.Typer(
@@ -51,6 +53,20 @@ def _register_all() -> None:
 _register_all()
 
 
+def _is_usage_error(err: BaseException) -> bool:
+    """A click usage error (bad option, missing argument, unknown command).
+
+    typer >= 0.20 ships its own copy of click whose exceptions are not subclasses of the installed click's,
+    so both are recognised, the vendored one by its interface.
+    """
+    import click
+
+    if isinstance(err, click.ClickException):
+        return True
+    return any(c.__name__ == "ClickException" for c in type(err).__mro__) and hasattr(err, "show") \
+        and isinstance(getattr(err, "exit_code", None), int)
+
+
 def _showwarning(message, category, filename, lineno, file=None, line=None):
     print(f"warning: {message}", file=sys.stderr)
 
@@ -75,12 +91,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; outputs already complete are kept, partial ones were not written", file=sys.stderr)
         return 130
-    except Exception as err:  # click usage errors
-        import click
-
-        if isinstance(err, click.ClickException):
+    except ValidationError as err:  # an option's value checked by a config model
+        args = sys.argv[1:] if argv is None else argv
+        cmd = next((a for a in args if not a.startswith("-")), "")
+        print(f"error: {format_validation_error(err, 'command-line options')} (see 'aerialmap {cmd} --help')",
+              file=sys.stderr)
+        return 2
+    except Exception as err:
+        if _is_usage_error(err):
             err.show()
-            return err.exit_code
+            return int(err.exit_code)
         raise
     # outside standalone mode click returns a typer.Exit's code instead of raising it
     return int(rv) if isinstance(rv, int) else 0

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +95,19 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     train = block_split(labels, cube.valid, cube.grid.cell_size, cube.grid.col0, cube.grid.row0, k, split)
     present = [i for i in range(k) if ((labels == i) & cube.valid).any()]
     names_present = [classes.names[i] for i in present]
+    if len(present) < 2:
+        found = f"only class '{names_present[0]}' has" if present else "no class has"
+        share = float(cube.valid.mean())
+        if share < 0.5:
+            density = len(cloud) / (cube.grid.size * cube.grid.cell_size ** 2)
+            fix = (f"only {100 * share:.0f} % of the cells have features ({density:.1f} points/m², "
+                   f"{cube.grid.cell_size:g} m cells, {config.features.pca_radius_m:g} m PCA radius): try a larger "
+                   f"--cell, or features.pca_radius_m in a --config file")
+        else:
+            fix = (f"check that the file's ASPRS codes match the class list '{classes.name}', or give labels "
+                   f"with --labels")
+        raise LabelError(f"{found} labelled cells with features, and an evaluation needs at least two classes; "
+                         f"{fix}")
     # train only on classes present in this file; map them back to the full list afterwards
     remap = np.full(k, -1, dtype=np.int16)
     remap[present] = np.arange(len(present))
@@ -118,6 +132,12 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     first = to_full(chain[0][0])
     m = metrics_dict(truth_t, final[test], classes.names)
     m["without_context"] = metrics_dict(truth_t, first[test], classes.names)
+    if m["unclassified_percent"] > 25:
+        density = len(cloud) / (cube.grid.size * cube.grid.cell_size ** 2)
+        warnings.warn(f"{m['unclassified_percent']:.0f} % of the test cells are unclassified: too few points per "
+                      f"cell or per PCA ball ({density:.1f} points/m² over the file's extent, "
+                      f"{cube.grid.cell_size:g} m cells, {config.features.pca_radius_m:g} m PCA radius); try a "
+                      f"larger --cell, or features.pca_radius_m in a --config file", stacklevel=2)
     m["train_cells"] = int(train.sum())
     m["test_cells"] = int(test.sum())
     m["points"] = len(cloud)
@@ -141,8 +161,7 @@ def evaluate_tool(las_paths: list, out_dir, *, config: PipelineConfig | None = N
     split = split or SplitConfig()
     if not las_paths:
         raise InputError("no input files given")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out_dir)  # created with the first file's results, so a failure leaves no empty folder
     results = {}
     for path in las_paths:
         name = Path(path).stem
@@ -177,10 +196,20 @@ def summarise(results: dict) -> dict:
             for c, v in r["per_class_accuracy"].items():
                 per.setdefault(c, []).append(v)
         mean = lambda vs: round(float(np.mean(vs)), 3) if vs else math.nan  # noqa: E731
-        return {"per_class_accuracy": {c: mean(v) for c, v in per.items()},
-                "overall_accuracy": mean([r["overall_accuracy"] for r in ms]),
-                "mean_class_accuracy": mean([r["mean_class_accuracy"] for r in ms]),
-                "kappa": mean([r["kappa"] for r in ms])}
+        out = {"per_class_accuracy": {c: mean(v) for c, v in per.items()},
+               "overall_accuracy": mean([r["overall_accuracy"] for r in ms]),
+               "mean_class_accuracy": mean([r["mean_class_accuracy"] for r in ms]),
+               "kappa": mean([r["kappa"] for r in ms])}
+        for key in ("per_class_precision", "per_class_iou"):
+            vals: dict[str, list[float]] = {}
+            for r in ms:
+                for c, v in r.get(key, {}).items():
+                    vals.setdefault(c, []).append(v)
+            if vals:
+                out[key] = {c: mean(v) for c, v in vals.items()}
+        if all("mean_iou" in r for r in ms):
+            out["mean_iou"] = mean([r["mean_iou"] for r in ms])
+        return out
 
     s = {"files": list(results), "per_file": {Path(f).stem: {"mean_class_accuracy": r["mean_class_accuracy"],
                                                              "overall_accuracy": r["overall_accuracy"],

@@ -21,7 +21,7 @@ from .classes import ClassList, load_class_list
 from .classify.context import CellModel, ModelConfig, train_cell_model
 from .classify.labels import labels_from_asprs, labels_from_polygons, labels_from_raster
 from .config import StrictModel
-from .errors import ConfigError, LabelError, ModelError
+from .errors import ConfigError, CRSError, LabelError, ModelError
 from .features.stack import FeatureConfig, FeatureCube, compute_features
 from .grid import Grid
 from .io.pointcloud import PointCloud, read_points
@@ -32,7 +32,18 @@ Progress = Callable[[str], None]
 
 
 class PipelineConfig(StrictModel):
-    """Settings of the aerial classification: class list, features and model."""
+    """Settings of the aerial classification: class list, features and model.
+
+    Attributes
+    ----------
+    classes : str
+        Class list: a shipped name (``aerialmap/configs/classes``: ``asprs`` is road / grass / tree /
+        building) or a YAML file.
+    features : FeatureConfig
+        How the per-cell features are computed.
+    model : ModelConfig
+        The classifier and its context retraining.
+    """
 
     classes: str = "asprs"
     features: FeatureConfig = Field(default_factory=FeatureConfig)
@@ -102,6 +113,11 @@ def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = No
     if labels_path is None:
         # a generic ASPRS mapping lists classes a survey may not have (water...): train on those present
         labels, keep = drop_absent_classes(labels, cubes, len(names))
+        if len(keep) < 2:
+            found = f"only class '{names[keep[0]]}' has" if keep else "no class has"
+            raise LabelError(f"{found} labelled cells in the training data, and a model needs at least two: "
+                             f"train on tiles that hold other classes too (check that their ASPRS codes match "
+                             f"the class list '{classes.name}'), or give labels with --labels")
         if len(keep) < len(names):
             absent = [n for i, n in enumerate(names) if i not in keep]
             warnings.warn(f"class(es) {', '.join(absent)} have no cells in the training data and are left out "
@@ -324,7 +340,10 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     """
     t0 = time.perf_counter()
     model = CellModel.load(model_path)
-    cloud = read_points(las_path, crs=crs, classification=False)
+    cloud = read_points(las_path, crs=crs, classification=False, warn_missing_crs=False)
+    if cloud.crs is None:
+        raise CRSError(f"{las_path} has no CRS in its header; pass --crs EPSG:XXXX (the CRS the survey was "
+                       f"delivered in) so that the rasters are georeferenced")
     n_points = len(cloud)
     if progress:
         progress(f"read {n_points:,} points")

@@ -47,6 +47,16 @@ def test_metrics_hand_checked():
     assert m["overall_accuracy"] == pytest.approx(400 / 6, abs=1e-3)
     assert m["confusion_percent"][1] == [0.0, 50.0, 0.0]  # the unclassified cell counts against class b
     assert m["unclassified_percent"] == pytest.approx(100 / 6, abs=1e-3)
+    # precision: of the 2 cells predicted a, 2 are a; of the 2 predicted b, 1 is b; 1 of 1 predicted c is c
+    assert m["per_class_precision"] == {"a": 100.0, "b": 50.0, "c": 100.0}
+    # IoU: a 2 / (3 + 2 - 2); b 1 / (2 + 2 - 1) (its unclassified cell is a miss); c 1 / 1
+    assert m["per_class_iou"] == {"a": pytest.approx(66.667, abs=1e-3), "b": pytest.approx(33.333, abs=1e-3),
+                                  "c": 100.0}
+    assert m["mean_iou"] == pytest.approx((200 / 3 + 100 / 3 + 100) / 3, abs=1e-3)
+    # a class predicted but absent from the truth has precision and IoU 0, and no accuracy
+    m2 = metrics_dict(np.array([0, 0]), np.array([0, 1]), ["a", "b"])
+    assert m2["per_class_precision"] == {"a": 100.0, "b": 0.0} and m2["per_class_iou"]["b"] == 0.0
+    assert "b" not in m2["per_class_accuracy"]
     # kappa of a perfect diagonal is 1, of chance-level agreement ~0
     assert kappa(np.diag([5, 5])) == 1.0
     assert kappa(np.array([[5, 5], [5, 5]])) == pytest.approx(0.0)

@@ -72,8 +72,11 @@ def test_crs_from_header_and_override(tmp_path):
     p = write_las(tmp_path / "a.laz", _cloud())
     info = read_info(p)
     assert info.count == 1000 and "Lambert-93" in info.crs
-    got = read_points(p, crs="EPSG:32631")
+    with pytest.warns(UserWarning, match="--crs EPSG:32631 replaces the header's CRS EPSG:2154"):
+        got = read_points(p, crs="EPSG:32631")
     assert "UTM zone 31N" in got.crs
+    with pytest.raises(CRSError, match="are not degrees"):
+        read_points(p, crs="EPSG:4326")
     with pytest.raises(CRSError, match="invalid CRS"):
         read_points(p, crs="EPSG:99999999")
 

@@ -37,7 +37,11 @@ def metrics_dict(truth: np.ndarray, pred: np.ndarray, class_names: list[str]) ->
     Keys: ``classes``, ``confusion_percent`` (rows = truth, %), ``confusion_counts``, ``per_class_accuracy``
     (name -> % of that class's test cells predicted as it; classes absent from the truth are omitted),
     ``overall_accuracy`` (%), ``mean_class_accuracy`` (mean over classes present in the truth), ``kappa``,
-    ``test_cells`` and ``unclassified_percent`` (test cells left unclassified, which count as errors).
+    ``test_cells`` and ``unclassified_percent`` (test cells left unclassified, which count as errors);
+    ``per_class_precision`` (name -> % of the test cells predicted as that class that are that class; the
+    accuracy above is the recall, and a class predicted far too often scores well on recall alone) and
+    ``per_class_iou`` (true positives over true positives, false positives and misses, unclassified cells
+    counting as misses), both over the classes present in the truth or the prediction, and ``mean_iou``.
     """
     k = len(class_names)
     truth = np.asarray(truth).ravel()
@@ -54,6 +58,13 @@ def metrics_dict(truth: np.ndarray, pred: np.ndarray, class_names: list[str]) ->
     overall = float(100.0 * np.trace(counts) / n) if n else float("nan")
     mean_cls = float(np.mean(list(per_class.values()))) if per_class else float("nan")
     unclassified = float(100.0 * (n - counts.sum()) / n) if n else float("nan")
+    tp = np.diag(counts).astype(np.float64)
+    col_tot = counts.sum(0).astype(np.float64)
+    seen = present | (col_tot > 0)
+    precision = {class_names[i]: round(float(100.0 * tp[i] / col_tot[i]), 3) if col_tot[i] else 0.0
+                 for i in range(k) if seen[i]}
+    iou = {class_names[i]: round(float(100.0 * tp[i] / (row_tot[i] + col_tot[i] - tp[i])), 3)
+           for i in range(k) if seen[i]}
     return {
         "classes": list(class_names),
         "confusion_percent": [[None if np.isnan(v) else round(float(v), 3) for v in row] for row in pct],
@@ -64,6 +75,9 @@ def metrics_dict(truth: np.ndarray, pred: np.ndarray, class_names: list[str]) ->
         "kappa": round(kappa(counts), 4),
         "test_cells": int(n),
         "unclassified_percent": round(unclassified, 3),
+        "per_class_precision": precision,
+        "per_class_iou": iou,
+        "mean_iou": round(float(np.mean(list(iou.values()))), 3) if iou else float("nan"),
     }
 
 

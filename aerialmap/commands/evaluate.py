@@ -40,8 +40,9 @@ def evaluate(
         r = evaluate_tool(list(las), out, config=cfg, split=split, truth=truth, labels_path=labels, crs=crs,
                           progress=show)
     pcs = ", ".join(f"{k} {v:.1f}" for k, v in r["per_class_accuracy"].items())
+    iou = f", mean IoU {r['mean_iou']:.1f} %" if "mean_iou" in r else ""
     typer.echo(f"mean class accuracy {r['mean_class_accuracy']:.1f} % (without context "
-               f"{r['without_context']['mean_class_accuracy']:.1f} %); per class: {pcs}; wrote {out}")
+               f"{r['without_context']['mean_class_accuracy']:.1f} %){iou}; per class: {pcs}; wrote {out}")
 
 
 def register(app: typer.Typer) -> None:

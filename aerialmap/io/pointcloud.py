@@ -123,6 +123,39 @@ def _header_crs(header, path: Path) -> str | None:
     return None if crs is None else crs.to_wkt()
 
 
+def crs_name(crs: str | None) -> str:
+    """Short name of a CRS for messages: ``EPSG:2154``, else its name."""
+    if crs is None:
+        return "none"
+    from pyproj import CRS
+
+    try:
+        c = CRS.from_user_input(crs)
+    except Exception:  # noqa: BLE001 - any unparsable CRS is shown as given
+        return crs[:40]
+    epsg = c.to_epsg()
+    return f"EPSG:{epsg}" if epsg else c.name
+
+
+def _file_crs(header, path: Path, override: str | None, *, warn_replaced: bool) -> str | None:
+    """The CRS of a file's points: ``override`` (checked against the coordinates) or the header's."""
+    own = _header_crs(header, path)
+    if override is None:
+        return own
+    from pyproj import CRS
+
+    if CRS.from_user_input(override).is_geographic:
+        lo, hi = header.mins, header.maxs
+        if min(lo[0], lo[1]) < -360 or max(hi[0], hi[1]) > 360:
+            raise CRSError(f"{path}: coordinates x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} are not "
+                           f"degrees, so they cannot be in {crs_name(override)} (a geographic CRS); give the "
+                           f"projected CRS the survey was delivered in (e.g. EPSG:2154)")
+    if warn_replaced and own is not None and not crs_equal(own, override):
+        warnings.warn(f"{path}: --crs {crs_name(override)} replaces the header's CRS {crs_name(own)}",
+                      stacklevel=3)
+    return override
+
+
 def _open_error(path: Path, err: Exception) -> PointCloudError:
     return PointCloudError(
         f"cannot read {path}: {str(err).strip() or type(err).__name__}; the file is truncated, corrupt or not "
@@ -235,7 +268,7 @@ def iter_points(path, *, bbox: tuple[float, float, float, float] | None = None, 
     reader = _open(p)
     with reader:
         h = reader.header
-        file_crs = override or _header_crs(h, p)
+        file_crs = _file_crs(h, p, override, warn_replaced=False)
         dims = set(h.point_format.dimension_names)
         if bbox is not None:
             if h.maxs[0] < bbox[0] or h.mins[0] >= bbox[2] or h.maxs[1] < bbox[1] or h.mins[1] >= bbox[3]:
@@ -302,7 +335,7 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
     reader = _open(p, classification)
     with reader:
         h = reader.header
-        file_crs = override or _header_crs(h, p)
+        file_crs = _file_crs(h, p, override, warn_replaced=True)
         dims = set(h.point_format.dimension_names)
         if not classification:
             dims.discard("classification")
