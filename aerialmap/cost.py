@@ -112,13 +112,22 @@ class VehicleProfile(StrictModel):
         ConfigError
             A class is neither listed in the profile nor covered by ``default``.
         """
+        import difflib
+
         out = np.empty(len(class_names), dtype=np.float64)
+        unused = [n for n in self.classes if n not in class_names]
         for i, name in enumerate(class_names):
             cost = self.classes.get(name, self.default)
             if cost is None:
                 raise ConfigError(
                     f"vehicle profile '{self.name}' ({self.source}) has no cost for class '{name}'; add "
                     f"'{name}: <cost or impassable>' under 'classes' or set 'default'")
+            if name not in self.classes:
+                near = difflib.get_close_matches(name, unused, n=1, cutoff=0.75)
+                if near:  # a misspelt class would otherwise be priced at the default without a word
+                    warnings.warn(f"vehicle profile '{self.name}' ({self.source}): class '{name}' is priced at "
+                                  f"the default {cost}; the profile lists '{near[0]}', which no class of the map "
+                                  f"has: if that is '{name}' misspelt, correct it", stacklevel=2)
             out[i] = np.inf if cost == "impassable" else float(cost)
         return out
 

@@ -102,6 +102,20 @@ def test_default_prices_unlisted_classes():
     assert np.isposinf(profile(classes={"road": 40}, default="impassable").class_costs(["x"])[0])
 
 
+def test_default_warns_when_a_listed_class_looks_misspelt():
+    p = profile(classes={"road": 40, "trees": 180, "grass": 100, "building": "impassable"}, default=100)
+    with pytest.warns(UserWarning, match="class 'tree' is priced at the default 100.*lists 'trees'"):
+        assert p.class_costs(DEFAULT).tolist() == [40, 100, 100, math.inf]
+    # classes of another class list (names far from the map's) are not a misspelling: no warning
+    import warnings
+
+    other = profile(classes={"road": 40, "grass": 100, "tree": 180, "building": "impassable", "water": 1},
+                    default=100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert other.class_costs(["road", "grass", "tree", "building", "low_vegetation"]).tolist()[-1] == 100
+
+
 @pytest.mark.parametrize("text, match", [
     ("name: v\nclasses: {road: 40}\nspeed: 3\n", "unknown key 'speed'"),
     ("name: v\nclasses: {road: -4}\n", "cost of class 'road' must be a positive"),
