@@ -191,3 +191,45 @@ def test_cli_waypoint_crs(scene, tmp_path):
     msg = r"waypoint 1 \([\d.]+, [\d.]+\) in EPSG:4326 is at \(.*\) in the map CRS, off the map"
     with pytest.raises(WaypointError, match=msg):
         plan_file(tif, swapped, out=tmp_path / "q.geojson", waypoint_crs="EPSG:4326", preview=False)
+
+
+def _decimals(v: float) -> int:
+    text = repr(float(v))
+    return len(text.split(".")[1]) if "." in text and "e" not in text else 0
+
+
+@pytest.mark.parametrize("crs, cell_size, col0, row0, decimals", [
+    (CRS, 0.1, 7705000, 220000, 3),  # UTM, 10 cm cells: centres like 770500.3500000001
+    ("EPSG:4326", 1e-5, 1500000, 4700000, 8),  # lon/lat, ~1 m cells: centres like 15.000005000000002
+])
+def test_geojson_coordinates_are_rounded(tmp_path, crs, cell_size, col0, row0, decimals):
+    grid = Grid(col0=col0, row0=row0, rows=30, cols=40, cell_size=cell_size, crs=crs)
+    cost = np.random.default_rng(7).uniform(1.0, 5.0, grid.shape)
+    tif = write_cost_raster(tmp_path / "cost.tif", cost, grid)
+    cells = [(1, 2), (25, 37), (3, 30)]
+    text = ";".join(f"{x!r},{y!r}" for x, y in (xy(grid, *c) for c in cells))
+    out = tmp_path / "p.geojson"
+    route = plan_file(tif, text, out=out, preview=False)
+    assert max(_decimals(v) for v in route.path_xy.ravel()) > decimals, "the raw centres carry float noise"
+    doc = json.loads(out.read_text())
+    line = doc["features"][0]["geometry"]["coordinates"]
+    points = [f["geometry"]["coordinates"] for f in doc["features"][1:]]
+    assert len(points) == 3
+    values = np.asarray(line + points, dtype=np.float64).ravel()
+    assert max(_decimals(v) for v in values) <= decimals
+    np.testing.assert_allclose(np.asarray(line), route.path_xy, rtol=0, atol=0.51 * 10.0 ** -decimals)
+    np.testing.assert_array_equal(np.asarray(line), np.round(route.path_xy, decimals))
+    # read back: the same cells as planned
+    back = read_route_geojson(out)
+    r, c = grid.world_to_cell(back.path_xy[:, 0], back.path_xy[:, 1])
+    np.testing.assert_array_equal(np.stack([r, c], axis=1), route.path_rc)
+
+
+def test_geojson_without_crs_keeps_six_decimals(tmp_path):
+    grid = Grid(col0=7705000, row0=220000, rows=10, cols=10, cell_size=0.1, crs=None)
+    route = plan_route(np.ones(grid.shape), grid, [xy(grid, 0, 0), xy(grid, 9, 9)])
+    out = write_route_geojson(tmp_path / "r.geojson", route, None)
+    line = json.loads(out.read_text())["features"][0]["geometry"]["coordinates"]
+    assert "crs" not in json.loads(out.read_text())
+    np.testing.assert_array_equal(np.asarray(line), np.round(route.path_xy, 6))
+    assert max(_decimals(v) for v in np.ravel(line)) <= 6

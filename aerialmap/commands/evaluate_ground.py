@@ -27,19 +27,28 @@ log = logging.getLogger(__name__)
 
 SCORE_KEYS = ("type1_percent", "type2_percent", "total_error_percent", "kappa")
 GROUND_CLASS = 2
+PANEL_INCHES = 5.5  # longer side of each panel of the error PNG (inches)
 
 
 def _error_preview(path: Path, name: str, model: GroundModel, x: np.ndarray, y: np.ndarray,
                    truth: np.ndarray, scores: dict) -> None:
     """PNG: hillshade of the DTM beside a map of the points coloured by outcome (type I red, type II blue)."""
+    from ..io.preview import save_figure
+
+    fig, _ = _error_figure(name, model, x, y, truth, scores)
+    save_figure(fig, path)
+
+
+def _error_figure(name: str, model: GroundModel, x: np.ndarray, y: np.ndarray, truth: np.ndarray,
+                  scores: dict):
+    """The figure of :func:`_error_preview` and its two axes (hillshade, points)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
     from matplotlib.colors import LightSource
     from matplotlib.lines import Line2D
-
-    from ..io.preview import save_figure
+    from matplotlib.ticker import MaxNLocator
 
     g = model.grid
     extent = (g.xmin, g.xmax, g.ymin, g.ymax)
@@ -48,9 +57,21 @@ def _error_preview(path: Path, name: str, model: GroundModel, x: np.ndarray, y: 
     kinds = [(truth & pred, "#b0b0b0", "ground"), (~truth & ~pred, "#9ad19a", "object"),
              (truth & ~pred, "#e41a1c", "type I (ground rejected)"),
              (~truth & pred, "#377eb8", "type II (object accepted)")]
-    fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+    # Two equal-aspect panels placed in inches, each exactly the map's shape (the longer side PANEL_INCHES)
+    # with a narrow gap: a fixed figure leaves the equal-aspect maps floating in wide blank margins. The
+    # scores go in the figure title and the legend below the panels, where they fit whatever the aspect.
+    aspect = (g.ymax - g.ymin) / max(g.xmax - g.xmin, 1e-9)
+    w, h = (PANEL_INCHES, PANEL_INCHES * aspect) if aspect <= 1 else (PANEL_INCHES / aspect, PANEL_INCHES)
+    narrow = w < 2.3  # two panels narrower than the one-line title and legend (~5.4 in at 11 / 8 pt)
+    left, gap, right = 0.65, 0.12, 0.1
+    legend_rows = 2 if narrow else 1
+    bottom = 0.3 + 0.2 * legend_rows + 0.1
+    top = 0.3 + (0.4 if narrow else 0.25)
+    fw, fh = left + 2 * w + gap + right, bottom + h + top
+    fig = plt.figure(figsize=(fw, fh))
+    axes = [fig.add_axes((x0 / fw, bottom / fh, w / fw, h / fh)) for x0 in (left, left + w + gap)]
     axes[0].imshow(shade, cmap="gray", extent=extent, interpolation="bilinear")
-    axes[0].set_title(f"{name}: ground surface (hillshade)")
+    axes[0].set_title("hillshade" if narrow else "ground surface (hillshade)", fontsize=10)
     ax = axes[1]
     size = float(np.clip(60000.0 / max(len(x), 1), 0.3, 6.0))
     for i, (sel, colour, _) in enumerate(kinds):
@@ -59,13 +80,21 @@ def _error_preview(path: Path, name: str, model: GroundModel, x: np.ndarray, y: 
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
     ax.set_aspect("equal")
-    ax.set_title(f"type I {scores['type1_percent']:.2f} %, type II {scores['type2_percent'] or 0:.2f} %, "
-                 f"total {scores['total_error_percent']:.2f} %, kappa {scores['kappa']:.3f}")
-    ax.legend(handles=[Line2D([], [], marker="o", ls="", color=c, label=lab) for _, c, lab in kinds],
-              loc="lower right", fontsize=8)
+    ax.set_title("outcome" if narrow else "points by outcome", fontsize=10)
+    figures = (f"type I {scores['type1_percent']:.2f} %, type II {scores['type2_percent'] or 0:.2f} %, "
+               f"total {scores['total_error_percent']:.2f} %, kappa {scores['kappa']:.3f}")
+    fig.suptitle(f"{name}\n{figures}" if narrow else f"{name}: {figures}", fontsize=9 if narrow else 11,
+                 y=1 - 0.05 / fh, va="top")
+    fig.legend(handles=[Line2D([], [], marker="o", ls="", color=c, label=lab) for _, c, lab in kinds],
+               loc="lower center", bbox_to_anchor=(0.5, 0.05 / fh), ncols=2 if narrow else 4, fontsize=8,
+               frameon=False)
     for a in axes:
         a.tick_params(labelsize=7)
-    save_figure(fig, path)
+        a.ticklabel_format(useOffset=False, style="plain")  # map coordinates in full, no "+5.4e6" offset
+        a.xaxis.set_major_locator(MaxNLocator(2 if narrow else 4, prune="both"))  # no label on the gap
+        a.yaxis.set_major_locator(MaxNLocator(5 if h >= 2 else 3))
+    axes[1].tick_params(labelleft=False)  # same y axis as the hillshade beside it
+    return fig, axes
 
 
 def _mean(rows: list[dict]) -> dict:

@@ -50,7 +50,8 @@ def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, pla
     Parameters
     ----------
     cost_path : path-like
-        Cost raster written by :func:`aerialmap.io.raster.write_cost_raster`.
+        Cost raster written by :func:`aerialmap.io.raster.write_cost_raster` (or a float cost GeoTIFF from
+        another tool); a class raster is refused with an :class:`~aerialmap.errors.InputError`.
     waypoints : str or (N, 2) array-like
         ``"x1,y1;x2,y2;..."`` or pairs, in ``waypoint_crs`` (the map CRS when None).
     out : path-like
@@ -70,9 +71,8 @@ def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, pla
     -------
     aerialmap.plan.route.Route
     """
-    from ..io.raster import read_cost_raster
     from ..io.vector import write_route_geojson
-    from ..plan.route import plan_route, transform_waypoints
+    from ..plan.route import plan_route, read_cost_map, transform_waypoints
 
     out = Path(out)
     png = out.with_suffix(".png")
@@ -81,7 +81,7 @@ def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, pla
             if p.exists():
                 raise OutputExistsError(f"{p} exists; pass --overwrite to replace it")
     src = require_file(cost_path, "cost raster")
-    cost, grid, _ = read_cost_raster(src)
+    cost, grid, _ = read_cost_map(src)  # refuses a class raster
     w = parse_waypoints(waypoints) if isinstance(waypoints, str) else np.asarray(waypoints, dtype=np.float64)
     if waypoint_crs:
         given = w

@@ -117,11 +117,20 @@ def class_preview(path, classes: np.ndarray, names: list[str], colors: list[str]
     return Path(path)
 
 
-def cost_preview(path, cost: np.ndarray, *, title: str = "cost", paths: list[np.ndarray] | None = None,
-                 waypoints: np.ndarray | None = None, extent=None) -> Path:
-    """PNG of a cost map (impassable black, no data white) with optional paths as (row, col) arrays."""
+COLORBAR_INCHES = 0.18  # thickness of a preview's colour bar
+WIDE_MAP = 1.6  # maps at least this many times wider than tall get their colour bar below, not beside
+
+
+def cost_figure(cost: np.ndarray, *, title: str = "cost", paths: list[np.ndarray] | None = None,
+                waypoints: np.ndarray | None = None):
+    """Matplotlib figure of a cost map: ``(fig, map_axes, colorbar)``; see :func:`cost_preview`.
+
+    The colour bar is attached to the map axes (``make_axes_locatable``), so it spans exactly the map's
+    height (beside it) or, for a map at least ``WIDE_MAP`` times wider than tall, the map's width (below
+    it), whatever the aspect ratio; a fixed fraction of the figure would tower over a wide map.
+    """
     plt = _plt()
-    import matplotlib.colors as mcolors
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
 
     finite = np.where(np.isfinite(cost), cost, np.nan)
     cmap = plt.get_cmap("viridis").with_extremes(bad="white")
@@ -143,8 +152,23 @@ def cost_preview(path, cost: np.ndarray, *, title: str = "cost", paths: list[np.
     ax.set_title(title)
     ax.set_xticks([])
     ax.set_yticks([])
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="cost per metre (black: impassable)")
-    del mcolors
+    rows, cols = np.shape(cost)[:2]
+    below = cols >= WIDE_MAP * max(rows, 1)
+    cax = make_axes_locatable(ax).append_axes("bottom" if below else "right", size=COLORBAR_INCHES,
+                                              pad=0.12 if below else 0.1)
+    cbar = fig.colorbar(im, cax=cax, orientation="horizontal" if below else "vertical",
+                        label="cost per metre (black: impassable)")
+    return fig, ax, cbar
+
+
+def cost_preview(path, cost: np.ndarray, *, title: str = "cost", paths: list[np.ndarray] | None = None,
+                 waypoints: np.ndarray | None = None, extent=None) -> Path:
+    """PNG of a cost map (impassable black, no data white) with optional paths as (row, col) arrays.
+
+    The colour bar spans the map's height (or its width, below a wide map). ``extent`` is accepted for
+    compatibility and unused.
+    """
+    fig, _, _ = cost_figure(cost, title=title, paths=paths, waypoints=waypoints)
     return save_figure(fig, path)
 
 

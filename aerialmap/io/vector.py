@@ -4,7 +4,9 @@ A route is written as a FeatureCollection whose first feature is the path as a L
 (cell centres), with properties ``cost``, ``length_m`` and ``planner`` (and the per-leg figures), followed by
 one Point feature per waypoint. Since RFC 7946 GeoJSON assumes WGS 84, the file also carries the legacy
 ``crs`` member (``{"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32633"}}``) that GDAL and
-QGIS read, so the path lands where the cost map is.
+QGIS read, so the path lands where the cost map is. Coordinates are rounded (:func:`coordinate_decimals`:
+1 mm in a projected CRS, 1e-8 degree, about 1 mm, in a geographic one) so the file carries no float noise
+such as ``770506.0499999999``.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import numpy as np
 from ..errors import InputError, require_file
 from ..util import atomic_path
 
-__all__ = ["RouteFeature", "write_route_geojson", "read_route_geojson", "crs_member", "read_features",
-           "read_polygons", "read_points"]
+__all__ = ["RouteFeature", "coordinate_decimals", "write_route_geojson", "read_route_geojson", "crs_member",
+           "read_features", "read_polygons", "read_points"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,6 +69,27 @@ def _crs_from_member(doc: dict) -> str | None:
     return name
 
 
+PROJECTED_DECIMALS = 3  # 1 mm in a metre-based CRS (0.3 mm in a foot-based one)
+GEOGRAPHIC_DECIMALS = 8  # 1e-8 degree: about 1.1 mm on the ground
+UNKNOWN_DECIMALS = 6  # no (or an unreadable) CRS: units unknown, so keep more digits; still no noise
+
+
+def coordinate_decimals(crs: str | None) -> int:
+    """Decimals written for route coordinates in ``crs``: about 1 mm on the ground, whatever the units."""
+    if not crs:
+        return UNKNOWN_DECIMALS
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError as PyprojCRSError
+
+    try:
+        c = CRS.from_user_input(crs)
+    except PyprojCRSError:
+        return UNKNOWN_DECIMALS
+    if c.is_geographic:
+        return GEOGRAPHIC_DECIMALS
+    return PROJECTED_DECIMALS if c.is_projected else UNKNOWN_DECIMALS
+
+
 def _num(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
@@ -81,7 +104,8 @@ def write_route_geojson(path, route, crs: str | None) -> Path:
     route : aerialmap.plan.route.Route
         The planned route (``path_xy``, ``cost``, ``length_m``, ``planner``, ``legs``).
     crs : str or None
-        The map CRS of ``route.path_xy`` (WKT or any PROJ string), named in the ``crs`` member.
+        The map CRS of ``route.path_xy`` (WKT or any PROJ string), named in the ``crs`` member; it also
+        sets the rounding of the coordinates (:func:`coordinate_decimals`).
 
     Returns
     -------
@@ -90,6 +114,8 @@ def write_route_geojson(path, route, crs: str | None) -> Path:
     xy = np.asarray(route.path_xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) == 0:
         raise InputError(f"route path must be a non-empty (K, 2) array, got shape {xy.shape}")
+    # ~1 mm: cell centres (origin + (col + 0.5) * cell size) carry float noise in their last bits.
+    xy = np.round(xy, coordinate_decimals(crs))
     coords = xy.tolist() if len(xy) > 1 else [xy[0].tolist(), xy[0].tolist()]
     props = {"cost": _num(route.cost), "length_m": _num(route.length_m), "planner": route.planner,
              "legs": [{"leg": lg.index, "cost": _num(lg.cost), "length_m": _num(lg.length_m)}
