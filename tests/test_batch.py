@@ -223,3 +223,76 @@ def test_report_summary_and_failure(tmp_path):
     assert d["tiles"][2]["error"] == "PointCloudError: truncated" and d["ok"] is False
     with pytest.raises(BatchError, match="1 of 3 tiles failed"):
         rep.raise_for_failures(tmp_path / "report.json")
+
+
+def test_failure_line_uses_the_summary_words_and_keeps_the_fix(tmp_path):
+    long_path = "/data/" + "/".join(f"survey_{i:02d}" for i in range(14)) + "/LHD_FXX_0770_6277.copc.laz"
+    fix = "reproject it to EPSG:2154, or set 'crs: EPSG:2154' in the job config if its header is wrong"
+    message = f"{long_path} has CRS 'EPSG:32631', the survey has 'EPSG:2154'; {fix}"
+    assert len(message) > 240
+    tiles = [TileRecord(f"t{i}", f"t{i}.laz", "ok") for i in range(6)]
+    rep = RunReport(tiles=tiles + [TileRecord("far", long_path, "bad", error=message)], seconds=1.0)
+    assert "0 failed, 1 bad" in rep.summary() and rep.summary().endswith("; bad: far")
+    with pytest.raises(BatchError) as err:
+        rep.raise_for_failures(tmp_path / "report.json")
+    line = str(err.value)
+    assert line.startswith("1 of 7 tiles bad (first: far: /data/survey_00/")
+    assert "failed" not in line.split("(first")[0]
+    assert f"; {fix}); see" in line  # the fix of the tile's error is whole
+    cut = line[line.index("far: ") + 5:line.index(f"; {fix}")]
+    assert "..." in cut and cut.endswith("has CRS 'EPSG:32631', the survey has 'EPSG:2154'")
+    # the piece left out of the path is cut at slashes, never inside a folder name
+    before, after = cut.split("...")
+    assert before.endswith("/") and after.startswith("/") and len(line.splitlines()) == 1
+    assert line.endswith("fix or remove those tiles and run again (finished tiles are kept)")
+    # failed and bad tiles together: "2 of 9 tiles failed and 1 bad", as the counts say
+    rep.tiles += [TileRecord("x", "x.laz", "error", error="InputError: x"),
+                  TileRecord("y", "y.laz", "error", error="InputError: y")]
+    assert "2 failed, 1 bad" in rep.summary() and "; failed: x, y; bad: far" in rep.summary()
+    with pytest.raises(BatchError, match=r"^2 of 9 tiles failed and 1 bad \(first: far: "):
+        rep.raise_for_failures(tmp_path / "report.json")
+
+
+def test_shorten_cuts_between_words_with_an_ellipsis():
+    from aerialmap.batch.report import shorten
+
+    assert shorten("short; fix it\nTraceback ...") == "short; fix it"
+    words = " ".join(f"word{i}" for i in range(80))
+    got = shorten(words, 120)
+    assert len(got) <= 120 and "..." in got
+    kept = got.replace("...", " ").split()
+    assert set(kept) <= set(words.split())  # every piece left is a whole word
+    fix = "do this " * 20  # a fix longer than half the limit is cut too (in the middle, marked)
+    got = shorten(f"{words}; {fix.strip()}", 120)
+    assert len(got) <= 120 and "..." in got and got.endswith("do this")
+
+
+def test_route_failure_says_to_fix_the_route_not_the_tiles(tmp_path):
+    rep = RunReport(tiles=[TileRecord("a", "a.laz", "ok")], seconds=1.0,
+                    errors=["route r1: waypoint 2 (1.000, 2.000) lies in cell (3, 4) that is impassable; move it "
+                            "onto passable ground"],
+                    routes=[{"name": "r1", "status": "error", "error": "..."}])
+    with pytest.raises(BatchError) as err:
+        rep.raise_for_failures(tmp_path / "report.json")
+    line = str(err.value)
+    assert line.startswith("route r1: waypoint 2") and "tiles failed" not in line
+    assert line.endswith("fix those routes in the job config and run again (finished tiles are kept)")
+    assert "remove those tiles" not in line
+
+
+def test_other_crs_advice_depends_on_the_entry_point(tmp_path):
+    from aerialmap.batch.tiles import CRS_FIX_CLI
+    from aerialmap.io.pointcloud import normalise_crs
+
+    good = [write_las(tmp_path / f"g{i}.laz", _cloud(10.0 * i, 0.0, seed=i, crs=normalise_crs(CRS)))
+            for i in range(2)]
+    other = write_las(tmp_path / "other.laz", _cloud(20.0, 0.0, crs=normalise_crs("EPSG:2154")))
+    job = build_index(good + [other], footprint="header").bad[0].error
+    cli = build_index(good + [other], footprint="header", crs_fix=CRS_FIX_CLI).bad[0].error
+    assert job.endswith("reproject it to EPSG:32611, or set 'crs: EPSG:32611' in the job config if its header "
+                        "is wrong")
+    assert cli.endswith("reproject it to EPSG:32611, or pass --crs EPSG:32611 if its header is wrong")
+    assert "job config" not in cli
+    no_crs = write_las(tmp_path / "none.laz", _cloud(30.0, 0.0, crs=None))
+    bad = build_index(good + [no_crs], footprint="header", crs_fix=CRS_FIX_CLI).bad[0].error
+    assert "has no CRS, the survey has 'EPSG:32611'; pass --crs EPSG:32611 if its points" in bad

@@ -6,10 +6,12 @@ import json
 import os
 import shutil
 import warnings
+from pathlib import Path
 
 import laspy
 import numpy as np
 import pytest
+import rasterio
 from test_batch_common import (
     VEHICLE_YAML,
     job_yaml,
@@ -170,8 +172,12 @@ def test_bad_tiles_are_reported_and_the_batch_completes(data, tmp_path, capsys):
     assert (tmp_path / "out" / "classes.tif").is_file()
     captured = capsys.readouterr()
     assert "1 failed, 2 bad" in captured.out
-    assert captured.err.startswith("error: 3 of 5 tiles failed")
+    assert "; failed: truncated; bad: empty, other_crs" in captured.out
+    # the counts' words: 1 failed (processed, then failed) and 2 bad (left out at indexing)
+    assert captured.err.startswith("error: 1 of 5 tiles failed and 2 bad (first: truncated: ")
+    assert captured.err.rstrip().endswith("fix or remove those tiles and run again (finished tiles are kept)")
     assert len(captured.err.strip().splitlines()) == 1
+    assert "set 'crs: EPSG:32611' in the job config" in status["other_crs"][1]
 
 
 def test_cli_run_trains_once_and_plans_a_route(data, tmp_path, capsys):
@@ -190,18 +196,90 @@ def test_cli_run_trains_once_and_plans_a_route(data, tmp_path, capsys):
     assert "4 skipped" in capsys.readouterr().out  # model up to date: not retrained, tiles kept
 
 
-def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch):
+def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch, capsys):
+    """The products of one tile's classify (classes, DTM, probabilities, PNG), per tile and as mosaics."""
+    from aerialmap.io.preview import class_preview
+    from aerialmap.io.raster import read_probability_raster
+    from aerialmap.pipeline import classify_tool
+
     d, paths, model, vehicle = data
     monkeypatch.setenv("AERIALMAP_SCHEDULER", "sync")  # the LocalCluster path is tested in test_batch_cluster
     cloud, cmodel, grid, classes, probs, cube = merged
+    one = tmp_path / "one"
+    assert main(["classify", str(paths[0]), "--model", str(model), "--out", str(one), "--probabilities",
+                 "-q"]) == 0
+    single = {p.name for p in one.iterdir()}
+    assert single == {"classes.tif", "dtm.tif", "probabilities.tif", "classes.png"}
     out = tmp_path / "cls"
-    assert main(["classify", *map(str, paths), "--model", str(model), "--out", str(out), "-q"]) == 0
+    assert main(["classify", *map(str, paths), "--model", str(model), "--out", str(out), "--probabilities",
+                 "-q"]) == 0
+    printed = capsys.readouterr().out
+    assert single <= {p.name for p in out.iterdir()}
+    for name in ("dtm.tif", "probabilities.tif", "classes.png"):
+        assert f"wrote {out / name}" in printed
     for p in paths:
-        assert (out / p.stem / "classes.tif").is_file()
+        assert {"classes.tif", "dtm.tif", "probabilities.tif"} <= {f.name for f in (out / p.stem).iterdir()}
+    for kind in ("classes", "dtm", "probabilities"):
+        assert (out / f"{kind}.vrt").is_file()
     got, mgrid, _, _ = read_class_raster(out / "classes.tif")
     assert mgrid.with_crs(None) == grid.with_crs(None)
     np.testing.assert_array_equal(got, classes)
-    assert (out / "classes.vrt").is_file()
+    dtm, dgrid, _ = read_raster(out / "dtm.tif")
+    assert dgrid == mgrid
+    np.testing.assert_allclose(dtm, cube.dtm.astype(np.float32), atol=1e-4)
+    p, pgrid, names = read_probability_raster(out / "probabilities.tif")
+    assert pgrid == mgrid and names == cmodel.class_names
+    # (the tiles go through the strip path, the reference through the cube: float rounding apart)
+    np.testing.assert_allclose(p, probs.astype(np.float32), atol=1e-5, equal_nan=True)
+    # the preview is the one a single-tile classify draws, of the whole mosaic
+    want = class_preview(tmp_path / "want.png", got, cmodel.class_names, cmodel.class_colors,
+                         title="classes: mosaic of 4 tiles")
+    assert (out / "classes.png").read_bytes() == want.read_bytes()
+    # the same files as the tool of one tile, down to the creation options and the float predictor
+    r = classify_tool(paths[0], model, tmp_path / "tool", probabilities=True)
+    for name in ("classes.tif", "dtm.tif", "probabilities.tif"):
+        with rasterio.open(out / name) as m, rasterio.open(Path(r["classes"]).parent / name) as t:
+            assert m.tags(ns="IMAGE_STRUCTURE") == t.tags(ns="IMAGE_STRUCTURE"), name
+            assert m.descriptions == t.descriptions and m.dtypes == t.dtypes
+
+
+def test_mosaics_carry_the_tags_and_creation_options_of_the_tiles(data, reference_run):
+    d, paths, model, vehicle = data
+    cfg, report = reference_run
+    out = d / "out"
+    want_profile = load_vehicle(vehicle).model_dump(mode="json")
+    for kind in ("classes", "cost", "dtm"):
+        with rasterio.open(out / f"{kind}.tif") as m, rasterio.open(out / "tiles" / "tile_1" / f"{kind}.tif") as t:
+            tile_tags = {k: v for k, v in t.tags().items() if k not in ("tile", "source")}
+            assert m.tags() == tile_tags, kind
+            assert m.tags(ns="IMAGE_STRUCTURE").get("PREDICTOR") == t.tags(ns="IMAGE_STRUCTURE").get("PREDICTOR")
+            assert m.tags(ns="IMAGE_STRUCTURE").get("PREDICTOR") == (None if kind == "classes" else "3")
+            assert m.profile["compress"] == t.profile["compress"] == "deflate"
+            assert m.profile["blockxsize"] == t.profile["blockxsize"] == 256
+    with rasterio.open(out / "cost.tif") as src:
+        tags = src.tags()
+    assert json.loads(tags["vehicle_profile"]) == want_profile
+    assert tags["vehicle"] == "test_ugv" and tags["classes_file"] == "classes.tif"
+    assert (out / tags["classes_file"]).is_file()
+
+
+def test_mosaics_of_an_older_format_are_rebuilt(data, tmp_path):
+    from aerialmap.batch.runner import MOSAIC_FORMAT
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle)
+    assert run_job(load_job(cfg)).ok
+    side = json.loads((out / ".mosaic.json").read_text())
+    assert side["cost"]["format"] == MOSAIC_FORMAT
+    stamp = (out / "cost.tif").stat().st_mtime_ns
+    assert [t.status for t in run_job(load_job(cfg)).tiles] == ["skipped"] * 4
+    assert (out / "cost.tif").stat().st_mtime_ns == stamp  # nothing changed: not rebuilt
+    before = (out / "cost.tif").read_bytes()
+    # a sidecar as written before mosaics had the tiles' creation options: the mosaics are made again
+    (out / ".mosaic.json").write_text(json.dumps({k: v["tiles"] for k, v in side.items()}))
+    assert run_job(load_job(cfg)).ok
+    assert (out / "cost.tif").stat().st_mtime_ns != stamp and (out / "cost.tif").read_bytes() == before
 
 
 def _rasters_and_las(root):
@@ -272,3 +350,80 @@ def test_dask_worker_death_is_retried_elsewhere(data, reference_run, tmp_path):
     assert report.workers == 2
     for name in ("classes.tif", "cost.tif", "dtm.tif"):
         assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
+
+
+def _route(name, *points, margin_m=10.0):
+    return {"name": name, "waypoints": [list(map(float, p)) for p in points], "margin_m": margin_m}
+
+
+def test_route_waypoint_off_the_survey_fails_before_any_tile(data, tmp_path, capsys):
+    from aerialmap.batch.tilework import process_tile
+    from aerialmap.errors import WaypointError
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    # a typo in the second waypoint (one digit too many in x); training is asked for, so nothing is cheap
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, vehicle=vehicle,
+                   extra={"routes": [_route("fine", (500003, 4100020), (500110, 4100025)),
+                                     _route("typo", (500003, 4100020), (5001100, 4100025))]})
+    ran = []
+
+    def counting(task):
+        ran.append(task.tile.name)
+        return process_tile(task)
+
+    with pytest.raises(WaypointError) as err:
+        run_job(load_job(cfg), tile_function=counting)
+    assert ran == [] and not (out / "model.pt").exists() and not (out / "tiles").exists()
+    xmin, ymin, xmax, ymax = build_index(paths).extent
+    extent = f"x {xmin:.3f}..{xmax:.3f}, y {ymin:.3f}..{ymax:.3f}"
+    assert str(err.value) == (f"route typo: waypoint 2 (5001100.000, 4100025.000) is outside the survey "
+                              f"({extent}, the tiles' header bounds); fix it in the job config's routes (map CRS "
+                              f"coordinates, x first)")
+    assert main(["run", str(cfg), "-q"]) == 2
+    err_lines = capsys.readouterr().err.strip().splitlines()
+    assert err_lines == [f"error: {err.value}"]
+
+
+def test_route_over_a_failed_tile_quotes_the_mosaic_and_says_what_to_fix(data, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    for p in paths[:3]:
+        shutil.copy(p, tiles / p.name)
+    whole = paths[3].read_bytes()
+    (tiles / paths[3].name).write_bytes(whole[: len(whole) // 2])  # header fine (extent kept), points cut
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=tiles, out=out, model=model, vehicle=vehicle,
+                   extra={"routes": [_route("east", (500003, 4100020), (500110, 4100025))]})
+    assert main(["run", str(cfg), "-q"]) == 2
+    err = capsys.readouterr().err.strip()
+    with rasterio.open(out / "cost.tif") as src:
+        b = src.bounds
+    assert b.right == pytest.approx(500090.0, abs=0.31)  # tile_3 failed: the mosaic stops at tile_2
+    rep = json.loads((out / "report.json").read_text())
+    route = rep["routes"][0]
+    assert route["status"] == "error"
+    assert route["error"] == (f"waypoint 2 (500110.000, 4100025.000) is outside the cost mosaic (x "
+                              f"{b.left:.3f}..{b.right:.3f}, y {b.bottom:.3f}..{b.top:.3f}, without the tiles that "
+                              f"failed); fix it in the job config's routes (map CRS coordinates, x first)")
+    assert len(err.splitlines()) == 1 and "route east: waypoint 2" in err
+    assert err.endswith("fix or remove those tiles, fix those routes in the job config and run again "
+                        "(finished tiles are kept)")
+
+
+def test_route_failure_alone_asks_to_fix_the_route(data, reference_run, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    classes, grid, names, _ = read_class_raster(d / "out" / "classes.tif")
+    b = classes == names.index("building")
+    inner = b[1:-1, 1:-1] & b[:-2, 1:-1] & b[2:, 1:-1] & b[1:-1, :-2] & b[1:-1, 2:]
+    r, c = np.argwhere(inner)[0] + 1
+    x, y = grid.cell_to_world(r, c)
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                   extra={"routes": [_route("roof", (500003, 4100020), (float(x), float(y)))]})
+    assert main(["run", str(cfg), "-q"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: route roof: waypoint 2") and "impassable" in err
+    assert "tiles failed" not in err and "remove those tiles" not in err
+    assert err.endswith("fix those routes in the job config and run again (finished tiles are kept)")

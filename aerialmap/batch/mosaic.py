@@ -20,6 +20,7 @@ import rasterio.shutil
 
 from ..errors import InputError
 from ..grid import Grid
+from ..io.raster import cog_options
 from ..util import atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -125,11 +126,13 @@ def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
 
 
 def vrt_to_cog(vrt: str | Path, out_tif: str | Path, *, resampling: str = "nearest") -> Path:
-    """Write one cloud-optimised GeoTIFF from a VRT mosaic (deflate, 256-pixel blocks), atomically."""
+    """One cloud-optimised GeoTIFF from a VRT mosaic, atomically (:func:`aerialmap.io.raster.cog_options`)."""
     out = Path(out_tif)
+    with rasterio.open(vrt) as src:
+        dtype = src.dtypes[0]
     with atomic_path(out) as tmp:
-        rasterio.shutil.copy(str(vrt), str(tmp), driver="COG", COMPRESS="DEFLATE", BLOCKSIZE="256",
-                             OVERVIEW_RESAMPLING=resampling.upper(), BIGTIFF="IF_SAFER")
+        rasterio.shutil.copy(str(vrt), str(tmp), driver="COG", OVERVIEW_RESAMPLING=resampling.upper(),
+                             **cog_options(dtype))
     return out
 
 
@@ -141,3 +144,25 @@ def mosaic(sources: list[str | Path], out_dir: str | Path, name: str, *, resampl
     tif = vrt_to_cog(vrt, out / f"{name}.tif", resampling=resampling)
     log.info("mosaic %s of %d tiles", tif, len(sources))
     return vrt, tif
+
+
+def mosaic_preview(classes_tif: str | Path, out_png: str | Path, class_names: list[str],
+                   class_colors: list[str], *, title: str = "classes", side: int = 640) -> Path:
+    """The PNG preview of a class mosaic, as ``aerialmap classify`` draws one for a single tile.
+
+    The mosaic is read decimated (nearest, from its overviews) to about ``side`` cells on its longest
+    side, so memory stays small whatever the survey size.
+    """
+    import numpy as np
+    from rasterio.enums import Resampling
+
+    from ..io.preview import class_preview
+    from ..io.raster import CLASS_NODATA
+
+    with rasterio.open(classes_tif) as src:
+        step = max(1, -(-max(src.height, src.width) // side))
+        shape = (-(-src.height // step), -(-src.width // step))
+        data = src.read(1, out_shape=shape, resampling=Resampling.nearest)
+    classes = data.astype(np.int16)
+    classes[data == CLASS_NODATA] = -1
+    return class_preview(out_png, classes, class_names, class_colors, title=title, side=side)

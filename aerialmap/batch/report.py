@@ -82,17 +82,29 @@ class RunReport:
         return sum(t.points for t in self.tiles if t.status == "ok")
 
     def summary(self) -> str:
-        """One line: tile counts, points, time, throughput."""
+        """One line: tile counts, points, time, throughput, and the tiles that failed or were bad."""
         c = self.counts()
         pts = self.points_processed()
         rate = pts / self.seconds if self.seconds > 0 else 0.0
         text = (f"{len(self.tiles)} tiles: {c['ok']} done, {c['skipped']} skipped, {c['error']} failed, "
                 f"{c['bad']} bad; {pts} points in {self.seconds:.1f} s ({rate:,.0f} points/s)")
-        if self.failed:
-            names = ", ".join(t.name for t in self.failed[:5])
-            more = f" and {len(self.failed) - 5} more" if len(self.failed) > 5 else ""
-            text += f"; failed: {names}{more}"
+        for status, label in (("error", "failed"), ("bad", "bad")):
+            tiles = [t for t in self.tiles if t.status == status]
+            if tiles:
+                names = ", ".join(t.name for t in tiles[:5])
+                more = f" and {len(tiles) - 5} more" if len(tiles) > 5 else ""
+                text += f"; {label}: {names}{more}"
         return text
+
+    def failure_counts(self) -> str:
+        """The failures in the words of :meth:`summary`: ``2 of 7 tiles failed and 1 bad``, ``1 of 7 tiles bad``."""
+        c = self.counts()
+        words = [f"{c[s]} {label}" for s, label in (("error", "failed"), ("bad", "bad")) if c[s]]
+        if not words:
+            return f"0 of {len(self.tiles)} tiles failed"
+        first, *rest = words
+        n, label = first.split(" ", 1)
+        return f"{n} of {len(self.tiles)} tiles {label}" + "".join(f" and {w}" for w in rest)
 
     def to_dict(self) -> dict:
         return {
@@ -108,15 +120,57 @@ class RunReport:
         return write_json_atomic(path, self.to_dict())
 
     def raise_for_failures(self, report_path: str | Path) -> None:
-        """Raise :class:`BatchError` naming the failed tiles (and job errors) if there are any."""
+        """Raise :class:`BatchError` naming the failed tiles, routes and job errors, if there are any.
+
+        One line: what failed (the first tile's error in full when it fits, see :func:`shorten`), the
+        report, and what to do next, which depends on what failed (tiles, routes or both).
+        """
         if self.ok:
             return
         parts = []
         if self.failed:
             first = self.failed[0]
-            parts.append(f"{len(self.failed)} of {len(self.tiles)} tiles failed (first: {first.name}: "
-                         f"{(first.error or '').splitlines()[0][:160]})")
+            parts.append(f"{self.failure_counts()} (first: {first.name}: {shorten(first.error or '')})")
         if self.errors:
-            parts.append("; ".join(self.errors[:2]))
-        raise BatchError(f"{'; '.join(parts)}; see {report_path}, fix or remove those tiles and run again "
-                         f"(finished tiles are kept)")
+            parts.append("; ".join(shorten(e) for e in self.errors[:2]))
+        fixes = []
+        if self.failed:
+            fixes.append("fix or remove those tiles")
+        if any(r.get("status") == "error" for r in self.routes):
+            fixes.append("fix those routes in the job config")
+        todo = "".join(f", {f}" for f in fixes)
+        raise BatchError(f"{'; '.join(parts)}; see {report_path}{todo} and run again (finished tiles are kept)")
+
+
+def shorten(message: str, limit: int = 240) -> str:
+    """The first line of an error message in at most ``limit`` characters, cut only between words.
+
+    Messages say what went wrong, then (after the last ``"; "``) what to do. A line too long loses a piece
+    of its middle, marked ``...`` (usually of a long path), at spaces or slashes; the fix is kept whole
+    unless it alone takes more than half the limit.
+    """
+    lines = message.strip().splitlines()
+    line = lines[0] if lines else ""
+    if len(line) <= limit:
+        return line
+    head, sep, fix = line.rpartition("; ")
+    if sep and len(fix) <= limit // 2:
+        return f"{_elide(head, limit - len(sep) - len(fix))}{sep}{fix}"
+    return _elide(line, limit)
+
+
+def _elide(text: str, limit: int) -> str:
+    """``text`` without a piece of its first half, replaced by ``...``, so it fits ``limit``; cut at spaces
+    or slashes when there is one in reach (else inside a word, still marked by ``...``)."""
+    if len(text) <= limit:
+        return text
+    keep = max(2, limit - 3)
+    a = keep // 3  # the end (a path's file name, what is wrong with it) matters more than the start
+    start, end = text[:a], text[len(text) - (keep - a):]
+    i = max(start.rfind(" "), start.rfind("/"))
+    if i >= a // 2:
+        start = start[:i + 1]
+    j = min((k for k in (end.find(" "), end.find("/")) if k >= 0), default=-1)
+    if 0 <= j < len(end) // 2:
+        end = end[j:]
+    return f"{start}...{end}"

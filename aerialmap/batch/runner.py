@@ -33,13 +33,13 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import AerialmapError, ConfigError, ModelError
+from ..errors import AerialmapError, ConfigError, ModelError, WaypointError
 from ..grid import Grid
 from ..util import write_json_atomic
 from .config import JobConfig, find_tiles
-from .mosaic import mosaic
+from .mosaic import mosaic, mosaic_preview
 from .report import RunReport, TileRecord
-from .tiles import TileIndex, build_index, footprint_grid, work_grid
+from .tiles import CRS_FIX_CLI, TileIndex, build_index, footprint_grid, work_grid
 from .tilework import LasSpec, TileTask, is_complete, process_tile, sha256_file, task_key, tile_codes
 
 log = logging.getLogger(__name__)
@@ -275,6 +275,22 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
     return report.tiles
 
 
+# how mosaics are written (creation options, tags); in the mosaic sidecar, so older mosaics are rebuilt
+MOSAIC_FORMAT = 2
+
+
+def mosaic_kinds(*, cost: bool, probabilities: bool, dtm: bool) -> dict[str, str]:
+    """The mosaics of a batch and their overview resampling: classes, then cost, probabilities, DTM."""
+    kinds = {"classes": "nearest"}
+    if cost:
+        kinds["cost"] = "nearest"
+    if probabilities:
+        kinds["probabilities"] = "average"
+    if dtm:
+        kinds["dtm"] = "average"
+    return kinds
+
+
 def build_mosaics(tasks: list[TileTask], records: list[TileRecord], out_dir: Path, kinds: dict[str, str]
                   ) -> dict[str, str]:
     """VRT + COG per output kind over the finished tiles; skipped when its sidecar shows nothing changed."""
@@ -292,7 +308,7 @@ def build_mosaics(tasks: list[TileTask], records: list[TileRecord], out_dir: Pat
         srcs = [p for p in srcs if p.is_file()]
         if not srcs:
             continue
-        key = [[t.tile.name, t.key] for t in done]
+        key = {"format": MOSAIC_FORMAT, "tiles": [[t.tile.name, t.key] for t in done]}
         vrt, tif = out_dir / f"{kind}.vrt", out_dir / f"{kind}.tif"
         if previous.get(kind) != key or not vrt.is_file() or not tif.is_file():
             mosaic(srcs, out_dir, kind, resampling=resampling)
@@ -373,7 +389,8 @@ def read_cost_window(cost_tif: Path, bbox: tuple[float, float, float, float]) ->
 
         g = clip_grid(want, full)
         if g.size == 0:
-            raise AerialmapError(f"the route's waypoints {bbox} are outside the cost mosaic {full.bounds}")
+            raise AerialmapError(f"the route's window {_extent_text(bbox)} (waypoints and margin) does not "
+                                 f"overlap the cost mosaic ({_extent_text(full.bounds)}); fix the waypoints")
         rs, cs = g.window_in(full)
         data = src.read(1, window=Window(cs.start, rs.start, g.cols, g.rows)).astype(np.float64)
         nd = src.nodata
@@ -384,16 +401,63 @@ def read_cost_window(cost_tif: Path, bbox: tuple[float, float, float, float]) ->
     return cost, g
 
 
+def _extent_text(bounds: tuple[float, float, float, float]) -> str:
+    xmin, ymin, xmax, ymax = bounds
+    return f"x {xmin:.3f}..{xmax:.3f}, y {ymin:.3f}..{ymax:.3f}"
+
+
+def waypoint_outside(route, bounds: tuple[float, float, float, float], what: str, note: str, *,
+                     grid: Grid | None = None) -> str | None:
+    """The one-line error of the first waypoint of ``route`` outside ``bounds``, or None.
+
+    ``what`` names the extent (``"the survey"``), ``note`` says where it comes from (quoted after the
+    extent: ``"the tiles' header bounds"``). The bounds are inclusive (header bounds of points); with
+    ``grid`` (a raster's, of those bounds) a waypoint must be in one of its cells, as the planner needs.
+    """
+    xmin, ymin, xmax, ymax = bounds
+    for i, (x, y) in enumerate(route.waypoints):
+        inside = bool(grid.contains_point(x, y)) if grid is not None else (xmin <= x <= xmax
+                                                                           and ymin <= y <= ymax)
+        if not inside:
+            return (f"route {route.name}: waypoint {i + 1} ({x:.3f}, {y:.3f}) is outside {what} "
+                    f"({_extent_text(bounds)}, {note}); fix it in the job config's routes (map CRS "
+                    f"coordinates, x first)")
+    return None
+
+
+def check_routes(routes: list, index: TileIndex) -> None:
+    """Fail before any tile is processed when a route's waypoint lies outside the survey extent.
+
+    The extent is the union of the usable tiles' header bounds (the cost mosaic covers it), so a typo in
+    a waypoint costs seconds, not the whole run. Raises :class:`~aerialmap.errors.WaypointError` naming the
+    first such waypoint, the extent and the fix (and how many other routes have one).
+    """
+    problems = [m for r in routes
+                if (m := waypoint_outside(r, index.extent, "the survey", "the tiles' header bounds")) is not None]
+    if problems:
+        more = f" ({len(problems) - 1} more route(s) have such waypoints)" if len(problems) > 1 else ""
+        raise WaypointError(problems[0] + more)
+
+
 def plan_routes(cfg: JobConfig, cost_tif: Path, out_dir: Path, report: RunReport) -> None:
     """Plan every route of the config over the cost mosaic; failures go to ``report.errors``."""
+    import rasterio
+
     from ..io.vector import write_route_geojson
     from ..plan.route import plan_route
 
+    with rasterio.open(cost_tif) as src:
+        full = Grid.from_transform(src.transform, (src.height, src.width))
     for r in cfg.routes:
         wp = np.asarray(r.waypoints, dtype=np.float64)
         m = r.margin_m
         bbox = (wp[:, 0].min() - m, wp[:, 1].min() - m, wp[:, 0].max() + m, wp[:, 1].max() + m)
         try:
+            # the survey extent was checked before the tiles; tiles that failed can leave holes at its edge
+            off = waypoint_outside(r, full.bounds, "the cost mosaic", "without the tiles that failed",
+                                   grid=full)
+            if off is not None:
+                raise WaypointError(off.removeprefix(f"route {r.name}: "))
             cost, grid = read_cost_window(cost_tif, bbox)
             route = plan_route(cost, grid, wp, planner=r.planner)
         except AerialmapError as err:
@@ -452,6 +516,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
         index = build_index(cfg.tile_paths(), crs=cfg.crs, footprint=ti.footprint, tile_size_m=ti.tile_size_m,
                             tile_origin=ti.tile_origin, fingerprint=ti.fingerprint)
         report.stages["index"] = time.perf_counter() - t0
+        if cfg.routes and index.tiles:
+            check_routes(cfg.routes, index)
         if not index.tiles:
             report.tiles = [TileRecord(name=b.name, path=str(b.path), status="bad", error=b.error)
                             for b in index.bad]
@@ -483,11 +549,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
                             memory_limit=cfg.run.memory_limit, tile_function=tile_function)
         prog.stage("mosaics")
         t0 = time.perf_counter()
-        kinds = {"classes": "nearest", "cost": "nearest"}
-        if cfg.output.probabilities:
-            kinds["probabilities"] = "average"
-        if cfg.output.dtm:
-            kinds["dtm"] = "average"
+        kinds = mosaic_kinds(cost=vehicle is not None, probabilities=cfg.output.probabilities,
+                             dtm=cfg.output.dtm)
         try:
             report.outputs.update(build_mosaics(tasks, records, out_dir, kinds))
         except AerialmapError as err:
@@ -505,10 +568,14 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     return report
 
 
-def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progress=None,
-                        scheduler: str | None = None, workers: int | None = None, force: bool = False,
-                        raise_on_failure: bool = True) -> dict:
-    """Apply a trained model to many tiles with halos: ``DIR/<tile>/classes.tif`` and the mosaic.
+def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, probabilities: bool = False,
+                        preview: bool = True, progress=None, scheduler: str | None = None,
+                        workers: int | None = None, force: bool = False, raise_on_failure: bool = True) -> dict:
+    """Apply a trained model to many tiles with halos: per tile and as mosaics, the products of one tile.
+
+    What :func:`aerialmap.pipeline.classify_tool` writes for one tile (classes, DTM, probabilities when
+    asked, a PNG preview of the classes), here per tile (``DIR/<tile>/``) and as mosaics (VRT and COG, as
+    :func:`run_job` makes them), plus the preview of the class mosaic and ``report.json``.
 
     Parameters
     ----------
@@ -517,10 +584,15 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progr
     model_path : path
         Model written by ``aerialmap train``.
     out_dir : path
-        Output folder: per-tile ``<tile>/classes.tif``, ``classes.vrt``, ``classes.tif`` (COG mosaic) and
-        ``report.json``.
+        Output folder: per tile ``<tile>/classes.tif``, ``<tile>/dtm.tif`` (and ``probabilities.tif``);
+        mosaics ``classes.vrt`` + ``classes.tif``, ``dtm.vrt`` + ``dtm.tif`` (and ``probabilities.*``);
+        ``classes.png`` and ``report.json``.
     crs : optional
         CRS of the tiles when their headers have none (or a wrong one).
+    probabilities : bool
+        Also write the class probabilities (one band per class), per tile and as a mosaic.
+    preview : bool
+        Write ``classes.png``, a preview of the class mosaic.
     progress : callable(str) or JobProgress, optional
         Progress messages.
     scheduler, workers : optional
@@ -533,8 +605,9 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progr
 
     Returns
     -------
-    dict with ``mosaic`` (DIR/classes.tif), ``vrt``, ``tiles`` (tiles in the mosaic), ``failed`` and
-    ``report``.
+    dict with ``mosaic`` (DIR/classes.tif), ``vrt``, ``dtm`` (DIR/dtm.tif), ``probabilities``
+    (DIR/probabilities.tif or None), ``preview`` (DIR/classes.png or None), ``tiles`` (tiles in the
+    mosaic), ``failed`` and ``report``.
     """
     from ..classify.context import CellModel
 
@@ -544,24 +617,39 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, progr
     t_start = time.perf_counter()
     report = RunReport(scheduler=scheduler)
     model_path = Path(model_path)
-    CellModel.load(model_path)  # a clear error for a bad model before any work
+    model = CellModel.load(model_path)  # a clear error for a bad model before any work
     with run_lock(out):
         remove_partial_files(out)
-        index = build_index(find_tiles([str(p) for p in las_paths]), crs=crs)
+        index = build_index(find_tiles([str(p) for p in las_paths]), crs=crs, crs_fix=CRS_FIX_CLI)
         if not index.tiles:
             raise AerialmapError(f"no usable tile among {len(las_paths)}: {index.bad[0].error}")
-        tasks = make_tasks(index, model_path, out, tile_dir=lambda n: out / n)
+        # the DTM as for one tile (classify_tool always writes it); no vehicle: no cost
+        tasks = make_tasks(index, model_path, out, tile_dir=lambda n: out / n, probabilities=probabilities,
+                           dtm=True)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=None, tile_function=None)
-        prog.stage("mosaic")
-        outputs = build_mosaics(tasks, records, out, {"classes": "nearest"})
+        prog.stage("mosaics")
+        t0 = time.perf_counter()
+        outputs = build_mosaics(tasks, records, out, mosaic_kinds(cost=False, probabilities=probabilities,
+                                                                  dtm=True))
         report.outputs.update(outputs)
+        if preview and "classes_mosaic" in outputs:
+            tif, png = Path(outputs["classes_mosaic"]), out / "classes.png"
+            # drawn again only when the mosaic is newer (a rerun that changed nothing leaves it)
+            if not png.is_file() or png.stat().st_mtime_ns < tif.stat().st_mtime_ns:
+                n = sum(r.status in ("ok", "skipped") for r in records)
+                mosaic_preview(tif, png, model.class_names, model.class_colors,
+                               title=f"classes: mosaic of {n} tiles")
+            report.outputs["classes_preview"] = str(png)
+        report.stages["mosaic"] = time.perf_counter() - t0
         report.seconds = time.perf_counter() - t_start
         report.write(out / "report.json")
     if raise_on_failure:
         report.raise_for_failures(out / "report.json")
     n_ok = sum(r.status in ("ok", "skipped") for r in records)
     return {"mosaic": outputs.get("classes_mosaic", str(out / "classes.tif")),
-            "vrt": outputs.get("classes_vrt"), "tiles": n_ok, "failed": len(report.failed),
+            "vrt": outputs.get("classes_vrt"), "dtm": outputs.get("dtm_mosaic"),
+            "probabilities": outputs.get("probabilities_mosaic"),
+            "preview": report.outputs.get("classes_preview"), "tiles": n_ok, "failed": len(report.failed),
             "report": str(out / "report.json")}

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import AerialmapError, PointCloudError
 from ..grid import Grid
-from ..io.pointcloud import PointCloud, crs_equal, iter_points, normalise_crs, read_info
+from ..io.pointcloud import PointCloud, crs_equal, crs_name, iter_points, normalise_crs, read_info
 
 log = logging.getLogger(__name__)
 
@@ -195,8 +195,14 @@ def lattice_footprint(b: Bounds, lattice: tuple[float, float, float]) -> Bounds:
 
 
 # ---------------------------------------------------------------------------------------------- index
+# how to override the tiles' CRS, by entry point ({crs}: the CRS to give); see build_index
+CRS_FIX_JOB = "set 'crs: {crs}' in the job config"
+CRS_FIX_CLI = "pass --crs {crs}"
+
+
 def build_index(paths: list[Path], *, crs=None, footprint: str = "auto", tile_size_m: float | None = None,
-                tile_origin: tuple[float, float] | None = None, fingerprint: str = "stat") -> TileIndex:
+                tile_origin: tuple[float, float] | None = None, fingerprint: str = "stat",
+                crs_fix: str = CRS_FIX_JOB) -> TileIndex:
     """Tile index of LAS/LAZ files from their headers.
 
     Unreadable files, files with no points and files whose CRS differs from the survey's (the most common
@@ -215,6 +221,9 @@ def build_index(paths: list[Path], *, crs=None, footprint: str = "auto", tile_si
         Lattice settings.
     fingerprint : {"stat", "content"}
         How files are fingerprinted for resuming.
+    crs_fix : str
+        How the caller's user overrides the CRS, for the error of an other-CRS tile: :data:`CRS_FIX_JOB`
+        (``aerialmap run``) or :data:`CRS_FIX_CLI` (``aerialmap classify``); ``{crs}`` is filled in.
     """
     paths = [Path(p) for p in paths]
     names = unique_names(paths)
@@ -235,11 +244,7 @@ def build_index(paths: list[Path], *, crs=None, footprint: str = "auto", tile_si
     usable = []
     for name, p, info in good:
         if override is None and not crs_equal(info.crs, survey_crs):
-            what = "no CRS" if info.crs is None else f"CRS '{_crs_name(info.crs)}'"
-            bad.append(BadTile(name, p, f"{p} has {what}, the survey has '{_crs_name(survey_crs)}'; "
-                                        f"reproject it, or set 'crs:' in the job config if the header is "
-                                        f"wrong",
-                               count=info.count))
+            bad.append(BadTile(name, p, _crs_mismatch(p, info.crs, survey_crs, crs_fix), count=info.count))
             continue
         usable.append((name, p, info))
     lattice = None
@@ -259,6 +264,23 @@ def build_index(paths: list[Path], *, crs=None, footprint: str = "auto", tile_si
     return TileIndex(tiles=tiles, bad=bad, crs=survey_crs, lattice=lattice)
 
 
+def _crs_mismatch(path: Path, tile_crs: str | None, survey_crs: str | None, crs_fix: str) -> str:
+    """One line: the tile's CRS against the survey's, and the fix (reproject, or override the CRS)."""
+    survey = crs_name(survey_crs)
+    if tile_crs is None:
+        return (f"{path} has no CRS, the survey has '{survey}'; "
+                f"{crs_fix.format(crs=_crs_arg(survey_crs))} if its points are in that CRS too")
+    target = f"reproject it to {survey}" if survey_crs is not None else "reproject it"
+    return (f"{path} has CRS '{crs_name(tile_crs)}', the survey has '{survey}'; {target}, or "
+            f"{crs_fix.format(crs=_crs_arg(survey_crs))} if its header is wrong")
+
+
+def _crs_arg(crs: str | None) -> str:
+    """The CRS as a user gives it (``EPSG:2154``), or a placeholder when it has no EPSG code."""
+    name = crs_name(crs) if crs is not None else ""
+    return name if name.startswith("EPSG:") else "EPSG:XXXX"
+
+
 def _majority_crs(crss: list[str | None]) -> str | None:
     groups: list[list[str | None]] = []
     for c in crss:
@@ -271,19 +293,6 @@ def _majority_crs(crss: list[str | None]) -> str | None:
     if not groups:
         return None
     return max(groups, key=len)[0]
-
-
-def _crs_name(crs: str | None) -> str:
-    if crs is None:
-        return "none"
-    from pyproj import CRS
-
-    try:
-        c = CRS.from_user_input(crs)
-    except Exception:  # noqa: BLE001 - any unparsable CRS is shown as given
-        return crs[:40]
-    epsg = c.to_epsg()
-    return f"EPSG:{epsg}" if epsg else c.name
 
 
 # ---------------------------------------------------------------------------------------------- grids

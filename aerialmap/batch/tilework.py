@@ -37,6 +37,8 @@ from .tiles import Tile, TileIndex, clip_grid, read_halo
 log = logging.getLogger(__name__)
 
 SIDECAR = "tile.json"
+# what a tile writes (files, tags); part of the resume key, so tiles written before a change are redone
+TILE_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -130,7 +132,7 @@ def task_key(task: TileTask) -> str:
         "probabilities": task.probabilities, "dtm": task.dtm,
         "las": None if task.las is None else [task.las.path, list(task.las.codes), task.las.unknown_code,
                                               list(task.las.keep_codes)],
-        "version": aerialmap.__version__,
+        "version": aerialmap.__version__, "format": TILE_FORMAT,
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -224,8 +226,10 @@ def _run(task: TileTask, rec: TileRecord) -> None:
                                  probabilities=probs if profile.expected_cost else None,
                                  dtm=dtm if profile.max_slope_deg is not None else None)
         t0 = timings.add("cost", t0)
+        # the tags of aerialmap costmap's cost rasters (docs/formats.md); the class raster is the sibling
         write_cost_raster(out["cost"], cost[rs, cs], tile_grid,
-                          tags={**tags, "vehicle": profile.name, "classes": ",".join(model.class_names)})
+                          tags={**tags, "vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
+                                "classes": ",".join(model.class_names), "classes_file": out["classes"].name})
     if task.probabilities:
         write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, model.class_names, tags=tags)
     if task.dtm:

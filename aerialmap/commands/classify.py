@@ -18,7 +18,9 @@ def classify(
                                                                        "per class) for expected-cost maps."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Classify tiles: OUT/classes.tif (one tile) or OUT/<tile>/classes.tif per tile plus a mosaic."""
+    """Classify tiles: OUT/classes.tif, dtm.tif, classes.png (one tile); for many tiles the same per tile
+    in OUT/<tile>/ and as mosaics in OUT (with halos: no seams).
+    """
     from ..pipeline import classify_tool
 
     with progress_printer(quiet) as show:
@@ -30,8 +32,11 @@ def classify(
             return
         from ..batch.runner import classify_tiles_tool
 
-        r = classify_tiles_tool(list(las), model, out, crs=crs, progress=show)
+        r = classify_tiles_tool(list(las), model, out, crs=crs, probabilities=probabilities, progress=show)
         typer.echo(f"wrote {r['mosaic']}: {r['tiles']} tiles")
+        for key in ("dtm", "probabilities", "preview"):
+            if r.get(key):
+                typer.echo(f"wrote {r[key]}")
 
 
 def register(app: typer.Typer) -> None:

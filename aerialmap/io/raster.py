@@ -49,6 +49,21 @@ def overview_factors(shape: tuple[int, int], block: int = 256) -> list[int]:
     return out
 
 
+def cog_options(dtype) -> dict[str, str]:
+    """GDAL creation options of every cloud-optimised GeoTIFF aerialmap writes (tiles and mosaics).
+
+    DEFLATE at zlib's fastest level (about half the time of its default for some 30 % more bytes, measured
+    on class and elevation rasters; DEFLATE opens in every GDAL and QGIS), 256-pixel blocks compressed on
+    every core, BigTIFF when needed and, for float rasters, the floating-point predictor (elevation rasters
+    shrink by a third).
+    """
+    opts = {"COMPRESS": "DEFLATE", "LEVEL": "1", "BLOCKSIZE": "256", "BIGTIFF": "IF_SAFER",
+            "NUM_THREADS": "ALL_CPUS"}
+    if np.dtype(dtype).kind == "f":
+        opts["PREDICTOR"] = "3"
+    return opts
+
+
 def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
                  tags: dict | None = None, resampling: str = "nearest",
                  description: str | list[str] | None = None) -> Path:
@@ -77,13 +92,7 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
         raise InputError(f"array shape {data.shape} does not match grid shape {grid.shape}")
     bands = data[np.newaxis] if data.ndim == 2 else data
     p = Path(path)
-    cog = dict(compress="deflate", blocksize=256, BIGTIFF="IF_SAFER",
-               NUM_THREADS="ALL_CPUS",  # compression of the blocks on every core
-               # zlib's fastest level: about half the time of its default for some 30 % more bytes
-               # (measured on class and elevation rasters); DEFLATE opens in every GDAL and QGIS
-               LEVEL=1)
-    if data.dtype.kind == "f":
-        cog["PREDICTOR"] = 3  # floating-point predictor: elevation rasters shrink by a third
+    cog = cog_options(data.dtype)
     descriptions = [description] if isinstance(description, str) else (description or [])
     base = dict(height=grid.rows, width=grid.cols, count=bands.shape[0], dtype=data.dtype.name, crs=grid.crs,
                 transform=grid.transform, nodata=nodata)
