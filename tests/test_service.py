@@ -451,6 +451,7 @@ def test_schemathesis_finds_no_server_error(server):
     raw = httpx.get(f"{server.url}/openapi.json", headers=headers).json()
     schema = schemathesis.openapi.from_dict(raw)
     failures: list[str] = []
+    rejected: list[str] = []
     calls = [0]
     for result in schema.get_all_operations():
         operation = result.ok()
@@ -465,12 +466,16 @@ def test_schemathesis_finds_no_server_error(server):
                 if resp.status_code >= 500:
                     failures.append(f"{case.method} {case.formatted_path} {case.body!r:.200} -> "
                                     f"{resp.status_code}: {resp.text[:200]}")
+                elif resp.status_code == 400 and resp.text == "Invalid HTTP request received.":
+                    # uvicorn's HTTP parser refused the request before the app saw it (seen once in ~10
+                    # runs of the whole suite under load, never with the test alone): no answer of the app
+                    rejected.append(f"{case.method} {case.formatted_path}")
                 elif resp.status_code >= 400:
                     body = resp.json()
                     if set(body) != {"error", "field", "message"}:
                         failures.append(f"{case.method} {case.formatted_path}: error body {body!r:.200}")
 
             run()
-    assert calls[0] > 80
+    assert calls[0] > 80 and len(rejected) <= 3, rejected
     assert not failures, "\n".join(failures[:10])
     assert httpx.get(f"{server.url}/healthz").json()["status"] == "ok"
