@@ -467,8 +467,8 @@ def test_schemathesis_finds_no_server_error(server):
                     failures.append(f"{case.method} {case.formatted_path} {case.body!r:.200} -> "
                                     f"{resp.status_code}: {resp.text[:200]}")
                 elif resp.status_code == 400 and resp.text == "Invalid HTTP request received.":
-                    # uvicorn's HTTP parser refused the request before the app saw it (seen once in ~10
-                    # runs of the whole suite under load, never with the test alone): no answer of the app
+                    # uvicorn's HTTP parser refused the request before the app saw it (seen once in a run of
+                    # the whole suite under load, never with the test alone): no answer of the app
                     rejected.append(f"{case.method} {case.formatted_path}")
                 elif resp.status_code >= 400:
                     body = resp.json()
