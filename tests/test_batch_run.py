@@ -143,12 +143,18 @@ def test_rerun_skips_touched_tile_recomputes_it_and_its_neighbours(data, referen
     assert [t.status for t in forced.tiles] == ["ok"] * 4
 
 
-def test_bad_tiles_are_reported_and_the_batch_completes(data, tmp_path, capsys):
-    d, paths, model, vehicle = data
+def _tile_folder(tmp_path, paths) -> Path:
+    """A folder of copies of ``paths``."""
     tiles = tmp_path / "tiles"
     tiles.mkdir()
-    for p in paths[:2]:
+    for p in paths:
         shutil.copy(p, tiles / p.name)
+    return tiles
+
+
+def test_bad_tiles_are_reported_and_the_batch_completes(data, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    tiles = _tile_folder(tmp_path, paths[:2])
     (tiles / "empty.laz").write_bytes(b"")
     trunc = paths[2].read_bytes()
     (tiles / "truncated.laz").write_bytes(trunc[: len(trunc) // 2])  # header fine, points cut
@@ -387,10 +393,7 @@ def test_route_waypoint_off_the_survey_fails_before_any_tile(data, tmp_path, cap
 
 def test_route_over_a_failed_tile_quotes_the_mosaic_and_says_what_to_fix(data, tmp_path, capsys):
     d, paths, model, vehicle = data
-    tiles = tmp_path / "tiles"
-    tiles.mkdir()
-    for p in paths[:3]:
-        shutil.copy(p, tiles / p.name)
+    tiles = _tile_folder(tmp_path, paths[:3])
     whole = paths[3].read_bytes()
     (tiles / paths[3].name).write_bytes(whole[: len(whole) // 2])  # header fine (extent kept), points cut
     out = tmp_path / "out"
