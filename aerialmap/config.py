@@ -80,5 +80,6 @@ def find_named_config(kind: str, name: str) -> Path:
     if cand.is_file():
         return cand
     known = sorted(q.stem for q in (PACKAGE_CONFIGS / kind).glob("*.yaml"))
-    raise ConfigError(f"unknown {kind[:-1] if kind.endswith('s') else kind} '{name}'; known: {', '.join(known)} "
+    what = {"classes": "class list", "vehicles": "vehicle profile"}.get(kind, kind)
+    raise ConfigError(f"unknown {what} '{name}'; known: {', '.join(known)} "
                       f"(or give a path to a .yaml file)")

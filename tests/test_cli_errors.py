@@ -154,3 +154,10 @@ def test_docs_named_in_messages_exist():
     for py in (ROOT / "aerialmap").rglob("*.py"):
         for doc in re.findall(r"docs/[\w\-]+\.md", py.read_text()):
             assert (ROOT / doc).is_file(), f"{py.relative_to(ROOT)} refers to missing {doc}"
+
+
+def test_unknown_named_config_names_its_kind():
+    from aerialmap.classes import load_class_list
+
+    with pytest.raises(ConfigError, match=r"unknown class list 'foo'; known: .*asprs"):
+        load_class_list("foo")

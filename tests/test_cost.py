@@ -82,7 +82,7 @@ def test_yaml_and_python_profiles_are_the_same(tmp_path):
 
 
 def test_unknown_vehicle_name_lists_known_profiles():
-    with pytest.raises(ConfigError, match=r"unknown vehicle 'hovercraft'.*ugv"):
+    with pytest.raises(ConfigError, match=r"unknown vehicle profile 'hovercraft'.*ugv"):
         load_vehicle("hovercraft")
 
 
@@ -347,6 +347,6 @@ def test_cli_costmap(tmp_path, class_tif, capsys):
     assert main(["costmap", str(path), "--vehicle", "ugv", "--out", str(out)]) == 2
     assert "exists; pass --overwrite" in capsys.readouterr().err
     assert main(["costmap", str(path), "--vehicle", "nope", "--out", str(out)]) == 2
-    assert "unknown vehicle 'nope'" in capsys.readouterr().err
+    assert "unknown vehicle profile 'nope'" in capsys.readouterr().err
     assert main(["costmap", str(tmp_path / "missing.tif"), "--out", str(tmp_path / "x.tif")]) == 2
     assert "not found" in capsys.readouterr().err
