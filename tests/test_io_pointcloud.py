@@ -139,3 +139,18 @@ def test_streaming_binning_keeps_every_point_whatever_the_chunks(tmp_path):
     r, col = np.unravel_index(i, g.shape)
     inside = g.flat_index(c.x, c.y) == i
     assert full.zmax[r, col] == c.z[inside].max() and full.zmin[r, col] == c.z[inside].min()
+
+
+@pytest.mark.parametrize("text, broken", [("", False), ("''", False), ("\0\0", False), ("not a WKT", True)])
+def test_empty_wkt_record_is_no_crs_and_a_broken_one_warns(tmp_path, text, broken):
+    p = write_las(tmp_path / "a.las", _cloud(50, crs=None))
+    las = laspy.read(p)
+    vlr = laspy.vlrs.known.WktCoordinateSystemVlr(text)
+    las.header.vlrs.append(vlr)
+    las.header.global_encoding.wkt = True
+    las.write(tmp_path / "b.las")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert read_info(tmp_path / "b.las").crs is None
+    unreadable = [w for w in seen if "unreadable CRS record" in str(w.message)]
+    assert len(unreadable) == (1 if broken else 0)

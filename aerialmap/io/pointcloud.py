@@ -115,10 +115,13 @@ def crs_equal(a: str | None, b: str | None) -> bool:
 
 
 def _header_crs(header, path: Path) -> str | None:
+    wkt = [v for v in header.vlrs if isinstance(v, laspy.vlrs.known.WktCoordinateSystemVlr)]
+    if wkt and not any(v.string.strip(" \0'\"") for v in wkt) and not header.vlrs.get("GeoKeyDirectoryVlr"):
+        return None  # only an empty WKT record (some writers store ''): no CRS, as if there were no record
     try:
         crs = header.parse_crs()
     except Exception as err:  # laspy raises several types for broken CRS VLRs
-        log.warning("%s: unreadable CRS record (%s); pass --crs to set it", path, err)
+        warnings.warn(f"{path}: unreadable CRS record ({err}); pass --crs to set it", stacklevel=3)
         return None
     return None if crs is None else crs.to_wkt()
 
