@@ -164,6 +164,12 @@ def test_healthz_is_open_everything_else_needs_the_token(server):
     assert r.headers["www-authenticate"] == "Bearer"
     r = httpx.post(f"{server.url}/v1/plan", content=b"{not json")
     assert_error(r, 401, "Authorization")  # checked before the body is even parsed
+    r = httpx.head(f"{server.url}/healthz")  # probes that only look at the status
+    assert r.status_code == 200 and r.content == b""
+
+
+def test_head_healthz_is_not_in_the_schema(client):
+    assert set(client.get("/openapi.json").json()["paths"]["/healthz"]) == {"get"}
 
 
 def test_maps_lists_only_cost_maps_inside_the_folder(client):
@@ -264,6 +270,72 @@ def test_bad_plan_requests_are_4xx_naming_the_field(client, body, status, field,
     assert_error(client.post("/v1/plan", json=body), status, field, code)
 
 
+@pytest.mark.parametrize("crs", ["EPSG:5714", "EPSG:4978", "EPSG:4979", "EPSG:4326+5714"])
+def test_crs_that_are_not_2d_horizontal_are_rejected(client, crs):
+    a, b = xy(5, 5), xy(6, 6)
+    body = assert_error(client.post("/v1/plan", json={"map": "small", "waypoints": [a, b], "crs": crs}),
+                        422, "crs", "bad_crs")
+    assert "2-D horizontal" in body["message"]
+    assert_error(client.post("/v1/sessions", json={"map": "small", "start": a, "goal": b, "crs": crs}),
+                 422, "crs", "bad_crs")
+
+
+def test_off_map_points_are_reported_in_the_crs_they_were_given_in(client):
+    to_ll = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+    inside = list(to_ll.transform(*xy(5, 5)))
+    body = assert_error(client.post("/v1/plan", json={"map": "small", "crs": "EPSG:4326",
+                                                      "waypoints": [inside, [3.0001, 45.0002]]}),
+                        422, "waypoints[1]", "bad_waypoint")
+    lon0, lat0, lon1, lat1 = to_ll.transform_bounds(*GRID.bounds)
+    assert body["message"] == (
+        f"waypoint 2 (3.000100, 45.000200) in EPSG:4326 is off the map (lon {lon0:.6f}..{lon1:.6f}, lat "
+        f"{lat0:.6f}..{lat1:.6f}); give coordinates inside the cost map, in EPSG:4326")
+    body = assert_error(client.post("/v1/plan", json={"map": "small", "waypoints": [xy(5, 5), [1.23456, 2]]}),
+                        422, "waypoints[1]", "bad_waypoint")
+    x0, y0, x1, y1 = GRID.bounds
+    map_bounds = f"x {x0:.3f}..{x1:.3f}, y {y0:.3f}..{y1:.3f}"
+    assert body["message"] == (f"waypoint 2 (1.235, 2.000) is off the map ({map_bounds}); give coordinates "
+                               "inside the cost map, in its CRS (or set the waypoint CRS)")
+    body = assert_error(client.post("/v1/sessions", json={"map": "small", "start": xy(5, 5), "goal": [7, 8],
+                                                          "crs": CRS}), 422, "goal", "bad_waypoint")
+    assert body["message"].startswith(f"goal (7.000, 8.000) in {CRS} is off the map ({map_bounds})")
+    r = client.post("/v1/sessions", json={"map": "small", "crs": "EPSG:4326", "start": inside,
+                                          "goal": list(to_ll.transform(*xy(5, 60)))})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    try:
+        url = f"/v1/sessions/{sid}/observations"
+        for obs, fld in (({"cells": [{"xy": inside, "cost": 50}, {"xy": [3.5, 45.5], "cost": 50}]},
+                          "cells[1].xy"), ({"position": [3.5, 45.5]}, "position")):
+            body = assert_error(client.post(url, json=obs), 422, fld, "bad_waypoint")
+            assert body["message"] == (
+                f"{fld} (3.500000, 45.500000) in EPSG:4326 is off the map (lon {lon0:.6f}..{lon1:.6f}, lat "
+                f"{lat0:.6f}..{lat1:.6f}); give coordinates inside the cost map, in EPSG:4326")
+    finally:
+        client.delete(f"/v1/sessions/{sid}")
+
+
+def test_route_from_a_point_to_itself_is_a_valid_linestring(client):
+    a = xy(5, 5)
+    f = client.post("/v1/plan", json={"map": "small", "waypoints": [a, a]}).json()
+    assert f["geometry"]["coordinates"] == [xy(5, 5), xy(5, 5)]
+    assert f["properties"]["cost"] == 0 and f["properties"]["length_m"] == 0
+    r = client.post("/v1/sessions", json={"map": "small", "start": a, "goal": a})
+    assert r.status_code == 201, r.text
+    try:
+        assert r.json()["route"]["geometry"]["coordinates"] == [xy(5, 5), xy(5, 5)]
+    finally:
+        client.delete(f"/v1/sessions/{r.json()['id']}")
+
+
+def test_ompl_no_path_message_names_the_http_field(client):
+    r = client.post("/v1/plan", json={"map": "small", "waypoints": [xy(5, 5), xy(15, 125)], "planner": "ompl"})
+    body = assert_error(r, 422, "waypoints", "no_path")
+    assert "--time-limit" not in body["message"]
+    if "OMPL" in body["message"]:  # (an exact reachability check may answer before OMPL runs)
+        assert '"planner": "dstar"' in body["message"]
+
+
 def test_non_finite_numbers_are_rejected(client):
     r = client.post("/v1/plan", content=b'{"map": "small", "waypoints": [[NaN, 1], [2, Infinity]]}',
                     headers={"content-type": "application/json"})
@@ -355,6 +427,7 @@ def test_session_replans_incrementally_around_observed_obstacles(client, maps_di
     assert r.status_code == 200, r.text
     far = r.json()
     assert far["changed_cells"] == 40
+    assert client.get(f"/v1/sessions/{sid}").json() == far  # GET: the body of the last observation reply
     assert far["route"]["geometry"] == first["geometry"]
     assert far["route"]["properties"]["expanded_cells"] < first["properties"]["expanded_cells"] / 10
     new = cost.copy()

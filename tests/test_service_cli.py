@@ -90,6 +90,7 @@ def check_time_limit_stops_the_plan_and_the_service_recovers(url: str) -> None:
         "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 999, 999), xy(LARGE, 0, 999)]})
     assert r.status_code == 503, r.text
     assert r.json()["error"] == "plan_timeout" and "1 s limit" in r.json()["message"]
+    assert "--plan-timeout" in r.json()["message"]  # the flag the operator started the server with
     # the session lived on the worker that was replaced
     r = httpx.post(f"{url}/v1/sessions/{sid}/observations", headers=auth(), json={})
     assert r.status_code == 404 and "restarted" in r.json()["message"], r.text

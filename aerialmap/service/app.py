@@ -16,6 +16,7 @@ import logging
 import re
 import secrets
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -42,13 +43,14 @@ from .schemas import (
     SessionResponse,
 )
 from .settings import ServiceSettings
-from .worker import FieldError, WorkerPool, WorkerUnavailable
+from .worker import FieldError, WorkerPool, WorkerUnavailable, error_code
 
 log = logging.getLogger(__name__)
 
 PUBLIC_PATHS = ("/healthz",)
 PUBLIC_PREFIXES = ("/static/",)
 SESSION_ID_LEN = 16
+LOST_SESSIONS_KEPT = 4096  # ids of sessions lost in a worker restart remembered for their 404 message
 _ERRORS = {code: {"model": ErrorResponse} for code in (400, 401, 404, 413, 422, 429, 503)}
 
 
@@ -165,6 +167,10 @@ def _check_crs(crs: str | None, info: MapInfo) -> str | None:
     except Exception:  # noqa: BLE001 - any PROJ failure means the string is not a usable CRS
         raise FieldError("crs", f"invalid CRS {crs[:80]!r}; give e.g. EPSG:4326 or omit it to use the map's "
                          f"CRS ({info.crs_name})", "bad_crs") from None
+    if want.is_compound or len(want.axis_info) != 2 or not (want.is_geographic or want.is_projected):
+        raise FieldError("crs", f"{crs[:80]!r} is a {want.type_name}, not a 2-D horizontal CRS; give a "
+                         "geographic 2-D (e.g. EPSG:4326) or projected CRS, or omit it to use the map's "
+                         f"CRS ({info.crs_name})", "bad_crs")
     if info.grid.crs is None:
         raise FieldError("crs", f"map '{info.id}' has no CRS, so coordinates in {crs[:80]!r} cannot be "
                          "placed on it; omit 'crs' and give map coordinates", "bad_crs")
@@ -191,6 +197,46 @@ def to_map(points, crs: str | None, info: MapInfo, field: str) -> np.ndarray:
     return p
 
 
+def _fmt_bounds(crs: str | None, info: MapInfo, geographic: bool = False) -> str:
+    """The map's outer bounds as text, in ``crs`` (None = map CRS), rounded like the coordinates (6 decimals
+    and lon/lat when ``geographic``)."""
+    xmin, ymin, xmax, ymax = info.grid.bounds
+    if crs is not None:
+        try:
+            xmin, ymin, xmax, ymax = _transformer(info.grid.crs, crs).transform_bounds(xmin, ymin, xmax, ymax)
+        except Exception:  # noqa: BLE001 - a CRS the bounds cannot be transformed into: give map bounds
+            return f"{_fmt_bounds(None, info)} in the map CRS ({info.crs_name})"
+    nd = 6 if geographic else 3
+    ax, ay = ("lon", "lat") if geographic else ("x", "y")
+    return f"{ax} {xmin:.{nd}f}..{xmax:.{nd}f}, {ay} {ymin:.{nd}f}..{ymax:.{nd}f}"
+
+
+def check_on_map(given, p_map: np.ndarray, crs: str | None, info: MapInfo, names: list[tuple[str, str]],
+                 given_crs: str | None = None):
+    """Raise ``bad_waypoint`` for the first point off the map (``names``: (field, label) per point).
+
+    ``crs`` is the request CRS as :func:`_check_crs` returns it (None: the map's), ``given_crs`` the string
+    the client sent (None: none). The point and the map bounds are reported in the CRS the point was given
+    in, and the hint to set a CRS only when none was.
+    """
+    g = info.grid
+    r, c = g.world_to_cell(p_map[:, 0], p_map[:, 1])
+    inside = g.contains_cell(r, c)
+    if inside.all():
+        return
+    i = int(np.flatnonzero(~inside)[0])
+    fld, label = names[i]
+    x, y = (float(v) for v in given[i])
+    label_crs = given_crs if given_crs is not None else crs
+    geographic = label_crs is not None and bool(_parse_crs(label_crs).is_geographic)
+    nd = 6 if geographic else 3
+    where = f" in {label_crs[:80]}" if label_crs is not None else ""
+    hint = f"in {label_crs[:80]}" if label_crs is not None else "in its CRS (or set the waypoint CRS)"
+    bounds = _fmt_bounds(crs, info, geographic)
+    raise FieldError(fld, f"{label} ({x:.{nd}f}, {y:.{nd}f}){where} is off the map ({bounds}); give coordinates "
+                     f"inside the cost map, {hint}", "bad_waypoint")
+
+
 def from_map(points: np.ndarray, crs: str | None, info: MapInfo) -> list[list[float]]:
     """Map-CRS points as JSON coordinates in ``crs`` (None = map CRS)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -208,13 +254,14 @@ def route_feature(result: dict, info: MapInfo, crs: str | None, *, session: str 
     """GeoJSON Feature of a worker's route result."""
     props = {"cost": result["cost"], "length_m": result["length_m"], "planner": result["planner"],
              "map": info.id, "crs": _crs_label(crs, info), "legs": result.get("legs", [])}
+    coords = from_map(result["path_xy"], crs, info)
+    if len(coords) == 1:  # start == goal: RFC 7946 needs two positions in a LineString
+        coords = [coords[0], list(coords[0])]
     if session is not None:
         props.update(session=session, expanded_cells=result.get("expanded_cells"),
                      replans=result.get("replans"))
         props["legs"] = [{"cost": result["cost"], "length_m": result["length_m"]}]
-    return {"type": "Feature", "geometry": {"type": "LineString",
-                                            "coordinates": from_map(result["path_xy"], crs, info)},
-            "properties": props}
+    return {"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords}, "properties": props}
 
 
 def map_key(info: MapInfo) -> tuple:
@@ -231,6 +278,12 @@ class Session:
     generation: int
     last_used: float = field(default_factory=time.monotonic)
     route: dict | None = None
+    changed_cells: int = 0
+    crs_given: str | None = None  # the session's crs as the client sent it (None: none)
+
+    def to_json(self, idle_expiry_s: float) -> dict:
+        return {"id": self.id, "map": self.info.id, "route": self.route, "idle_expiry_s": idle_expiry_s,
+                "changed_cells": self.changed_cells}
 
 
 class Service:
@@ -241,6 +294,8 @@ class Service:
         self.catalog = MapCatalog(maps_dir)
         self.pool = WorkerPool(settings.workers, maps_per_worker=settings.maps_per_worker)
         self.sessions: dict[str, Session] = {}
+        self.opening: dict[str, int] = {}  # slots reserved by sessions being opened: id -> worker (-1: none yet)
+        self.lost: OrderedDict[str, None] = OrderedDict()  # sessions dropped when their worker was replaced
         self._sweeper: asyncio.Task | None = None
 
     async def start(self) -> None:
@@ -256,24 +311,57 @@ class Service:
 
     async def call(self, worker: int, msg: dict) -> dict:
         s = self.settings
-        return await self.pool.call(worker, msg, timeout=s.plan_timeout_s, queue_timeout=s.queue_timeout_s)
+        try:
+            return await self.pool.call(worker, msg, timeout=s.plan_timeout_s, queue_timeout=s.queue_timeout_s)
+        except FieldError as err:
+            if err.code == "unknown_map":  # the file went away since the last listing: list the folder again
+                await asyncio.to_thread(self.catalog.refresh, force=True)
+            raise
+        finally:
+            self.drop_lost()
+
+    def drop_lost(self) -> int:
+        """Drop the sessions of replaced workers from the registry (they no longer count against
+        ``max_sessions``); their ids are remembered so that their next use says they were lost."""
+        gone = [s for s in self.sessions.values() if self.pool.generation(s.worker) != s.generation]
+        for s in gone:
+            log.info("session %s lost: its planner worker %d was replaced", s.id, s.worker)
+            self.sessions.pop(s.id, None)
+            self.lost[s.id] = None
+        while len(self.lost) > LOST_SESSIONS_KEPT:
+            self.lost.popitem(last=False)
+        return len(gone)
+
+    def open_slots(self) -> int:
+        """Sessions open or being opened."""
+        return len(self.sessions) + len(self.opening)
 
     async def map_info(self, map_id: str) -> MapInfo:
-        info = await asyncio.to_thread(self.catalog.get, map_id)
+        info = await asyncio.to_thread(self._live_map, map_id)
         if info is None:
             raise FieldError("map", f"unknown map {map_id[:80]!r}; GET /v1/maps lists the maps served",
                              "unknown_map")
         return info
 
+    def _live_map(self, map_id: str) -> MapInfo | None:
+        info = self.catalog.get(map_id)
+        if info is not None and not info.file.path.exists():  # deleted since the last listing
+            self.catalog.refresh(force=True)
+            info = self.catalog.get(map_id)
+        return info
+
     def session(self, sid: str) -> Session:
         s = self.sessions.get(sid) if isinstance(sid, str) and len(sid) <= 64 else None
+        if s is None and sid in self.lost:
+            raise FieldError("id", f"session {sid} was lost when its planner was restarted (a request "
+                             "overran the time limit or the planner crashed); open a new session",
+                             "unknown_session")
         if s is None:
             raise FieldError("id", f"unknown session {sid[:64]!r} (expired, deleted or never opened); open "
                              "one with POST /v1/sessions", "unknown_session")
         if self.pool.generation(s.worker) != s.generation:
-            self.sessions.pop(sid, None)
-            raise FieldError("id", f"session {sid} was lost when its planner was restarted (a request "
-                             "overran the time limit); open a new session", "unknown_session")
+            self.drop_lost()
+            return self.session(sid)
         s.last_used = time.monotonic()
         return s
 
@@ -285,6 +373,7 @@ class Service:
 
     async def sweep(self) -> int:
         """Close sessions idle for longer than ``session_idle_s``; returns how many."""
+        self.drop_lost()
         now = time.monotonic()
         idle = [s for s in list(self.sessions.values()) if now - s.last_used > self.settings.session_idle_s]
         for s in idle:
@@ -303,8 +392,9 @@ class Service:
 
     def session_worker(self) -> int:
         counts = {i: 0 for i in range(self.pool.size)}
-        for s in self.sessions.values():
-            counts[s.worker] = counts.get(s.worker, 0) + 1
+        for w in [s.worker for s in self.sessions.values()] + list(self.opening.values()):
+            if w >= 0:
+                counts[w] = counts.get(w, 0) + 1
         return min(counts, key=lambda i: (counts[i], i))
 
 
@@ -371,7 +461,11 @@ def create_app(maps_dir: str | Path, *, settings: ServiceSettings | None = None)
 
     @app.exception_handler(AerialmapError)
     async def _aerialmap(request: Request, exc: AerialmapError):
-        return _err(422, type(exc).__name__, str(exc), "body")
+        code, fld = error_code(exc)
+        if code == "unknown_map":  # never show a server path
+            return _err(404, code, "unknown map (its file is gone from the maps folder); GET /v1/maps lists "
+                        "the maps served", "map")
+        return _err(422, code, str(exc), fld)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
@@ -384,6 +478,11 @@ def create_app(maps_dir: str | Path, *, settings: ServiceSettings | None = None)
         """Liveness: answers while routes are being computed (planning runs in worker processes)."""
         return {"status": "ok", "workers": svc.pool.size, "busy_workers": svc.pool.busy(),
                 "sessions": len(svc.sessions), "restarts": svc.pool.restarts}
+
+    @app.head("/healthz", include_in_schema=False)
+    async def healthz_head() -> Response:
+        """``HEAD /healthz`` for load balancers and probes: the headers of the GET, no body."""
+        return Response(status_code=200, media_type="application/json")
 
     @app.get("/v1/maps", response_model=MapsResponse, responses=_ERRORS, tags=["maps"])
     async def list_maps() -> dict:
@@ -405,6 +504,8 @@ def create_app(maps_dir: str | Path, *, settings: ServiceSettings | None = None)
         info = await svc.map_info(req.map)
         crs = _check_crs(req.crs, info)
         pts = to_map(req.waypoints, crs, info, "waypoints")
+        check_on_map(req.waypoints, pts, crs, info,
+                     [(f"waypoints[{i}]", f"waypoint {i + 1}") for i in range(len(pts))], req.crs)
         result = await svc.call(svc.pool.pick(), {"op": "plan", "map": map_key(info), "waypoints": pts,
                                                   "planner": req.planner})
         return route_feature(result, info, crs)
@@ -413,32 +514,42 @@ def create_app(maps_dir: str | Path, *, settings: ServiceSettings | None = None)
               tags=["sessions"])
     async def open_session(req: SessionRequest) -> dict:
         """Open a session for a moving vehicle: start, goal -> id and first route (D* Lite)."""
-        if len(svc.sessions) >= settings.max_sessions:
+        if svc.open_slots() >= settings.max_sessions:
             await svc.sweep()
-            if len(svc.sessions) >= settings.max_sessions:
-                raise FieldError("map", f"{len(svc.sessions)} sessions are open, the limit; delete finished "
-                                 "sessions (DELETE /v1/sessions/{id})", "too_many_sessions")
-        info = await svc.map_info(req.map)
-        crs = _check_crs(req.crs, info)
-        start = to_map([req.start], crs, info, "start")[0]
-        goal = to_map([req.goal], crs, info, "goal")[0]
+        # check and reserve the slot with no await in between, so that concurrent requests cannot all pass
+        if svc.open_slots() >= settings.max_sessions:
+            raise FieldError("map", f"{svc.open_slots()} sessions are open or being opened, the limit; delete finished "
+                             "sessions (DELETE /v1/sessions/{id})", "too_many_sessions")
         sid = secrets.token_urlsafe(12)
-        w = svc.session_worker()
-        gen = svc.pool.generation(w)
-        result = await svc.call(w, {"op": "session_open", "sid": sid, "map": map_key(info), "start": start,
-                                    "goal": goal})
-        feature = route_feature(result, info, crs, session=sid)
-        svc.sessions[sid] = Session(sid, info, crs, w, gen, route=feature)
-        return {"id": sid, "map": info.id, "route": feature, "idle_expiry_s": settings.session_idle_s,
-                "changed_cells": 0}
+        svc.opening[sid] = -1
+        try:
+            info = await svc.map_info(req.map)
+            crs = _check_crs(req.crs, info)
+            start = to_map([req.start], crs, info, "start")[0]
+            goal = to_map([req.goal], crs, info, "goal")[0]
+            check_on_map([req.start, req.goal], np.stack([start, goal]), crs, info,
+                         [("start", "start"), ("goal", "goal")], req.crs)
+            w = svc.session_worker()
+            svc.opening[sid] = w
+            result = await svc.call(w, {"op": "session_open", "sid": sid, "map": map_key(info),
+                                        "start": start, "goal": goal})
+            gen = svc.pool.last_generation[w]  # the worker process that holds the search (read before any await)
+            feature = route_feature(result, info, crs, session=sid)
+            sess = Session(sid, info, crs, w, gen, route=feature, crs_given=req.crs)
+            svc.sessions[sid] = sess
+        finally:
+            svc.opening.pop(sid, None)
+        svc.drop_lost()  # (the worker may have been replaced since it answered)
+        if sid not in svc.sessions:
+            raise FieldError("id", f"session {sid} was lost when its planner was restarted right after it was "
+                             "opened; open a new session", "unknown_session")
+        return sess.to_json(settings.session_idle_s)
 
     @app.get("/v1/sessions/{session_id}", response_model=SessionResponse, responses=_ERRORS,
              tags=["sessions"])
     async def get_session(session_id: str) -> dict:
         """The session's latest route."""
-        s = svc.session(session_id)
-        return {"id": s.id, "map": s.info.id, "route": s.route, "idle_expiry_s": settings.session_idle_s,
-                "changed_cells": 0}
+        return svc.session(session_id).to_json(settings.session_idle_s)
 
     @app.post("/v1/sessions/{session_id}/observations", response_model=SessionResponse, responses=_ERRORS,
               tags=["sessions"])
@@ -448,13 +559,14 @@ def create_app(maps_dir: str | Path, *, settings: ServiceSettings | None = None)
         D* Lite repairs its previous search instead of planning from scratch.
         """
         s = svc.session(session_id)
-        change = observation_cells(req, s.info, s.crs, settings, to_map)
+        change = observation_cells(req, s.info, s.crs, settings, to_map,
+                                   lambda *a: check_on_map(*a, given_crs=s.crs_given))
         msg = {"op": "session_update", "sid": s.id, **change}
         result = await svc.call(s.worker, msg)
         s.route = route_feature(result, s.info, s.crs, session=s.id)
+        s.changed_cells = int(len(change["rows"]))
         s.last_used = time.monotonic()
-        return {"id": s.id, "map": s.info.id, "route": s.route, "idle_expiry_s": settings.session_idle_s,
-                "changed_cells": int(len(change["rows"]))}
+        return s.to_json(settings.session_idle_s)
 
     @app.delete("/v1/sessions/{session_id}", status_code=204, responses=_ERRORS, tags=["sessions"])
     async def delete_session(session_id: str) -> Response:

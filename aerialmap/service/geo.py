@@ -64,10 +64,11 @@ def polygon_cells(rings_xy: list[np.ndarray], info: MapInfo, *, max_cells: int, 
 
 
 def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, settings: ServiceSettings,
-                      to_map: Callable) -> dict:
+                      to_map: Callable, check_on_map: Callable) -> dict:
     """Cells (rows, cols), new costs, restore flags and the vehicle cell of an observation.
 
-    Later entries win over earlier ones: polygons first (in order), then cells.
+    Later entries win over earlier ones: polygons first (in order), then cells. ``to_map`` and
+    ``check_on_map`` are :func:`aerialmap.service.app.to_map` and :func:`~aerialmap.service.app.check_on_map`.
 
     Raises
     ------
@@ -102,12 +103,9 @@ def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, s
         restores.append(np.full(f.size, restore))
     if req.cells:
         xy = to_map([c.xy for c in req.cells], crs, info, "cells")
+        check_on_map([c.xy for c in req.cells], xy, crs, info,
+                     [(f"cells[{i}].xy", f"cells[{i}].xy") for i in range(len(req.cells))])
         r, c = g.world_to_cell(xy[:, 0], xy[:, 1])
-        inside = g.contains_cell(r, c)
-        if not inside.all():
-            i = int(np.flatnonzero(~inside)[0])
-            raise FieldError(f"cells[{i}].xy", f"cells[{i}].xy {req.cells[i].xy} is off the map {g.bounds}",
-                             "bad_waypoint")
         cv = []
         for i, cell in enumerate(req.cells):
             try:
@@ -131,10 +129,9 @@ def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, s
         flat, val, res = np.empty(0, np.int64), np.empty(0), np.empty(0, bool)
     position = None
     if req.position is not None:
-        p = to_map([req.position], crs, info, "position")[0]
-        pr, pc = g.world_to_cell(p[0], p[1])
-        if not g.contains_cell(pr, pc):
-            raise FieldError("position", f"position {req.position} is off the map {g.bounds}", "bad_waypoint")
+        p = to_map([req.position], crs, info, "position")
+        check_on_map([req.position], p, crs, info, [("position", "position")])
+        pr, pc = g.world_to_cell(p[0, 0], p[0, 1])
         position = (int(pr), int(pc))
     return {"rows": flat // g.cols, "cols": flat % g.cols, "costs": np.where(res, 0.0, val), "restore": res,
             "position": position}

@@ -162,6 +162,19 @@ def add_page_routes(app: FastAPI, svc) -> None:
     cache = _RenderCache()
     max_allowed = svc.settings.preview_max_px
 
+    async def rendering(info: MapInfo, f: MapFile, layer: str, max_px: int) -> tuple[bytes, dict]:
+        """``cache.get``, a file deleted since the catalog listed it being an unknown map (404)."""
+        from rasterio.errors import RasterioIOError
+
+        try:
+            return await asyncio.to_thread(cache.get, f, layer, max_px)
+        except (RasterioIOError, FileNotFoundError):
+            if f.path.exists():
+                raise
+            await asyncio.to_thread(svc.catalog.refresh, force=True)
+            raise FieldError("map", f"unknown map {info.id!r} (its file is gone from the maps folder); "
+                             "GET /v1/maps lists the maps served", "unknown_map") from None
+
     def layer_file(info: MapInfo, layer: str) -> MapFile:
         if layer == "cost":
             return info.file
@@ -187,7 +200,7 @@ def add_page_routes(app: FastAPI, svc) -> None:
                              "invalid")
         info = await svc.map_info(map_id)
         f = layer_file(info, layer)
-        png, meta = await asyncio.to_thread(cache.get, f, layer, max_px)
+        png, meta = await rendering(info, f, layer, max_px)
         return Response(png, media_type="image/png", headers={
             "Cache-Control": "no-cache", "X-Image-Width": str(meta["width"]),
             "X-Image-Height": str(meta["height"])})
@@ -196,7 +209,7 @@ def add_page_routes(app: FastAPI, svc) -> None:
     async def legend(map_id: str, max_px: int = Query(1024, ge=16, le=8192)) -> dict:
         """Class names and colours, and the cost colour scale of the rendering of the same size."""
         info = await svc.map_info(map_id)
-        _, meta = await asyncio.to_thread(cache.get, info.file, "cost", min(max_px, max_allowed))
+        _, meta = await rendering(info, info.file, "cost", min(max_px, max_allowed))
         colors = svc.catalog.class_colors(info)
         return {"map": info.id,
                 "classes": [{"name": n, "color": c} for n, c in zip(info.class_names, colors, strict=False)],

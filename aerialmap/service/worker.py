@@ -35,6 +35,18 @@ class FieldError(AerialmapError, ValueError):
         self.code = code
 
 
+def error_code(err: AerialmapError) -> tuple[str, str]:
+    """(documented error code, field) of an aerialmap error that is not a :class:`FieldError`."""
+    from ..errors import ConfigError, CRSError, MissingPathError, NoPathFound, WaypointError
+
+    for cls, code, fld in ((WaypointError, "bad_waypoint", "waypoints"), (NoPathFound, "no_path", "waypoints"),
+                           (CRSError, "bad_crs", "crs"), (MissingPathError, "unknown_map", "map"),
+                           (ConfigError, "invalid", "body")):
+        if isinstance(err, cls):
+            return code, fld
+    return "invalid", "body"
+
+
 class WorkerUnavailable(AerialmapError, RuntimeError):
     """No worker could answer: busy past the queue limit, time limit overrun, or a crashed worker."""
 
@@ -51,12 +63,22 @@ class _WorkerState:
         self.sessions: dict[str, dict] = {}
 
     def cost_map(self, key: tuple) -> tuple[np.ndarray, Any]:
+        from pathlib import Path
+
+        from rasterio.errors import RasterioIOError
+
+        from ..errors import MissingPathError
         from ..io.raster import read_cost_raster
 
         if key in self.maps:
             self.maps.move_to_end(key)
             return self.maps[key]
-        cost, grid, _ = read_cost_raster(key[0])
+        try:
+            cost, grid, _ = read_cost_raster(key[0])
+        except (MissingPathError, RasterioIOError, FileNotFoundError):
+            # deleted (or being replaced) since the server listed it: never show the server's path
+            raise FieldError("map", f"unknown map {Path(key[0]).stem[:80]!r} (its file is gone from the maps "
+                             "folder); GET /v1/maps lists the maps served", "unknown_map") from None
         cost.setflags(write=False)
         self.maps[key] = (cost, grid)
         while len(self.maps) > self.maps_per_worker:
@@ -77,7 +99,10 @@ class _WorkerState:
         except WaypointError as err:
             raise FieldError(_waypoint_field(str(err), "waypoints"), str(err), "bad_waypoint") from None
         except NoPathFound as err:
-            raise FieldError("waypoints", str(err), "no_path") from None
+            text = str(err).replace("give the planner more time (--time-limit)",
+                                    "send \"planner\": \"dstar\" or \"wavefront\" instead (exact planners; "
+                                    "OMPL gets 1 s per leg over HTTP)")
+            raise FieldError("waypoints", text, "no_path") from None
         except ImportError as err:
             raise FieldError("planner", f"planner '{msg['planner']}' is not available on this server "
                              f"({err}); use 'dstar' or 'wavefront'", "planner_unavailable") from None
@@ -179,7 +204,8 @@ def worker_main(conn, maps_per_worker: int) -> None:
         except FieldError as err:
             reply = ("field_error", err.field, str(err), err.code)
         except AerialmapError as err:
-            reply = ("field_error", "body", str(err), type(err).__name__)
+            code, fld = error_code(err)
+            reply = ("field_error", fld, str(err), code)
         except Exception as err:  # noqa: BLE001 - reported to the server as an internal error, never raised
             log.exception("worker operation %s failed", msg.get("op"))
             reply = ("internal", f"{type(err).__name__}: {err}")
@@ -235,6 +261,7 @@ class WorkerPool:
         self._workers = [_Worker(i) for i in range(n)]
         self._maps_per_worker = maps_per_worker
         self.restarts = 0
+        self.last_generation = [0] * n
 
     # -------------------------------------------------------------------------------- lifecycle
     def _spawn(self, w: _Worker) -> None:
@@ -314,11 +341,15 @@ class WorkerPool:
                         msg["op"])
             self._restart(w)
             raise WorkerUnavailable(f"planning took longer than the {timeout:g} s limit; plan shorter legs "
-                                    "or ask the operator to raise plan_timeout_s", "plan_timeout")
+                                    "or ask the operator to raise the limit (aerialmap serve --plan-timeout; "
+                                    "ServiceSettings.plan_timeout_s from Python)", "plan_timeout")
         return w.conn.recv()
 
     async def call(self, index: int, msg: dict, *, timeout: float, queue_timeout: float) -> dict:
         """Send ``msg`` to worker ``index`` and return its result.
+
+        The generation of the worker process that answered is in :attr:`last_generation` ``[index]``
+        (read it before the next await).
 
         Raises
         ------
@@ -342,7 +373,9 @@ class WorkerPool:
             try:
                 if w.starting:
                     await asyncio.to_thread(self._wait_ready, w, 300.0)
+                gen = w.generation
                 reply = await asyncio.to_thread(self._roundtrip, w, msg, timeout)
+                self.last_generation[index] = gen
             except (EOFError, OSError) as err:
                 log.error("worker %d died (%s); restarting it", w.index, err)
                 self._restart(w)

@@ -1,0 +1,153 @@
+"""Session bookkeeping of the planning service under real concurrency and worker replacement, and maps deleted
+while the catalog still lists them: a real uvicorn server on 127.0.0.1 over its own maps folder."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from test_service import TOKEN, LiveServer, assert_error
+
+from aerialmap.grid import Grid
+from aerialmap.io.raster import write_cost_raster
+from aerialmap.service import ServiceSettings, create_app
+
+TINY = Grid(1_000_000, 10_000_000, 40, 40, 0.5, "EPSG:32631")
+LARGE = Grid(1_000_000, 10_000_000, 1000, 1000, 0.5, "EPSG:32631")
+MAX_SESSIONS = 16
+
+
+def xy(grid: Grid, row: float, col: float) -> list[float]:
+    x, y = grid.cell_to_world(row, col)
+    return [float(x), float(y)]
+
+
+@pytest.fixture(scope="module")
+def own_maps(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("session_maps")
+    rng = np.random.default_rng(5)
+    write_cost_raster(d / "tiny.tif", rng.uniform(40, 180, TINY.shape), TINY)
+    write_cost_raster(d / "large.tif", rng.uniform(40, 180, LARGE.shape), LARGE)
+    return d
+
+
+@pytest.fixture(scope="module")
+def live(own_maps):
+    # two workers, a 1 s planning limit (OMPL overruns it on purpose below)
+    settings = ServiceSettings(token=TOKEN, workers=2, max_sessions=MAX_SESSIONS, plan_timeout_s=1.0)
+    with LiveServer(create_app(own_maps, settings=settings)) as srv:
+        yield srv
+
+
+@pytest.fixture
+def c(live):
+    with httpx.Client(base_url=live.url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120) as cl:
+        yield cl
+
+
+def open_body(i: int = 0) -> dict:
+    return {"map": "tiny", "start": xy(TINY, 1 + i % 30, 1), "goal": xy(TINY, 30, 35)}
+
+
+def close_all(c: httpx.Client, ids) -> None:
+    for sid in ids:
+        c.delete(f"/v1/sessions/{sid}")
+
+
+def test_session_limit_holds_under_concurrent_opens(live, c):
+    async def burst(n: int) -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=live.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                                     timeout=120) as ac:
+            return await asyncio.gather(*(ac.post("/v1/sessions", json=open_body(i)) for i in range(n)))
+
+    replies = asyncio.run(burst(24))
+    ids = [r.json()["id"] for r in replies if r.status_code == 201]
+    try:
+        codes = sorted(r.status_code for r in replies)
+        assert codes == [201] * MAX_SESSIONS + [429] * (24 - MAX_SESSIONS), [r.text for r in replies]
+        for r in replies:
+            if r.status_code == 429:
+                assert_error(r, 429, "map", "too_many_sessions")
+        assert c.get("/healthz").json()["sessions"] == MAX_SESSIONS
+        assert len(set(ids)) == MAX_SESSIONS
+    finally:
+        close_all(c, ids)
+    assert c.get("/healthz").json()["sessions"] == 0
+    # a failing open releases its reserved slot: many bad opens at once, then the limit is still free
+    bad = {"map": "tiny", "start": [0, 0], "goal": xy(TINY, 30, 35)}
+
+    async def bad_burst() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=live.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                                     timeout=120) as ac:
+            return await asyncio.gather(*(ac.post("/v1/sessions", json=bad) for _ in range(24)))
+
+    # (while they are in flight their slots are reserved, so some may be refused with a 429)
+    assert {r.status_code for r in asyncio.run(bad_burst())} <= {422, 429}
+    assert c.get("/healthz").json()["sessions"] == 0
+    replies = asyncio.run(burst(MAX_SESSIONS))
+    ids = [r.json()["id"] for r in replies if r.status_code == 201]
+    try:
+        assert len(ids) == MAX_SESSIONS, [r.text for r in replies]
+    finally:
+        close_all(c, ids)
+
+
+def test_sessions_of_a_replaced_worker_stop_counting_at_once(live, c):
+    ids = []
+    try:
+        for i in range(4):  # placed on the least loaded worker: two on each
+            r = c.post("/v1/sessions", json=open_body(i))
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        health = c.get("/healthz").json()
+        assert health["sessions"] == 4
+        # OMPL's anytime planners use their whole 1 s per leg: two legs overrun the 1 s limit
+        r = c.post("/v1/plan", json={"map": "large", "planner": "ompl",
+                                     "waypoints": [xy(LARGE, 0, 0), xy(LARGE, 999, 999), xy(LARGE, 0, 999)]})
+        assert_error(r, 503, None, "plan_timeout")
+        assert "--plan-timeout" in r.json()["message"] and "plan_timeout_s" in r.json()["message"]
+        after = c.get("/healthz").json()  # before any lost session is touched
+        assert after["restarts"] == health["restarts"] + 1
+        assert after["sessions"] == 2
+        lost = [sid for sid in ids if c.get(f"/v1/sessions/{sid}").status_code == 404]
+        assert len(lost) == 2
+        for sid in lost:  # still reported as lost (not as never opened), on every use
+            for r in (c.get(f"/v1/sessions/{sid}"), c.post(f"/v1/sessions/{sid}/observations", json={}),
+                      c.delete(f"/v1/sessions/{sid}")):
+                body = assert_error(r, 404, "id", "unknown_session")
+                assert "restarted" in body["message"]
+        for sid in set(ids) - set(lost):
+            assert c.get(f"/v1/sessions/{sid}").status_code == 200
+        ids = [sid for sid in ids if sid not in lost]
+        # the freed slots can be used again: up to the limit, not beyond
+        while len(ids) < MAX_SESSIONS:
+            r = c.post("/v1/sessions", json=open_body(len(ids)))
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        assert_error(c.post("/v1/sessions", json=open_body()), 429, "map", "too_many_sessions")
+    finally:
+        close_all(c, ids)
+    assert c.get("/healthz").json()["sessions"] == 0
+
+
+def test_a_map_deleted_while_still_listed_is_an_unknown_map(live, c, own_maps):
+    shutil.copy(own_maps / "tiny.tif", own_maps / "doomed.tif")
+    assert c.get("/v1/maps/doomed").status_code == 200  # listed (the listing is kept for 2 s)
+    wps = [xy(TINY, 1, 1), xy(TINY, 30, 35)]
+    assert c.post("/v1/plan", json={"map": "doomed", "waypoints": wps}).status_code == 200
+    assert c.get("/v1/maps/doomed/render.png", params={"max_px": 64}).status_code == 200
+    (own_maps / "doomed.tif").unlink()
+    replies = [c.post("/v1/plan", json={"map": "doomed", "waypoints": wps}),
+               c.post("/v1/sessions", json={"map": "doomed", "start": wps[0], "goal": wps[1]}),
+               c.get("/v1/maps/doomed/render.png", params={"max_px": 32}),
+               c.get("/v1/maps/doomed/legend", params={"max_px": 32}),
+               c.get("/v1/maps/doomed")]
+    for r in replies:
+        body = assert_error(r, 404, "map", "unknown_map")
+        assert str(own_maps) not in body["message"] and "/" not in body["message"].split(";")[0]
+    assert "doomed" not in [m["id"] for m in c.get("/v1/maps").json()["maps"]]
+    assert c.get("/healthz").json()["sessions"] == 0
