@@ -37,8 +37,9 @@ class PipelineConfig(StrictModel):
     Attributes
     ----------
     classes : str
-        Class list: a shipped name (``aerialmap/configs/classes``: ``asprs`` is road / grass / tree /
-        building) or a YAML file.
+        Class list: a shipped name (``aerialmap/configs/classes``: ``asprs`` is ground, low_vegetation, tree,
+        building and water by their ASPRS codes; ``default`` is road, grass, tree and building) or a YAML
+        file.
     features : FeatureConfig
         How the per-cell features are computed.
     model : ModelConfig
