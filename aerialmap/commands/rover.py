@@ -70,7 +70,11 @@ def classify(
     images: list[Path] = typer.Argument(..., help="Rover images."),
     model: Path = typer.Option(..., "--model", help="model.joblib written by 'rover evaluate'."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
-    vehicle: str = typer.Option(None, "--vehicle", help="Vehicle profile (default: the rover profile)."),
+    vehicle: str = typer.Option(
+        None,
+        "--vehicle",
+        help="Vehicle profile: a name in configs/vehicles (rover, ugv, ...) or a YAML file (default: rover).",
+    ),
     gsd: float = typer.Option(None, "--gsd", help="Ground sampling distance, metres per pixel."),
     planner: str = typer.Option("wavefront", "--planner", help="Planner for the route, or 'none'."),
     overwrite: bool = typer.Option(False, "--overwrite"),

@@ -20,11 +20,11 @@ import numpy as np
 from ..classify.metrics import metrics_dict
 from ..errors import OutputExistsError
 from ..io.preview import confusion_preview, cost_preview
-from ..util import write_json_atomic
 from .evaluate import DEFAULT_VEHICLE, evaluate_windows, fit_classifier, make_target, map_truth, plan_on_grid
 from .features import FeatureConfig, window_features
 from .fusion import BayesianFusion, DataFusion, StackedFusion, sensor_model, stack_sensors
 from .labels import load_label_set
+from .model import write_json_finite
 from .plots import overlay_preview, roc_curves, roc_preview
 from .scenes import MULTISENSOR_CLASSES, merge_scenes, multisensor_scene, texture_scene
 from .windows import window_grid, window_labels
@@ -138,7 +138,7 @@ def fusion_benchmark(*, seed: int = 0, n_train: int = 3, n_test: int = 3, out: s
         "text": "\n".join(lines),
     }
     if outp is not None:
-        write_json_atomic(outp / "fusion_metrics.json", {k: v for k, v in res.items() if k != "text"})
+        write_json_finite(outp / "fusion_metrics.json", {k: v for k, v in res.items() if k != "text"})
     return res
 
 
@@ -169,7 +169,7 @@ def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
         y = np.concatenate([map_truth(ya, tgt), np.full(len(Xb), -1)])
         model = fit_classifier(X, y, classifier="kmeans", classes=tgt.names, seed=seed)
         m, proba = evaluate_windows(model, Xt, map_truth(yt, tgt), tgt)
-        write_json_atomic(out / f"texture_{target}_metrics.json", m)
+        write_json_finite(out / f"texture_{target}_metrics.json", m)
         confusion_preview(
             out / f"texture_{target}_confusion.png",
             np.array(m["confusion_percent"], float),
@@ -253,5 +253,5 @@ def demo_tool(out: str | Path, *, seed: int = 0, scenes: int = 3, overwrite: boo
         "fusion": {k: v for k, v in fus.items() if k not in ("text", "rows")},
         "text": text,
     }
-    write_json_atomic(outp / "summary.json", summary)
+    write_json_finite(outp / "summary.json", summary)
     return summary

@@ -9,25 +9,26 @@ are labelled (:func:`aerialmap.rover.windows.window_labels`).
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..classify.metrics import metrics_dict
-from ..errors import ConfigError, LabelError, NoPathFound, OutputExistsError
+from ..errors import ConfigError, InputError, LabelError, NoPathFound, OutputExistsError
 from ..io.preview import confusion_preview, cost_preview
-from ..util import write_json_atomic
 from .features import FeatureConfig, window_features
-from .labels import LabelSet, load_label_set, pair_images_masks, read_image, read_mask
-from .model import RoverModel, load_model, make_classifier, save_model
+from .labels import LabelSet, check_image, load_label_set, pair_images_masks, read_image, read_mask
+from .model import RoverModel, load_model, make_classifier, save_model, write_json_finite
 from .plots import overlay_preview, roc_curves, roc_preview
 from .windows import window_grid, window_labels, window_shape
 
 log = logging.getLogger(__name__)
 
 EXCLUDED = -2  # windows of classes left out of an evaluation (never used, not even as unlabelled rows)
-DEFAULT_VEHICLE = Path(__file__).resolve().parents[1] / "configs" / "rover" / "vehicle_rover.yaml"
+# the rover profile, also known by name (``--vehicle rover``)
+DEFAULT_VEHICLE = Path(__file__).resolve().parents[1] / "configs" / "vehicles" / "rover.yaml"
 
 
 @dataclass
@@ -93,13 +94,20 @@ def load_windows(pairs: list[tuple[Path, Path]], labels: LabelSet, features: Fea
     for i, (im_path, mask_path) in enumerate(pairs):
         img = read_image(im_path)
         mask = read_mask(mask_path, labels, shape=img.shape)
-        Xs.append(window_features(img, features))
+        Xs.append(_features_of(img, features, im_path))
         ys.append(window_labels(mask, window=features.window, n_classes=len(labels.classes), ignore=ignore))
         ids.append(np.full(len(ys[-1]), i, dtype=np.int64))
         names.append(Path(im_path).name)
     if not Xs:
         raise LabelError("no labelled images given; give folders of images and masks of the same names")
     return WindowData(np.concatenate(Xs), np.concatenate(ys), np.concatenate(ids), names)
+
+
+def _features_of(img: np.ndarray, features: FeatureConfig, path) -> np.ndarray:
+    try:
+        return window_features(img, features)
+    except InputError as err:  # e.g. an image smaller than one window: name the image
+        raise InputError(f"{Path(path).name}: {err}") from None
 
 
 def fit_classifier(
@@ -148,6 +156,8 @@ def evaluate_windows(model, X: np.ndarray, y: np.ndarray, target: Target) -> tup
 
 
 def _check_out(out: Path, overwrite: bool, names: list[str]) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"--out {out} is a file, not a folder; give an output folder")
     existing = [n for n in names if (out / n).exists()]
     if existing and not overwrite:
         raise OutputExistsError(f"{out / existing[0]} exists; pass --overwrite or choose another --out")
@@ -207,6 +217,12 @@ def evaluate_pairs(
         int((ytr >= 0).sum()),
         int((yte >= 0).sum()),
     )
+    if not (yte >= 0).any():
+        raise LabelError(
+            f"test masks hold no labelled window ({len(yte)} windows, none with at least half of its pixels "
+            f"labelled{' in the chosen --classes' if classes else ''}); give test masks with labels (not all "
+            f"{ls.ignore if ls.ignore is not None else 255}), or check --classes and --window"
+        )
     model = fit_classifier(train.X, ytr, classifier=classifier, classes=tgt.names, seed=seed, groups=train.image)
     metrics, proba = evaluate_windows(model, test.X, yte, tgt)
     metrics.update(
@@ -253,7 +269,7 @@ def evaluate_pairs(
             tgt.names,
             title=f"confusion (%), {title}",
         )
-        write_json_atomic(outp / "metrics.json", metrics)
+        write_json_finite(outp / "metrics.json", metrics)
     return metrics
 
 
@@ -332,6 +348,34 @@ def plan_on_grid(
     return {**route, "cost": float(total), "path": np.asarray(path).tolist()}
 
 
+def has_colour(image: np.ndarray) -> bool:
+    """Whether an image has colour: three (or four) channels that are not equal everywhere."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] < 3:
+        return False
+    return not (np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]))
+
+
+def _check_inputs(images: list, stems: list[str], window: int) -> None:
+    """Refuse, before any output is written, duplicate file stems (their outputs would overwrite each other)
+    and images that are missing, unreadable (header check) or smaller than one window."""
+    first: dict[str, Path] = {}
+    for p, stem in zip(images, stems, strict=True):
+        if stem in first:
+            raise InputError(
+                f"{first[stem]} and {p} have the same file stem '{stem}', so their outputs would overwrite "
+                f"each other; rename one, or classify them into different --out folders"
+            )
+        first[stem] = Path(p)
+    for p in images:
+        shape = check_image(p)
+        if shape[0] < window or shape[1] < window:
+            raise InputError(
+                f"image {p} of {shape[0]}x{shape[1]} pixels is smaller than the model's {window}x{window} "
+                f"window; give a larger image or a model trained with a smaller --window"
+            )
+
+
 def classify_tool(
     images: list[str | Path],
     *,
@@ -356,7 +400,7 @@ def classify_tool(
     out : path
         Output folder.
     vehicle : str or path, optional
-        Vehicle profile name or YAML (default: ``configs/rover/vehicle_rover.yaml``).
+        Vehicle profile name or YAML (default: ``rover``, ``configs/vehicles/rover.yaml``).
     gsd : float, optional
         Ground sampling distance (m / pixel); cell sizes are then in metres.
     planner : str or None
@@ -366,15 +410,31 @@ def classify_tool(
     from ..cost import cost_from_classes, load_vehicle
     from ..io.raster import write_class_raster, write_cost_raster
 
+    if gsd is not None and not (np.isfinite(gsd) and gsd > 0):
+        raise ConfigError(f"--gsd must be a positive number of metres per pixel, got {gsd:g}")
     rm = load_model(model)
     profile = load_vehicle(str(vehicle) if vehicle is not None else str(DEFAULT_VEHICLE))
+    profile_tag = profile.model_dump(mode="json")
     outp = Path(out)
     stems = [Path(p).stem for p in images]
-    _check_out(outp, overwrite, [f"{s}_classes.tif" for s in stems] + ["summary.json"])
+    _check_inputs(images, stems, rm.features.window)
+    _check_out(
+        outp,
+        overwrite,
+        [f"{s}_{kind}" for s in stems for kind in ("classes.tif", "cost.tif", "preview.png", "cost.png")]
+        + ["summary.json"],
+    )
     outp.mkdir(parents=True, exist_ok=True)
+    uses_color = "color" in rm.features.sets()
     results = []
     for p, stem in zip(images, stems, strict=True):
         img = read_image(p)
+        if uses_color and not has_colour(img):
+            warnings.warn(
+                f"{Path(p).name} has no colour (R = G = B everywhere) but the model uses colour features; its "
+                f"classes are unreliable (give the colour image, or a model trained without 'color' features)",
+                stacklevel=2,
+            )
         cls, proba = classify_image(rm, img)
         grid = window_grid(img.shape, window=rm.features.window, gsd=gsd)
         cost = cost_from_classes(cls, rm.class_names, profile, cell_size=grid.cell_size, probabilities=proba)
@@ -386,7 +446,17 @@ def classify_tool(
             rm.colors,
             tags={"source_image": Path(p).name, "window": rm.features.window},
         )
-        write_cost_raster(outp / f"{stem}_cost.tif", cost, grid, tags={"vehicle": profile.name})
+        write_cost_raster(
+            outp / f"{stem}_cost.tif",
+            cost,
+            grid,
+            tags={
+                "vehicle": profile.name,
+                "vehicle_profile": profile_tag,
+                "classes": ",".join(rm.class_names),
+                "classes_file": f"{stem}_classes.tif",
+            },
+        )
         route = plan_on_grid(cost, cell_size=grid.cell_size, planner=planner) if planner else {}
         path_rc = np.asarray(route["path"]) if route.get("path") else None
         overlay_preview(
@@ -407,5 +477,5 @@ def classify_tool(
         )
         frac = {n: round(float(np.mean(cls == i)), 4) for i, n in enumerate(rm.class_names)}
         results.append({"image": str(p), "grid": grid.to_dict(), "class_fractions": frac, "route": route})
-    write_json_atomic(outp / "summary.json", {"model": str(model), "vehicle": profile.name, "images": results})
+    write_json_finite(outp / "summary.json", {"model": str(model), "vehicle": profile.name, "images": results})
     return results

@@ -56,6 +56,11 @@ def parse_features(spec: str) -> list[str]:
     if spec == ALL:
         return list(FEATURE_SETS)
     names = [s.strip() for s in spec.split("+") if s.strip()]
+    if ALL in names:
+        raise ConfigError(
+            f"--features {spec!r}: '{ALL}' already holds every feature set and cannot be joined with others; "
+            f"give '{ALL}' alone, or join named sets with '+' (e.g. fs1+color)"
+        )
     bad = [s for s in names if s not in FEATURE_SETS]
     if bad or not names:
         raise ConfigError(

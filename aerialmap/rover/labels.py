@@ -13,6 +13,7 @@ path to such a YAML file can be given instead of a name.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -93,20 +94,57 @@ def read_image(path: str | Path) -> np.ndarray:
     """Read a rover camera image (PNG, JPEG, TIFF) as an array, with a one-line error if it cannot be read."""
     import imageio.v3 as iio
 
-    p = Path(path)
-    if not p.is_file():
-        raise MissingPathError(f"image not found: {p} (check the path)")
+    p = _require_image_file(path)
     try:
-        img = np.asarray(iio.imread(p))
+        with warnings.catch_warnings(record=True) as caught:  # plugins tried on a corrupt file warn
+            warnings.simplefilter("always")
+            img = np.asarray(iio.imread(p))
     except Exception as err:  # imageio raises many types for corrupt or unknown files
-        raise InputError(
-            f"cannot read image {p}: {type(err).__name__} (give a PNG, JPEG or TIFF image)"
-        ) from None
+        raise _unreadable(p, err) from None
+    for w in caught:  # a readable image: its warnings are worth showing
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
     if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.size == 0:
         raise InputError(f"image {p} has shape {img.shape}; expected a greyscale or RGB image")
     return img
+
+
+def _require_image_file(path: str | Path) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise MissingPathError(f"image not found: {p} (check the path)")
+    if not p.is_file():
+        raise MissingPathError(f"image {p} is a folder, not an image file (give the image files in it)")
+    if p.stat().st_size == 0:  # checked here: imageio would try (and warn about) every plugin first
+        raise InputError(f"cannot read image {p}: it is an empty file (0 bytes); re-export or re-copy it")
+    return p
+
+
+def _unreadable(p: Path, err: Exception) -> InputError:
+    return InputError(
+        f"cannot read image {p}: it is not a readable image ({type(err).__name__}; truncated or corrupt?); "
+        f"re-export or re-copy it as a PNG, JPEG or TIFF image"
+    )
+
+
+def check_image(path: str | Path) -> tuple[int, ...]:
+    """Shape of an image from its header (cheap: no full decode), with the one-line errors of
+    :func:`read_image` for a missing, unreadable or unusable file."""
+    import imageio.v3 as iio
+
+    p = _require_image_file(path)
+    try:
+        with warnings.catch_warnings():  # a failed probe of a corrupt file warns from imageio's plugins
+            warnings.simplefilter("ignore")
+            shape = tuple(int(v) for v in iio.improps(p).shape)
+    except Exception as err:  # imageio raises many types for corrupt or unknown files
+        raise _unreadable(p, err) from None
+    if len(shape) == 3 and shape[2] == 1:
+        shape = shape[:2]
+    if len(shape) not in (2, 3) or (len(shape) == 3 and shape[2] not in (3, 4)) or 0 in shape:
+        raise InputError(f"image {p} has shape {shape}; expected a greyscale or RGB image")
+    return shape
 
 
 def decode_mask(raw: np.ndarray, labels: LabelSet, *, source: str = "mask") -> np.ndarray:
@@ -187,6 +225,8 @@ def _stem_key(path: Path) -> str:
 def list_images(folder: str | Path) -> list[Path]:
     """Image files of a folder, sorted by name."""
     d = Path(folder)
+    if d.is_file():
+        raise MissingPathError(f"{d} is a file, not a folder; give the folder that holds the images")
     if not d.is_dir():
         raise MissingPathError(f"image folder not found: {d} (check the path)")
     return sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))

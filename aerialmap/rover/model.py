@@ -25,6 +25,24 @@ FORMAT_VERSION = 1
 CLASSIFIERS = ("kmeans", "mog", "svm", "mlp")
 
 
+def finite_json(obj):
+    """``obj`` with every NaN or infinite float replaced by None (JSON ``null``; bare ``NaN`` is not JSON)."""
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_json(obj.tolist())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
+def write_json_finite(path: str | Path, obj) -> Path:
+    """:func:`aerialmap.util.write_json_atomic` of :func:`finite_json` (``null`` instead of ``NaN``)."""
+    return write_json_atomic(path, finite_json(obj))
+
+
 def make_classifier(name: str, classes: list[str], *, seed: int = 0) -> Classifier:
     """A fresh classifier following :class:`aerialmap.classify.base.Classifier`.
 
@@ -107,7 +125,7 @@ def save_model(path: str | Path, model: RoverModel) -> Path:
     meta = model.metadata()
     with atomic_path(p) as tmp:
         joblib.dump({"metadata": meta, "classifier": model.classifier}, tmp, compress=3)
-    write_json_atomic(p.with_suffix(".json"), meta)
+    write_json_finite(p.with_suffix(".json"), meta)
     return p
 
 

@@ -39,12 +39,25 @@ def _check_batch(windows: np.ndarray) -> np.ndarray:
     return w.astype(np.float64, copy=False)
 
 
-def quantize(values: np.ndarray, *, levels: int, lo: float, hi: float) -> np.ndarray:
-    """Map values linearly from ``[lo, hi]`` onto integer grey levels ``0 .. levels - 1`` (clipped)."""
+EDGE_TOLERANCE = 1e-9  # values this close to a bin edge (relative to the range hi - lo) sit on the edge
+
+
+def quantize(
+    values: np.ndarray, *, levels: int, lo: float, hi: float, tol: float = EDGE_TOLERANCE
+) -> np.ndarray:
+    """Map values linearly from ``[lo, hi]`` onto integer grey levels ``0 .. levels - 1`` (clipped).
+
+    Bin ``k`` is ``[lo + k * step, lo + (k + 1) * step)``. A value within ``tol * (hi - lo)`` of a bin edge is
+    snapped onto the edge first, so rounding noise does not move it between bins: a Haar detail coefficient
+    of a flat area is 0 or +/-1e-17 depending on how the grey image was computed (a greyscale PNG, or the
+    luma of an RGB image with equal channels), and the edge of symmetric detail ranges sits exactly at 0.
+    """
     if levels < 2:
         raise InputError(f"GLCM needs at least 2 grey levels, got {levels}")
-    q = np.floor((np.asarray(values, dtype=np.float64) - lo) / (hi - lo) * levels)
-    return np.clip(q, 0, levels - 1).astype(np.int64)
+    t = (np.asarray(values, dtype=np.float64) - lo) / (hi - lo) * levels
+    edge = np.rint(t)
+    t = np.where(np.abs(t - edge) <= tol * levels, edge, t)
+    return np.clip(np.floor(t), 0, levels - 1).astype(np.int64)
 
 
 def glcm(q: np.ndarray, *, levels: int, distances: tuple[int, ...] = (1,)) -> np.ndarray:
