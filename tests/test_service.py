@@ -129,9 +129,14 @@ def server(maps_dir):
         yield srv
 
 
+def authed_client(url: str) -> httpx.Client:
+    """An HTTP client of a live server that sends the test token."""
+    return httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120)
+
+
 @pytest.fixture
 def client(server):
-    with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120) as c:
+    with authed_client(server.url) as c:
         yield c
 
 

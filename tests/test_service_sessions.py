@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from test_service import TOKEN, LiveServer, assert_error
+from test_service import TOKEN, LiveServer, assert_error, authed_client
 
 from aerialmap.grid import Grid
 from aerialmap.io.raster import write_cost_raster
@@ -45,7 +45,7 @@ def live(own_maps):
 
 @pytest.fixture
 def c(live):
-    with httpx.Client(base_url=live.url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120) as cl:
+    with authed_client(live.url) as cl:
         yield cl
 
 
