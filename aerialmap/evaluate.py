@@ -23,7 +23,7 @@ from .classify.metrics import metrics_dict
 from .config import StrictModel
 from .errors import InputError, LabelError
 from .io.pointcloud import read_points
-from .pipeline import PipelineConfig, Progress, features_for, truth_labels
+from .pipeline import PipelineConfig, Progress, features_for, require_two_classes, truth_labels
 from .util import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -96,18 +96,14 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     present = [i for i in range(k) if ((labels == i) & cube.valid).any()]
     names_present = [classes.names[i] for i in present]
     if len(present) < 2:
-        found = f"only class '{names_present[0]}' has" if present else "no class has"
         share = float(cube.valid.mean())
         if share < 0.5:
-            density = len(cloud) / (cube.grid.size * cube.grid.cell_size ** 2)
-            fix = (f"only {100 * share:.0f} % of the cells have features ({density:.1f} points/m², "
-                   f"{cube.grid.cell_size:g} m cells, {config.features.pca_radius_m:g} m PCA radius): try a larger "
-                   f"--cell, or features.pca_radius_m in a --config file")
+            fix = (f"only {100 * share:.0f} % of the cells have features ({_sparse(cloud, cube, config)}): try a "
+                   f"larger --cell, or features.pca_radius_m in a --config file")
         else:
             fix = (f"check that the file's ASPRS codes match the class list '{classes.name}', or give labels "
                    f"with --labels")
-        raise LabelError(f"{found} labelled cells with features, and an evaluation needs at least two classes; "
-                         f"{fix}")
+        require_two_classes(names_present, fix)
     # train only on classes present in this file; map them back to the full list afterwards
     remap = np.full(k, -1, dtype=np.int16)
     remap[present] = np.arange(len(present))
@@ -133,11 +129,9 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     m = metrics_dict(truth_t, final[test], classes.names)
     m["without_context"] = metrics_dict(truth_t, first[test], classes.names)
     if m["unclassified_percent"] > 25:
-        density = len(cloud) / (cube.grid.size * cube.grid.cell_size ** 2)
         warnings.warn(f"{m['unclassified_percent']:.0f} % of the test cells are unclassified: too few points per "
-                      f"cell or per PCA ball ({density:.1f} points/m² over the file's extent, "
-                      f"{cube.grid.cell_size:g} m cells, {config.features.pca_radius_m:g} m PCA radius); try a "
-                      f"larger --cell, or features.pca_radius_m in a --config file", stacklevel=2)
+                      f"cell or per PCA ball ({_sparse(cloud, cube, config)}); try a larger --cell, or "
+                      f"features.pca_radius_m in a --config file", stacklevel=2)
     m["train_cells"] = int(train.sum())
     m["test_cells"] = int(test.sum())
     m["points"] = len(cloud)
@@ -149,6 +143,13 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     arrays = {"pred": final, "truth": labels, "train": train, "grid": cube.grid, "names": classes.names,
               "colors": classes.colors}
     return m, arrays
+
+
+def _sparse(cloud, cube, config: PipelineConfig) -> str:
+    """Density, cell size and PCA radius of a file, for the advice on sparse surveys."""
+    density = len(cloud) / (cube.grid.size * cube.grid.cell_size ** 2)
+    return (f"{density:.1f} points/m² over the file's extent, {cube.grid.cell_size:g} m cells, "
+            f"{config.features.pca_radius_m:g} m PCA radius")
 
 
 def evaluate_tool(las_paths: list, out_dir, *, config: PipelineConfig | None = None, split: SplitConfig | None = None,

@@ -114,11 +114,9 @@ def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = No
     if labels_path is None:
         # a generic ASPRS mapping lists classes a survey may not have (water...): train on those present
         labels, keep = drop_absent_classes(labels, cubes, len(names))
-        if len(keep) < 2:
-            found = f"only class '{names[keep[0]]}' has" if keep else "no class has"
-            raise LabelError(f"{found} labelled cells in the training data, and a model needs at least two: "
-                             f"train on tiles that hold other classes too (check that their ASPRS codes match "
-                             f"the class list '{classes.name}'), or give labels with --labels")
+        require_two_classes([names[i] for i in keep],
+                            f"train on tiles that hold other classes too (check that their ASPRS codes match "
+                            f"the class list '{classes.name}'), or give labels with --labels")
         if len(keep) < len(names):
             absent = [n for i, n in enumerate(names) if i not in keep]
             warnings.warn(f"class(es) {', '.join(absent)} have no cells in the training data and are left out "
@@ -129,6 +127,13 @@ def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = No
     model.info["trained_on"] = [str(p) for p in las_paths]
     model.save(out_model)
     return model
+
+
+def require_two_classes(present: list[str], fix: str) -> None:
+    """:class:`LabelError` ending with ``fix`` unless at least two classes have labelled cells."""
+    if len(present) < 2:
+        found = f"only class '{present[0]}' has" if present else "no class has"
+        raise LabelError(f"{found} labelled cells with features, and a model needs at least two classes; {fix}")
 
 
 def drop_absent_classes(labels: list[np.ndarray], cubes: list[FeatureCube], n_classes: int

@@ -195,6 +195,15 @@ def write_cost_raster(path, cost: np.ndarray, grid: Grid, tags: dict | None = No
     return write_raster(path, out, grid, nodata=COST_NODATA, tags=t, resampling="nearest", description="cost")
 
 
+COST_TAGS = ("impassable_value", "vehicle_profile", "vehicle")  # tags only aerialmap's cost rasters carry
+
+
+def is_cost_raster(tags: dict, description: str | None = None) -> bool:
+    """Whether a raster's metadata marks it as a cost raster of :func:`write_cost_raster` (docs/formats.md):
+    one of :data:`COST_TAGS`, ``units=cost per metre`` or the band description ``cost``."""
+    return any(k in tags for k in COST_TAGS) or tags.get("units") == "cost per metre" or description == "cost"
+
+
 def read_cost_raster(path) -> tuple[np.ndarray, Grid, dict]:
     """Read a cost map: ``(cost float64 with +inf impassable and NaN no data, grid, meta)``."""
     data, grid, meta = read_raster(path)

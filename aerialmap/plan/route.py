@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import CRSError, InputError, NoPathFound, WaypointError
 from ..grid import Grid
+from ..io.raster import is_cost_raster
 from .graph import path_length, prepare_cost
 from .registry import get_planner
 
@@ -65,25 +66,22 @@ class Route:
     waypoints_rc: np.ndarray = field(default_factory=lambda: np.empty((0, 2), dtype=np.int64))
 
 
-# Tags only aerialmap's cost rasters carry (docs/formats.md); "classes" is shared with class rasters.
-_COST_TAGS = ("impassable_value", "vehicle_profile", "vehicle")
 _CLASS_CODE_TAG = re.compile(r"class_\d+")
 
 
 def not_a_cost_map(meta: Mapping) -> str | None:
     """What a raster is instead of a cost map, judged from its header; ``None`` if it may be a cost map.
 
-    A raster carrying a cost-raster tag (``impassable_value``, ``vehicle_profile``, ``vehicle`` or
-    ``units=cost per metre``) is a cost map. Otherwise it is a class raster if it has per-code class tags
-    (``class_<code>``), or if it is an integer raster with a ``classes`` tag or a colour table (class codes,
-    not costs); a probability raster if its ``units`` tag says so. Any other raster, e.g. a float cost
-    GeoTIFF made by another tool, is taken as costs per metre.
+    A raster marked as a cost raster (:func:`aerialmap.io.raster.is_cost_raster`) is a cost map. Otherwise
+    it is a class raster if it has per-code class tags (``class_<code>``), or if it is an integer raster with
+    a ``classes`` tag or a colour table (class codes, not costs); a probability raster if its ``units`` tag
+    says so. Any other raster, e.g. a float cost GeoTIFF made by another tool, is taken as costs per metre.
 
     Parameters
     ----------
     meta : mapping
-        The raster's header with keys ``tags``, ``dtype`` and ``colormap`` (as in the ``meta`` of
-        :func:`aerialmap.io.raster.read_raster`).
+        The raster's header with keys ``tags``, ``dtype``, ``colormap`` (as in the ``meta`` of
+        :func:`aerialmap.io.raster.read_raster`) and, optionally, ``description`` (of band 1).
 
     Returns
     -------
@@ -91,7 +89,7 @@ def not_a_cost_map(meta: Mapping) -> str | None:
         ``"class raster (...)"`` or ``"probability raster"``, for the error message.
     """
     tags = dict(meta.get("tags") or {})
-    if any(k in tags for k in _COST_TAGS) or tags.get("units") == "cost per metre":
+    if is_cost_raster(tags, meta.get("description")):
         return None
     if tags.get("units") == "probability":
         return "probability raster"
@@ -118,7 +116,8 @@ def _header(path) -> dict:
                 cmap = src.colormap(1)
             except ValueError:
                 cmap = None
-            return {"tags": src.tags(), "dtype": src.dtypes[0], "colormap": cmap}
+            return {"tags": src.tags(), "dtype": src.dtypes[0], "colormap": cmap,
+                    "description": src.descriptions[0]}
     except RasterioIOError:
         return {}  # read_cost_raster names the problem
 

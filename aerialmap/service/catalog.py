@@ -21,6 +21,7 @@ from rasterio.errors import RasterioIOError
 
 from ..errors import InputError, MissingPathError
 from ..grid import Grid
+from ..io.raster import is_cost_raster
 
 log = logging.getLogger(__name__)
 
@@ -110,8 +111,7 @@ def _read_header(path: Path) -> _Header:
             except InputError:
                 return _Header("other")
             dtype, count = src.dtypes[0], src.count
-            if count == 1 and dtype in ("float32", "float64") and ("impassable_value" in tags
-                                                                   or src.descriptions[0] == "cost"):
+            if count == 1 and dtype in ("float32", "float64") and is_cost_raster(tags, src.descriptions[0]):
                 return _Header("cost", grid, crs_name, tags.get("vehicle"), tags.get("classes_file"),
                                bounds_lonlat=_lonlat_bounds(grid),
                                vehicle_profile=_profile_tag(tags.get("vehicle_profile")))
