@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
 from .catalog import MapInfo
+from .coords import check_on_map, to_map
 from .schemas import ObservationRequest
 from .settings import ServiceSettings
 from .worker import FieldError
@@ -63,12 +62,13 @@ def polygon_cells(rings_xy: list[np.ndarray], info: MapInfo, *, max_cells: int, 
     return (rr + r0).astype(np.int64) * g.cols + (cc + c0)
 
 
-def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, settings: ServiceSettings,
-                      to_map: Callable, check_on_map: Callable) -> dict:
+def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, settings: ServiceSettings, *,
+                      given_crs: str | None = None) -> dict:
     """Cells (rows, cols), new costs, restore flags and the vehicle cell of an observation.
 
-    Later entries win over earlier ones: polygons first (in order), then cells. ``to_map`` and
-    ``check_on_map`` are :func:`aerialmap.service.app.to_map` and :func:`~aerialmap.service.app.check_on_map`.
+    Later entries win over earlier ones: polygons first (in order), then cells. ``crs`` is the session's
+    request CRS as :func:`~aerialmap.service.coords.check_crs` returns it, ``given_crs`` the string the client
+    sent (the off-map messages speak in it).
 
     Raises
     ------
@@ -104,7 +104,7 @@ def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, s
     if req.cells:
         xy = to_map([c.xy for c in req.cells], crs, info, "cells")
         check_on_map([c.xy for c in req.cells], xy, crs, info,
-                     [(f"cells[{i}].xy", f"cells[{i}].xy") for i in range(len(req.cells))])
+                     [(f"cells[{i}].xy", f"cells[{i}].xy") for i in range(len(req.cells))], given_crs)
         r, c = g.world_to_cell(xy[:, 0], xy[:, 1])
         cv = []
         for i, cell in enumerate(req.cells):
@@ -130,7 +130,7 @@ def observation_cells(req: ObservationRequest, info: MapInfo, crs: str | None, s
     position = None
     if req.position is not None:
         p = to_map([req.position], crs, info, "position")
-        check_on_map([req.position], p, crs, info, [("position", "position")])
+        check_on_map([req.position], p, crs, info, [("position", "position")], given_crs)
         pr, pc = g.world_to_cell(p[0, 0], p[0, 1])
         position = (int(pr), int(pc))
     return {"rows": flat // g.cols, "cols": flat % g.cols, "costs": np.where(res, 0.0, val), "restore": res,

@@ -21,6 +21,8 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from .catalog import MapFile, MapInfo
+from .errors import ERROR_RESPONSES
+from .sessions import Service
 from .worker import FieldError
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -155,10 +157,8 @@ class Legend(BaseModel):
     cost: CostScale
 
 
-def add_page_routes(app: FastAPI, svc) -> None:
+def add_page_routes(app: FastAPI, svc: Service) -> None:
     """``GET /`` (the page), ``/static/*`` (its assets) and the rendering routes under ``/v1/maps/{id}``."""
-    from .app import _ERRORS
-
     cache = _RenderCache()
     max_allowed = svc.settings.preview_max_px
 
@@ -189,7 +189,7 @@ def add_page_routes(app: FastAPI, svc) -> None:
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
-    @app.get("/v1/maps/{map_id}/render.png", responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+    @app.get("/v1/maps/{map_id}/render.png", responses={**ERROR_RESPONSES, 200: {"content": {"image/png": {}}}},
              response_class=Response, tags=["maps"])
     async def render(map_id: str, layer: Literal["cost", "classes"] = "cost",
                      max_px: int = Query(1024, ge=16, le=8192)) -> Response:
@@ -205,7 +205,7 @@ def add_page_routes(app: FastAPI, svc) -> None:
             "Cache-Control": "no-cache", "X-Image-Width": str(meta["width"]),
             "X-Image-Height": str(meta["height"])})
 
-    @app.get("/v1/maps/{map_id}/legend", response_model=Legend, responses=_ERRORS, tags=["maps"])
+    @app.get("/v1/maps/{map_id}/legend", response_model=Legend, responses=ERROR_RESPONSES, tags=["maps"])
     async def legend(map_id: str, max_px: int = Query(1024, ge=16, le=8192)) -> dict:
         """Class names and colours, and the cost colour scale of the rendering of the same size."""
         info = await svc.map_info(map_id)
