@@ -135,3 +135,15 @@ def test_not_a_cost_map_rules():
     what = not_a_cost_map({"tags": {"classes": long}, "dtype": "uint8", "colormap": None})
     assert what.startswith("class raster (class codes of class_name_0,") and what.endswith(",...)")
     assert len(what) < 100
+
+
+@pytest.mark.parametrize("planner", ["dstar", "wavefront"])
+def test_time_limit_for_an_exact_planner_is_refused_not_ignored(tmp_path, capsys, planner):
+    tif = tmp_path / "cost.tif"
+    write_cost_raster(tif, np.full(GRID.shape, 10.0), GRID)
+    out = tmp_path / "r.geojson"
+    assert main(["plan", str(tif), "--waypoints", waypoints_text(), "--planner", planner, "--time-limit", "2",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--time-limit applies to the ompl planner only" in err[0]
+    assert not out.exists()

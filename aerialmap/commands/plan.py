@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from ..errors import OutputExistsError, WaypointError, require_file
+from ..errors import ConfigError, OutputExistsError, WaypointError, require_file
 
 log = logging.getLogger(__name__)
 
@@ -123,8 +123,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
     ) -> None:
         """Plan a route through waypoints over a cost map; write GeoJSON and a PNG preview."""
-        use_limit = time_limit is not None and planner.strip().lower() == "ompl"
-        opts = {"time_limit": time_limit} if use_limit else None
+        if time_limit is not None and planner.strip().lower() != "ompl":
+            raise ConfigError(f"--time-limit applies to the ompl planner only ({planner.strip()} is exact and "
+                              "runs to the end); drop --time-limit or use --planner ompl")
+        opts = {"time_limit": time_limit} if time_limit is not None else None
         route = plan_file(cost, waypoints, out=out, waypoint_crs=waypoint_crs, planner=planner,
                           planner_options=opts, overwrite=overwrite)
         typer.echo(f"{out}: {len(route.path_rc)} cells, cost {route.cost:.1f}, length {route.length_m:.1f} m "
