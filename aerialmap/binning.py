@@ -1,6 +1,7 @@
-"""Streaming binning: per-cell statistics of a point cloud read chunk by chunk (files larger than memory).
+"""Streaming binning: per-cell statistics of a point cloud given chunk by chunk (files larger than memory).
 
-Only the per-cell accumulators (a few arrays of the grid's size) are held; points pass through once.
+Only the per-cell accumulators (a few arrays of the grid's size) are held; points pass through once. The
+chunks come from :func:`aerialmap.io.pointcloud.iter_points` (this module opens no file).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .grid import Grid
-from .io.pointcloud import PointCloud, iter_points, read_info
+from .io.pointcloud import PointCloud
 
 
 @dataclass
@@ -49,10 +50,3 @@ def accumulate_cells(chunks: Iterable[PointCloud], grid: Grid) -> CellStats:
     shape = grid.shape
     return CellStats(grid, count.reshape(shape), np.where(has, zmin, np.nan).reshape(shape),
                      np.where(has, zmax, np.nan).reshape(shape), zmean.reshape(shape))
-
-
-def bin_file(path, *, cell_size: float = 0.3, crs=None, chunk_size: int = 2_000_000) -> CellStats:
-    """Per-cell statistics of a LAS/LAZ file on its snapped grid (from the header bounds), chunk by chunk."""
-    info = read_info(path)
-    grid = Grid.from_bounds(*info.bounds, cell_size, crs or info.crs)
-    return accumulate_cells(iter_points(path, crs=crs, chunk_size=chunk_size), grid)

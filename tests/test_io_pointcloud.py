@@ -123,13 +123,16 @@ def test_bad_files_give_clear_errors(tmp_path):
 
 
 def test_streaming_binning_keeps_every_point_whatever_the_chunks(tmp_path):
-    from aerialmap.binning import accumulate_cells, bin_file
+    from aerialmap.binning import accumulate_cells
     from aerialmap.grid import Grid
+    from aerialmap.io.pointcloud import iter_points
 
     c = _cloud(7000, seed=5)
     p = write_las(tmp_path / "a.laz", c)
-    s1 = bin_file(p, cell_size=0.5, chunk_size=999)
-    s2 = bin_file(p, cell_size=0.5, chunk_size=10**6)
+    info = read_info(p)
+    header_grid = Grid.from_bounds(*info.bounds, 0.5, info.crs)
+    s1 = accumulate_cells(iter_points(p, chunk_size=999), header_grid)
+    s2 = accumulate_cells(iter_points(p, chunk_size=10**6), header_grid)
     assert s1.count.sum() == 7000 == read_info(p).count
     assert np.array_equal(s1.count, s2.count) and np.allclose(s1.zmean, s2.zmean, equal_nan=True)
     g = Grid.from_points(c.x, c.y, 0.5)
