@@ -1,10 +1,18 @@
-"""Accuracy of the aerial classifier on labelled data, with a spatially blocked train/test split.
+"""Accuracy of the aerial classifier on labelled data: three protocols, class and route scores.
 
-The map is cut into square blocks of ``block_m`` metres on the global lattice; whole blocks are picked for
-training until they hold about ``train_fraction`` of the labelled cells; the model is trained on them and
-tested on every other labelled cell. Training cells are never test cells. Blocks are drawn per class (rarest
-first) until each class has about ``train_fraction`` of its own cells, then at random up to the overall
-fraction, so every class present gets training cells.
+* **within-tile** (:func:`evaluate_tool`): the map is cut into square blocks of ``block_m`` metres on the
+  global lattice; whole blocks are picked for training until they hold about ``train_fraction`` of the
+  labelled cells; the model is trained on them and tested on every other labelled cell. Training cells are
+  never test cells. Blocks are drawn per class (rarest first) until each class has about ``train_fraction``
+  of its own cells, then at random up to the overall fraction, so every class present gets training cells.
+* **leave-one-out** (:func:`leave_one_out_tool`): for each file, a model trained on all the other files
+  (all their labelled cells, or ``train_fraction`` of them by the block split) is tested on every labelled
+  cell of that file.
+* **apply** (:func:`apply_tool`): a trained model is applied to labelled files without training; classes
+  are matched to the truth's class list by name.
+
+Every protocol also scores routes (:mod:`aerialmap.plan.score`): seeded random start/goal pairs planned on
+the predicted cost map of a vehicle profile and priced on the cost map of the true classes.
 """
 
 from __future__ import annotations
@@ -13,17 +21,31 @@ import logging
 import math
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pydantic import Field
 
-from .classify.context import train_cell_model
+from .classes import ClassList
+from .classify.context import CellModel, train_cell_model
 from .classify.metrics import metrics_dict
 from .config import StrictModel
-from .errors import InputError, LabelError
+from .cost import VehicleProfile, cost_from_classes, load_vehicle
+from .errors import InputError, LabelError, ModelError
+from .features.stack import FeatureCube
+from .grid import Grid
 from .io.pointcloud import read_points
-from .pipeline import PipelineConfig, Progress, features_for, require_two_classes, truth_labels
+from .pipeline import (
+    PipelineConfig,
+    Progress,
+    classify_cloud,
+    drop_absent_classes,
+    features_for,
+    grid_for,
+    require_two_classes,
+    truth_labels,
+)
 from .util import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -83,9 +105,215 @@ def block_split(labels: np.ndarray, valid: np.ndarray, cell_size: float, grid_co
     return chosen[block] & usable
 
 
+class RouteOptions(StrictModel):
+    """Route scores of an evaluation: ``pairs`` seeded start/goal pairs for the vehicle ``vehicle``.
+
+    ``pairs = 0`` turns the route scores off (``routes: null`` in ``metrics.json``).
+    """
+
+    pairs: int = Field(default=100, ge=0)
+    vehicle: str = "ugv"
+    seed: int = 0
+    min_distance_m: float = Field(default=20.0, gt=0)
+    planner: str = "dstar"
+    shown: int = Field(default=6, ge=0)  # routes drawn in routes.png
+
+
+# ------------------------------------------------------------------------------------------- route scores
+def predicted_cost(classes: np.ndarray, class_names: list[str], profile: VehicleProfile, *, cell_size: float,
+                   probabilities: np.ndarray | None = None, dtm: np.ndarray | None = None) -> np.ndarray:
+    """Cost map of the predicted classes (the map a planner would be given), probabilities passed."""
+    return cost_from_classes(classes, class_names, profile, cell_size=cell_size, probabilities=probabilities,
+                             dtm=dtm)
+
+
+def true_cost_maps(truth: np.ndarray, class_names: list[str], profile: VehicleProfile, *, cell_size: float,
+                   dtm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Cost map of the true classes (unlabelled cells at the profile's unknown cost) and the mask of cells
+    whose true class is impassable for the profile."""
+    t = np.asarray(truth).astype(np.int64)
+    cost = cost_from_classes(t, class_names, profile, cell_size=cell_size, dtm=dtm)
+    imp_k = np.isposinf(profile.class_costs(list(class_names)))
+    impassable = (t >= 0) & imp_k[np.clip(t, 0, len(class_names) - 1)]
+    return cost, impassable
+
+
+def check_route_pairs(truth: np.ndarray, class_names: list[str], grid: Grid, routes: RouteOptions,
+                      profile: VehicleProfile, path, dtm: np.ndarray | None = None) -> None:
+    """Fail at once (before any training) when no route pair can be drawn on a file's true map."""
+    from .plan.score import RoutePairsError, draw_pairs
+
+    if routes.pairs == 0:
+        return
+    cost, imp = true_cost_maps(truth, class_names, profile, cell_size=grid.cell_size, dtm=dtm)
+    try:
+        draw_pairs(cost, ~imp, cell_size=grid.cell_size, pairs=1, seed=routes.seed,
+                   min_distance_m=routes.min_distance_m)
+    except RoutePairsError as err:
+        raise RoutePairsError(f"{Path(path).name}: {err}") from None
+
+
+def score_routes(pred: np.ndarray, pred_names: list[str], probs: np.ndarray | None, truth: np.ndarray,
+                 truth_names: list[str], grid: Grid, routes: RouteOptions, profile: VehicleProfile,
+                 dtm: np.ndarray | None = None):
+    """``(routes block of metrics.json, RouteScores, predicted cost, true cost)``; ``(None, ...)`` if off.
+
+    The true cost map is that of the true classes where the truth has a class and the predicted cost
+    elsewhere (cells without labelled points).
+    """
+    from .plan.score import route_scores
+
+    if routes.pairs == 0:
+        return None, None, None, None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the profile's advice (no DTM, no probabilities) was given at the start
+        pc = predicted_cost(pred, pred_names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=dtm)
+        tc, imp = true_cost_maps(truth, truth_names, profile, cell_size=grid.cell_size, dtm=dtm)
+    # cells without truth (no labelled point) keep the predicted cost: they neither add nor hide regret
+    tc = np.where(np.asarray(truth) >= 0, tc, pc)
+    sc = route_scores(pc, tc, imp, cell_size=grid.cell_size, pairs=routes.pairs, seed=routes.seed,
+                      min_distance_m=routes.min_distance_m, planner=routes.planner)
+    block = {"vehicle": profile.name, "pairs_requested": routes.pairs, **sc.to_dict(), "seed": routes.seed}
+    return block, sc, pc, tc
+
+
+def _vehicle(routes: RouteOptions) -> VehicleProfile | None:
+    return load_vehicle(routes.vehicle) if routes.pairs else None
+
+
+# ---------------------------------------------------------------------------------------- training data
+@dataclass
+class LabelledFile:
+    """A labelled file's features and truth, read once for every fold that uses it."""
+
+    path: Path
+    cube: FeatureCube
+    labels: np.ndarray
+    points: int
+    sparse: str  # density, cell and PCA radius, for the advice on sparse surveys
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    def labelled(self) -> np.ndarray:
+        return (self.labels >= 0) & self.cube.valid
+
+
+def load_labelled(path, config: PipelineConfig, classes: ClassList, *, truth: str = "asprs", labels_path=None,
+                  crs=None) -> LabelledFile:
+    """Read a file and compute its feature cube and truth raster."""
+    cloud = read_points(path, crs=crs)
+    cube = features_for(cloud, config.features)
+    labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
+    return LabelledFile(Path(path), cube, labels, len(cloud), _sparse(cloud, cube, config))
+
+
+def training_data(cubes: list[FeatureCube], labels: list[np.ndarray], classes: ClassList, *,
+                  drop_absent: bool = True) -> tuple[list[FeatureCube], list[np.ndarray], list[str], list[str]]:
+    """What training on several files needs: cubes on their common feature names and, with ``drop_absent``
+    (truth from a generic ASPRS mapping), the labels renumbered to the classes that have cells.
+
+    Returns ``(cubes, labels, class names, class colours)``. This is the shared part of
+    :func:`aerialmap.pipeline.train_tool` (which has the same steps inline).
+
+    Raises
+    ------
+    LabelError
+        The files share no feature, or fewer than two classes have labelled cells.
+    """
+    common = [n for n in cubes[0].names if all(n in c.names for c in cubes[1:])]
+    if not common:
+        raise LabelError("the training files share no feature; check them")
+    cubes = [c.select(common) for c in cubes]
+    names, colors = list(classes.names), list(classes.colors)
+    if drop_absent:
+        labels, keep = drop_absent_classes(labels, cubes, len(names))
+        require_two_classes([names[i] for i in keep],
+                            f"train on files that hold other classes too (check that their ASPRS codes match "
+                            f"the class list '{classes.name}'), or give labels with --labels")
+        names, colors = [names[i] for i in keep], [colors[i] for i in keep]
+    return cubes, labels, names, colors
+
+
+def match_classes(model_names: list[str], truth_names: list[str], present: list[str]) -> tuple[list[str], dict]:
+    """Class list to score a model against a truth: the truth's list, then the model's classes it lacks.
+
+    Returns ``(names, report)``; ``report`` lists ``model_only`` (model classes the truth's class list lacks:
+    every cell predicted as one is an error) and ``truth_only`` (classes with labelled cells in this file
+    the model does not know: never predicted).
+
+    Raises
+    ------
+    ModelError
+        When no class of the model is in the truth's class list.
+    """
+    shared = [n for n in model_names if n in truth_names]
+    if not shared:
+        raise ModelError(f"the model's classes ({', '.join(model_names)}) share no name with the truth's class "
+                         f"list ({', '.join(truth_names)}); pass --classes with the class list the model was "
+                         f"trained on")
+    model_only = [n for n in model_names if n not in truth_names]
+    truth_only = [n for n in present if n not in model_names]
+    return list(truth_names) + model_only, {"model_only": model_only, "truth_only": truth_only}
+
+
+def _reindex(pred: np.ndarray, from_names: list[str], to_names: list[str]) -> np.ndarray:
+    lut = np.array([to_names.index(n) for n in from_names] + [-1], dtype=np.int16)
+    p = np.asarray(pred)
+    return lut[np.where(p >= 0, p, len(from_names))]
+
+
+def _score_prediction(lf: LabelledFile, chain, model: CellModel, classes: ClassList, routes: RouteOptions,
+                      profile: VehicleProfile | None) -> tuple[dict, dict]:
+    """Metrics of a model's prediction on every labelled cell of a file (leave-one-out and apply)."""
+    present = [classes.names[i] for i in range(len(classes.names)) if ((lf.labels == i) & lf.cube.valid).any()]
+    names, report = match_classes(model.class_names, classes.names, present)
+    final = _reindex(chain[-1][0], model.class_names, names)
+    first = _reindex(chain[0][0], model.class_names, names)
+    test = lf.labels >= 0
+    if not test.any():
+        raise LabelError(f"{lf.path.name} has no labelled cell to test on; check that its ASPRS codes match "
+                         f"the class list '{classes.name}', or give labels with --labels")
+    m = metrics_dict(lf.labels[test], final[test], names)
+    m["without_context"] = metrics_dict(lf.labels[test], first[test], names)
+    m["model_classes"] = list(model.class_names)
+    m["classes_model_only"] = report["model_only"]
+    m["classes_truth_only"] = report["truth_only"]
+    for n in report["model_only"]:
+        warnings.warn(f"{lf.path.name}: the model's class '{n}' is not in the truth's class list '{classes.name}'; "
+                      f"its cells count as errors", stacklevel=3)
+    for n in report["truth_only"]:
+        warnings.warn(f"{lf.path.name}: class '{n}' has labelled cells but the model does not know it; its "
+                      f"cells count as errors", stacklevel=3)
+    m["test_cells"] = int(test.sum())
+    m["points"] = lf.points
+    m["cells"] = lf.cube.grid.size
+    m["features"] = list(model.feature_names)
+    m["context_iterations"] = model.context_iterations
+    block, sc, pc, tc = (None, None, None, None)
+    if profile is not None:
+        block, sc, pc, tc = score_routes(chain[-1][0], model.class_names, chain[-1][1], lf.labels, classes.names,
+                                         lf.cube.grid, routes, profile, dtm=lf.cube.dtm)
+    m["routes"] = block
+    arrays = {"pred": final, "truth": lf.labels, "train": np.zeros(lf.labels.shape, bool), "grid": lf.cube.grid,
+              "names": names, "colors": list(classes.colors) + [model.class_colors[model.class_names.index(n)]
+                                                               for n in report["model_only"]],
+              "scores": sc, "pred_cost": pc, "true_cost": tc}
+    return m, arrays
+
+
+# ------------------------------------------------------------------------------------- within-tile split
 def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: str = "asprs", labels_path=None,
-                   progress: Progress | None = None) -> tuple[dict, dict]:
-    """Train on blocks of one cloud and test on the rest: ``(metrics, arrays for previews)``."""
+                   progress: Progress | None = None, routes: RouteOptions | None = None,
+                   path=None) -> tuple[dict, dict]:
+    """Train on blocks of one cloud and test on the rest: ``(metrics, arrays for previews)``.
+
+    The route scores (``routes``, default :class:`RouteOptions`) are over the whole map, the training blocks
+    included (about ``train_fraction`` of the cells are in sample).
+    """
+    routes = routes or RouteOptions()
+    profile = _vehicle(routes)
     classes = config.class_list()
     k = len(classes.names)
     t0 = time.perf_counter()
@@ -104,6 +332,8 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
             fix = (f"check that the file's ASPRS codes match the class list '{classes.name}', or give labels "
                    f"with --labels")
         require_two_classes(names_present, fix)
+    if profile is not None:
+        check_route_pairs(labels, classes.names, cube.grid, routes, profile, path or "the file", dtm=cube.dtm)
     # train only on classes present in this file; map them back to the full list afterwards
     remap = np.full(k, -1, dtype=np.int16)
     remap[present] = np.arange(len(present))
@@ -139,9 +369,19 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
     m["features"] = list(model.feature_names)
     m["context_iterations"] = model.context_iterations
     m["preset"] = config.model.preset
-    m["seconds"] = {"features": round(t_feat, 2), "train": round(t_train, 2), "classify": round(t_cls, 2)}
+    t3 = time.perf_counter()
+    block, sc, pc, tc = (None, None, None, None)
+    if profile is not None:
+        if progress:
+            progress(f"routes: {routes.pairs} pairs, vehicle {profile.name}")
+        block, sc, pc, tc = score_routes(chain[-1][0], names_present, chain[-1][1], labels, classes.names,
+                                         cube.grid, routes, profile, dtm=cube.dtm)
+    m["routes"] = block
+    m["seconds"] = {"features": round(t_feat, 2), "train": round(t_train, 2), "classify": round(t_cls, 2),
+                    "routes": round(time.perf_counter() - t3, 2)}
+    m["protocol"] = "within-tile"
     arrays = {"pred": final, "truth": labels, "train": train, "grid": cube.grid, "names": classes.names,
-              "colors": classes.colors}
+              "colors": classes.colors, "scores": sc, "pred_cost": pc, "true_cost": tc}
     return m, arrays
 
 
@@ -152,16 +392,41 @@ def _sparse(cloud, cube, config: PipelineConfig) -> str:
             f"{config.features.pca_radius_m:g} m PCA radius")
 
 
+def _write_outputs(sub: Path, name: str, m: dict, arr: dict, previews: bool, routes: RouteOptions) -> None:
+    """metrics.json and, with ``previews``, confusion.png, classes_vs_truth.png and routes.png."""
+    from .io.preview import class_preview, confusion_preview, routes_preview
+
+    sub.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(sub / "metrics.json", m)
+    if not previews:
+        return
+    confusion_preview(sub / "confusion.png", np.array(m["confusion_percent"], dtype=float), m["classes"],
+                      title=f"{name}: confusion (%), mean class acc {m['mean_class_accuracy']:.1f}")
+    shown = np.where(arr["truth"] >= 0, arr["pred"], -1)
+    class_preview(sub / "classes_vs_truth.png", shown, arr["names"], arr["colors"],
+                  title="predicted (labelled cells)", truth=arr["truth"])
+    sc = arr.get("scores")
+    if sc is not None and sc.routes and routes.shown:
+        picked = sc.routes[:routes.shown]
+        r = m["routes"]
+        reg = "-" if r["median_regret_percent"] is None else f"{r['median_regret_percent']:.1f} %"
+        routes_preview(sub / "routes.png", arr["pred_cost"], arr["true_cost"],
+                       [p.path_rc for p in picked], best_paths=[p.best_rc for p in picked],
+                       intrusions=[p.reachable and p.intrusion_m >= sc.intrusion_m for p in picked],
+                       title=f"{name}: {r['vehicle']}, median regret {reg}, intrusions "
+                             f"{r['obstacle_intrusions']}/{r['planned']} routes")
+
+
 def evaluate_tool(las_paths: list, out_dir, *, config: PipelineConfig | None = None, split: SplitConfig | None = None,
                   truth: str = "asprs", labels_path=None, crs=None, previews: bool = True,
-                  progress: Progress | None = None) -> dict:
+                  progress: Progress | None = None, routes: RouteOptions | None = None) -> dict:
     """Evaluate on each file; writes ``metrics.json`` (one file) or one per file plus ``summary.json``."""
-    from .io.preview import class_preview, confusion_preview
-
     config = config or PipelineConfig()
     split = split or SplitConfig()
+    routes = routes or RouteOptions(seed=split.seed)
     if not las_paths:
         raise InputError("no input files given")
+    _vehicle(routes)  # an unknown vehicle fails before any work
     out = Path(out_dir)  # created with the first file's results, so a failure leaves no empty folder
     results = {}
     for path in las_paths:
@@ -169,27 +434,196 @@ def evaluate_tool(las_paths: list, out_dir, *, config: PipelineConfig | None = N
         if progress:
             progress(f"evaluating {Path(path).name}")
         cloud = read_points(path, crs=crs)
-        m, arr = evaluate_cloud(cloud, config, split, truth=truth, labels_path=labels_path, progress=progress)
+        m, arr = evaluate_cloud(cloud, config, split, truth=truth, labels_path=labels_path, progress=progress,
+                                routes=routes, path=path)
         m["file"] = str(path)
         sub = out if len(las_paths) == 1 else out / name
-        sub.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(sub / "metrics.json", m)
-        if previews:
-            confusion_preview(sub / "confusion.png", np.array(m["confusion_percent"], dtype=float), m["classes"],
-                              title=f"{name}: confusion (%), mean class acc {m['mean_class_accuracy']:.1f}")
-            shown = np.where(arr["truth"] >= 0, arr["pred"], -1)
-            class_preview(sub / "classes_vs_truth.png", shown, arr["names"], arr["colors"],
-                          title="predicted (labelled cells)", truth=arr["truth"])
+        _write_outputs(sub, name, m, arr, previews, routes)
         results[str(path)] = m
     if len(las_paths) == 1:
         return next(iter(results.values()))
     summary = summarise(results)
+    summary["protocol"] = "within-tile"
     write_json_atomic(out / "summary.json", summary)
     return summary
 
 
+# ------------------------------------------------------------------------------------------ leave one out
+def _fold_labels(lf: LabelledFile, split: SplitConfig | None, n_classes: int) -> np.ndarray:
+    """Training labels of a file in a fold: all its labelled cells, or the block split's share."""
+    if split is None:
+        return lf.labels
+    g = lf.cube.grid
+    train = block_split(lf.labels, lf.cube.valid, g.cell_size, g.col0, g.row0, n_classes, split)
+    return np.where(train, lf.labels, -1).astype(lf.labels.dtype)
+
+
+def leave_one_out_tool(las_paths: list, out_dir, *, config: PipelineConfig | None = None,
+                       split: SplitConfig | None = None, truth: str = "asprs", labels_path=None, crs=None,
+                       previews: bool = True, progress: Progress | None = None,
+                       routes: RouteOptions | None = None) -> dict:
+    """For each file, train on all the other files and test on every labelled cell of that one.
+
+    Writes ``OUT/<stem>/metrics.json`` (and previews) per file and ``OUT/summary.json`` with the means.
+    ``split`` (optional) trains on its ``train_fraction`` of each training file's cells, chosen by the
+    block split; without it the training files' labelled cells are all used.
+
+    Raises
+    ------
+    InputError
+        Fewer than two files, or two files with the same name.
+    LabelError
+        A file without labelled cells; fewer than two classes in a fold's training files.
+    """
+    config = config or PipelineConfig()
+    routes = routes or RouteOptions(seed=split.seed if split else 0)
+    paths = [Path(p) for p in las_paths]
+    if len(paths) < 2:
+        raise InputError("--leave-one-out needs at least two labelled files (each is tested on a model trained "
+                         "on the others); give more files, or drop --leave-one-out for the within-tile split")
+    stems = [p.stem for p in paths]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise InputError(f"two input files are both named '{dup[0]}'; the per-file results would overwrite each "
+                         f"other: rename or copy one of them")
+    profile = _vehicle(routes)
+    classes = config.class_list()
+    k = len(classes.names)
+    files: list[LabelledFile] = []
+    for i, p in enumerate(paths):
+        if progress:
+            progress(f"features of {p.name} ({i + 1}/{len(paths)})")
+        lf = load_labelled(p, config, classes, truth=truth, labels_path=labels_path, crs=crs)
+        if not lf.labelled().any():
+            raise LabelError(f"{p.name} has no labelled cell with features to test on (check that its ASPRS "
+                             f"codes match the class list '{classes.name}', or give labels with --labels); "
+                             f"leave it out of --leave-one-out")
+        if profile is not None:
+            check_route_pairs(lf.labels, classes.names, lf.cube.grid, routes, profile, p, dtm=lf.cube.dtm)
+        files.append(lf)
+    out = Path(out_dir)
+    results = {}
+    for i, lf in enumerate(files):
+        others = [f for j, f in enumerate(files) if j != i]
+        t0 = time.perf_counter()
+        cubes, labels, names, colors = training_data(
+            [f.cube for f in others], [_fold_labels(f, split, k) for f in others], classes,
+            drop_absent=labels_path is None)
+        n_train = int(sum(((lab >= 0) & c.valid).sum() for lab, c in zip(labels, cubes)))
+        if progress:
+            progress(f"fold {i + 1}/{len(files)}: testing {lf.path.name}, training on {len(others)} files "
+                     f"({n_train:,} cells)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # absent classes are reported per file below
+            model = train_cell_model(cubes, labels, names, class_colors=colors, config=config.model,
+                                     feature_config=config.features, progress=progress)
+        t_train = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        chain = model.predict_cube(lf.cube, all_iterations=True)
+        t_cls = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        m, arr = _score_prediction(lf, chain, model, classes, routes, profile)
+        m["preset"] = config.model.preset
+        m["train_cells"] = n_train
+        m["trained_on"] = [str(f.path) for f in others]
+        m["train_fraction"] = None if split is None else split.train_fraction
+        m["seconds"] = {"train": round(t_train, 2), "classify": round(t_cls, 2),
+                        "routes": round(time.perf_counter() - t2, 2)}
+        m["protocol"] = "leave-one-out"
+        m["file"] = str(lf.path)
+        _write_outputs(out / lf.name, lf.name, m, arr, previews, routes)
+        if progress:
+            progress(f"fold {i + 1}/{len(files)}: {lf.path.name} mean IoU {m['mean_iou']:.1f} %, mean class "
+                     f"accuracy {m['mean_class_accuracy']:.1f} %")
+        results[str(lf.path)] = m
+    summary = summarise(results)
+    summary["protocol"] = "leave-one-out"
+    summary["train_fraction"] = None if split is None else split.train_fraction
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------- apply
+def apply_tool(las_paths: list, model_path, out_dir, *, config: PipelineConfig | None = None,
+               truth: str = "asprs", labels_path=None, crs=None, previews: bool = True,
+               progress: Progress | None = None, routes: RouteOptions | None = None) -> dict:
+    """Apply a trained model to labelled files (no training) and score every labelled cell.
+
+    The truth comes from ``config``'s class list; the model's classes are matched to it by name
+    (:func:`match_classes`). Writes ``metrics.json`` (one file) or one per file plus ``summary.json``.
+    """
+    config = config or PipelineConfig()
+    routes = routes or RouteOptions()
+    if not las_paths:
+        raise InputError("no input files given")
+    profile = _vehicle(routes)
+    model = CellModel.load(model_path)
+    classes = config.class_list()
+    match_classes(model.class_names, classes.names, [])  # a model that fits no truth class fails before any work
+    out = Path(out_dir)
+    results = {}
+    for path in las_paths:
+        p = Path(path)
+        if progress:
+            progress(f"classifying {p.name} with {Path(model_path).name}")
+        t0 = time.perf_counter()
+        cloud = read_points(p, crs=crs)
+        grid = grid_for(cloud, model.feature_config.cell_size)
+        _, _, cube = classify_cloud(cloud, model, grid=grid)
+        labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
+        chain = model.predict_cube(cube, all_iterations=True)
+        t_cls = time.perf_counter() - t0
+        lf = LabelledFile(p, cube, labels, len(cloud), "")
+        if not (labels >= 0).any():
+            raise LabelError(f"{p.name} has no labelled cell to test on; check that its ASPRS codes match the "
+                             f"class list '{classes.name}' (--classes), or give labels with --labels")
+        if profile is not None:
+            check_route_pairs(labels, classes.names, cube.grid, routes, profile, p, dtm=cube.dtm)
+        t1 = time.perf_counter()
+        m, arr = _score_prediction(lf, chain, model, classes, routes, profile)
+        m["preset"] = None  # a model file keeps its network settings, not the preset's name
+        m["network"] = model.mlp.model_dump(mode="json")
+        m["train_cells"] = 0
+        m["model"] = str(model_path)
+        m["model_train_cells"] = model.info.get("train_cells")
+        m["trained_on"] = model.info.get("trained_on")
+        m["in_sample"] = _in_sample(p, m["trained_on"])
+        if m["in_sample"]:
+            warnings.warn(f"{p.name} is one of the files the model was trained on: its figures are in sample",
+                          stacklevel=2)
+        m["seconds"] = {"features_and_classify": round(t_cls, 2), "routes": round(time.perf_counter() - t1, 2)}
+        m["protocol"] = "apply"
+        m["file"] = str(p)
+        sub = out if len(las_paths) == 1 else out / p.stem
+        _write_outputs(sub, p.stem, m, arr, previews, routes)
+        results[str(p)] = m
+    if len(las_paths) == 1:
+        return next(iter(results.values()))
+    summary = summarise(results)
+    summary["protocol"] = "apply"
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def _in_sample(path: Path, trained_on) -> bool:
+    """Whether a file is one the model was trained on (same resolved path, or same name and size)."""
+    for t in trained_on or []:
+        q = Path(t)
+        try:
+            if q.resolve() == path.resolve() or (q.name == path.name and q.is_file()
+                                                 and q.stat().st_size == path.stat().st_size):
+                return True
+        except OSError:
+            continue
+    return False
+
+
 def summarise(results: dict) -> dict:
-    """Mean figures over files (classes absent from a file are averaged over the files that have them)."""
+    """Mean figures over files (classes absent from a file are averaged over the files that have them).
+
+    ``routes`` holds the means over files of the route figures (``null`` when no file scored routes) and
+    the total pairs, planned routes, unreachable pairs and intrusions.
+    """
     def block(key: str | None):
         ms = [r if key is None else r[key] for r in results.values()]
         per: dict[str, list[float]] = {}
@@ -215,11 +649,41 @@ def summarise(results: dict) -> dict:
     s = {"files": list(results), "per_file": {Path(f).stem: {"mean_class_accuracy": r["mean_class_accuracy"],
                                                              "overall_accuracy": r["overall_accuracy"],
                                                              "kappa": r["kappa"],
+                                                             "mean_iou": r.get("mean_iou"),
                                                              "per_class_accuracy": r["per_class_accuracy"],
                                                              "without_context": r["without_context"][
-                                                                 "mean_class_accuracy"]}
+                                                                 "mean_class_accuracy"],
+                                                             "routes": _route_line(r.get("routes"))}
                                               for f, r in results.items()}}
     s.update(block(None))
     s["without_context"] = block("without_context")
     s["classes"] = next(iter(results.values()))["classes"]
+    s["routes"] = _route_means([r.get("routes") for r in results.values()])
     return s
+
+
+def _route_line(r: dict | None) -> dict | None:
+    if not r:
+        return None
+    return {k: r[k] for k in ("median_regret_percent", "mean_regret_percent", "obstacle_intrusion_percent",
+                              "unreachable_percent")}
+
+
+def _route_means(blocks: list) -> dict | None:
+    """Means over files of the route figures; totals of the counts."""
+    rs = [b for b in blocks if b]
+    if not rs:
+        return None
+
+    def mean(key):
+        v = [b[key] for b in rs if b.get(key) is not None]
+        return round(float(np.mean(v)), 3) if v else None
+
+    out = {"vehicle": rs[0]["vehicle"], "files": len(rs)}
+    for key in ("pairs", "planned", "unreachable", "obstacle_intrusions", "infinite_price"):
+        out[key] = int(sum(b[key] for b in rs))
+    for key in ("median_regret_percent", "mean_regret_percent", "obstacle_intrusion_percent",
+                "unreachable_percent"):
+        out[key] = mean(key)
+    out["averaging"] = "means over files of each file's figure; counts are totals"
+    return out

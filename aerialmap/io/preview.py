@@ -189,3 +189,63 @@ def confusion_preview(path, confusion_percent: np.ndarray, names: list[str], *, 
     ax.set_ylabel("truth")
     ax.set_title(title)
     return save_figure(fig, path)
+
+
+def routes_preview(path, pred_cost: np.ndarray, true_cost: np.ndarray, paths: list, *,
+                   best_paths: list | None = None, intrusions: list | None = None, title: str = "routes") -> Path:
+    """PNG of routes over the predicted cost (left) and the true cost (right), side by side.
+
+    Parameters
+    ----------
+    pred_cost, true_cost : (rows, cols) arrays
+        Cost per metre (impassable black, no data white), drawn on one colour scale.
+    paths : list of (K, 2) int arrays or None
+        Routes planned on the predicted map, as (row, col) cells (None: the predicted map could not connect
+        the pair; only its best route is drawn). Drawn on both panels: magenta, red where the route is an
+        intrusion into truly impassable cells (``intrusions``).
+    best_paths : list of (K, 2) int arrays, optional
+        The best routes on the true map (cyan, dashed, right panel).
+    intrusions : list of bool, optional
+        Which routes are intrusions.
+    """
+    plt = _plt()
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+
+    step = max(1, -(-max(np.shape(true_cost)) // PREVIEW_PIXELS))
+    maps = [thinned(np.asarray(pred_cost, dtype=np.float64)), thinned(np.asarray(true_cost, dtype=np.float64))]
+    finite = [np.where(np.isfinite(m), m, np.nan) for m in maps]
+    vals = np.concatenate([f[np.isfinite(f)] for f in finite]) if any(np.isfinite(f).any() for f in finite) \
+        else np.array([1.0])
+    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
+    rows, cols = maps[1].shape
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.4 * rows / max(cols, 1) + 0.9))
+    intrusions = intrusions or [False] * len(paths)
+    best_paths = best_paths or []
+    im = None
+    for ax, m, f, label in zip(axes, maps, finite, ("predicted cost: routes planned on it",
+                                                     "true cost: the same routes, best (dashed)")):
+        im = ax.imshow(f, cmap=cmap, interpolation="nearest", vmin=0, vmax=float(np.max(vals)))
+        imp = np.isposinf(m)
+        if imp.any():
+            over = np.zeros(m.shape + (4,))
+            over[imp] = (0, 0, 0, 1)
+            ax.imshow(over, interpolation="nearest")
+        for p, bad in zip(paths, intrusions):
+            if p is not None and len(p):
+                q = np.asarray(p) / step
+                ax.plot(q[:, 1], q[:, 0], color="#ff2020" if bad else "#ff2d95", lw=2)
+        ends = [np.asarray(b)[[0, -1]] / step for b in best_paths if b is not None and len(b)]
+        if label.startswith("true"):
+            for b in best_paths:
+                if b is not None and len(b):
+                    q = np.asarray(b) / step
+                    ax.plot(q[:, 1], q[:, 0], color="#20e0ff", lw=1.5, ls="--")
+        for e in ends:
+            ax.scatter(e[:, 1], e[:, 0], c="white", edgecolors="black", s=30, zorder=5)
+        ax.set_title(label, fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    cax = make_axes_locatable(axes[1]).append_axes("right", size=COLORBAR_INCHES, pad=0.1)
+    fig.colorbar(im, cax=cax, label="cost per metre (black: impassable)")
+    fig.suptitle(title + " (red: route through truly impassable cells)", fontsize=11)
+    return save_figure(fig, path)
