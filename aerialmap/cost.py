@@ -1,8 +1,14 @@
 """Cost maps for ground vehicles: classes (or class probabilities) -> cost per metre, by vehicle profile.
 
 A :class:`VehicleProfile` (YAML in ``configs/vehicles/``) gives the cost of every class a vehicle may meet,
-the cost of unknown cells, and what the vehicle cannot do: cells steeper than ``max_slope_deg`` and cells
-closer than ``radius_m`` to an impassable cell are impassable. :func:`cost_from_classes` is a pure function
+the cost of unknown cells, and what the vehicle cannot do: with the geometry layer
+(:mod:`aerialmap.features.terrain`) a cell is impassable whatever its class where returns stand between the
+vehicle's clearance and its height, where the ground steps more than ``max_step_m``, where it is steeper
+than ``max_slope_deg``, or where returns above the vehicle's height hide the ground (a roof; canopy, which
+the laser sees through, stays passable at its class price) (:func:`geometry_impassable`); large areas
+without returns are impassable (``unknown_max_gap_m``); cells closer than ``radius_m`` to an impassable cell
+are impassable. Where class probabilities exist, cells are priced by their expected cost
+(docs/safety.md). :func:`cost_from_classes` is a pure function
 over arrays; :func:`costmap_tool` is the job the CLI, the demo and the batch runner call (reads the class
 raster, writes the cost GeoTIFF and a PNG preview).
 
@@ -15,16 +21,17 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, PrivateAttr, field_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 from scipy import ndimage
 
 from .config import StrictModel, find_named_config, load_yaml
 from .errors import ConfigError, InputError, OutputExistsError, require_file
+from .features.terrain import TerrainLayer, slope_degrees
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +65,11 @@ class VehicleProfile(StrictModel):
     unknown : number, "impassable" or "nodata"
         Cost of unknown (unclassified) cells; ``"nodata"`` leaves them as no data (NaN), which planners treat
         as impassable.
-    expected_cost : bool
+    expected_cost : bool, optional
         Price cells by the expected cost under the class probabilities instead of the most probable class.
+        Unset (the default): expected cost wherever probabilities are given, the most probable class
+        elsewhere; ``true``: the same, with a warning when none are given; ``false``: always the most
+        probable class.
     impassable_probability : float
         With ``expected_cost``: a cell whose total probability of impassable classes exceeds this is
         impassable.
@@ -68,6 +78,30 @@ class VehicleProfile(StrictModel):
         become impassable (inflation by a disk of ``radius_m / cell_size`` cells).
     max_slope_deg : float, optional
         Cells of the ground surface (DTM) steeper than this are impassable.
+    clearance_m, height_m : float
+        Ground clearance and overall height (m): with the geometry layer, returns between the two above
+        the ground (a wall, a fence, a trunk, a parked car) make a cell impassable; returns above
+        ``height_m`` (canopy, a bridge) are passed under unless they hide the ground (a roof).
+    max_step_m : float, optional
+        Highest ground step (m) between neighbouring cells the vehicle climbs (geometry ``step`` band);
+        unset: no step limit.
+    grass_height_m : float
+        Returns between ``clearance_m`` and this height block a cell only where no ground-level return is
+        seen in its 3 x 3 window (a kerb, a rock, a low wall): elsewhere they are grass the vehicle drives
+        through. Above it, returns are obstacles whatever is seen around them.
+    obstacle_min_points : int
+        Returns in the vehicle's band needed in a cell's 3 x 3 window (with one in the cell) to call it an
+        obstacle, so that single noise returns never block.
+    roof_window : int
+        Side (cells, odd) of the window that must hold no ground-level return for returns above the vehicle
+        to count as a roof.
+    roof_deep_share : float
+        ... and in whose 3 x 3 window fewer than this share of the overhead returns' count are "deep"
+        returns (1 m or more below their cell's top; canopy has them, a roof does not).
+    unknown_max_gap_m : float, optional
+        Widest gap of unknown cells (no class: no returns, water, glass) a route may cross, in metres: unknown
+        cells in areas holding a square of ``floor(gap / cell) + 1`` cells are impassable, narrower gaps cost
+        ``unknown``. Unset: every unknown cell costs ``unknown``.
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
@@ -75,10 +109,18 @@ class VehicleProfile(StrictModel):
     classes: dict[str, float | Impassable]
     default: float | Impassable | None = None
     unknown: float | Literal["impassable", "nodata"] = "nodata"
-    expected_cost: bool = False
+    expected_cost: bool | None = None
     impassable_probability: float = Field(default=0.5, ge=0.0, le=1.0)
     radius_m: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
     max_slope_deg: float | None = Field(default=None, gt=0.0, le=90.0)
+    clearance_m: float = Field(default=0.15, ge=0.0, allow_inf_nan=False)
+    height_m: float = Field(default=1.5, gt=0.0, allow_inf_nan=False)
+    max_step_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
+    grass_height_m: float = Field(default=0.5, ge=0.0, allow_inf_nan=False)
+    obstacle_min_points: int = Field(default=3, ge=1)
+    roof_window: int = Field(default=5, ge=1)
+    roof_deep_share: float = Field(default=0.1, ge=0.0, le=1.0)
+    unknown_max_gap_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
 
     _source: str = PrivateAttr(default="<in memory>")
 
@@ -98,6 +140,15 @@ class VehicleProfile(StrictModel):
     @classmethod
     def _unknown_cost(cls, v):
         return v if v == "nodata" else _check_cost(v, "unknown")
+
+    @model_validator(mode="after")
+    def _geometry(self) -> VehicleProfile:
+        if self.height_m <= self.clearance_m:
+            raise ValueError(f"height_m ({self.height_m}) must be above clearance_m ({self.clearance_m}): the "
+                             f"vehicle's height above the ground, then its ground clearance")
+        if self.roof_window % 2 == 0:
+            raise ValueError(f"roof_window must be an odd number of cells, got {self.roof_window}")
+        return self
 
     @property
     def source(self) -> str:
@@ -155,17 +206,6 @@ def load_vehicle(name_or_path: str | Path) -> VehicleProfile:
 
 
 # ---------------------------------------------------------------------------------------------- array stages
-def slope_degrees(dtm: np.ndarray, *, cell_size: float) -> np.ndarray:
-    """Slope of a ground surface in degrees (central differences, one-sided at the edges; NaN propagates)."""
-    z = np.asarray(dtm, dtype=np.float64)
-    if z.ndim != 2:
-        raise InputError(f"DTM must be a 2-D array, got shape {z.shape}")
-    if min(z.shape) < 2:
-        return np.zeros_like(z)
-    gy, gx = np.gradient(z, cell_size)
-    return np.degrees(np.arctan(np.hypot(gx, gy)))
-
-
 def inflate_impassable(cost: np.ndarray, *, radius_cells: float) -> np.ndarray:
     """Mark impassable (``+inf``) every cell whose centre is within ``radius_cells`` of an impassable cell.
 
@@ -215,9 +255,90 @@ def _expected_cost(probabilities: np.ndarray, costs: np.ndarray, unknown: np.nda
     return expected, impassable & ~no_prob & ~unknown, no_prob
 
 
+def _box3(a: np.ndarray) -> np.ndarray:
+    """Sum over the 3 x 3 window of every cell (zeros beyond the raster)."""
+    return _box(a, 3)
+
+
+def _box(a: np.ndarray, k: int) -> np.ndarray:
+    """Sum over the ``k`` x ``k`` window of every cell (zeros beyond the raster), exact for counts."""
+    x = np.asarray(a, dtype=np.float64)
+    if k <= 1:
+        return x.copy()
+    pad = k // 2
+    c = np.pad(x, pad).cumsum(axis=0).cumsum(axis=1)
+    c = np.pad(c, ((1, 0), (1, 0)))
+    r, q = x.shape
+    return c[k:k + r, k:k + q] - c[:r, k:k + q] - c[k:k + r, :q] + c[:r, :q]
+
+
+def geometry_impassable(geometry: TerrainLayer, profile: VehicleProfile, *,
+                        reasons: bool = False) -> np.ndarray | dict[str, np.ndarray]:
+    """Cells the geometry layer alone says the vehicle cannot enter (before inflation by its radius).
+
+    A cell is impassable where any of these holds (docs/safety.md):
+
+    * **obstacle**: the cell holds a return between ``clearance_m`` and ``height_m`` above the ground and
+      its 3 x 3 window holds at least ``obstacle_min_points`` such returns (one noise return never blocks);
+      returns below ``grass_height_m`` count only where the window holds no ground-level return (solid: a
+      kerb, a rock; grass lets the laser reach the ground);
+    * **roof**: returns above ``height_m`` in the cell, no ground-level return in its ``roof_window``
+      window, and fewer deep returns (1 m or more below their cell's top) in its 3 x 3 window than
+      ``roof_deep_share`` times the overhead returns there: a solid surface with nothing seen beneath.
+      Canopy, which the laser sees through, stays passable (priced by its class);
+    * **step**: a ground step to a neighbour above ``max_step_m``;
+    * **slope**: ground steeper than ``max_slope_deg``.
+
+    Parameters
+    ----------
+    geometry : TerrainLayer
+        The geometry layer of the grid.
+    profile : VehicleProfile
+        The vehicle.
+    reasons : bool
+        Return a dict of the four masks (``obstacle``, ``roof``, ``step``, ``slope``) instead of their union.
+    """
+    g = geometry
+    ground = g.ground_count
+    ground3 = _box3(ground)
+    clear, height = profile.clearance_m, profile.height_m
+    soft_top = min(max(profile.grass_height_m, clear), height)
+    soft = g.between(clear, soft_top)  # low returns: obstacles only where solid
+    hard = g.between(soft_top, height)  # higher returns: obstacles wherever they are
+    band = hard + np.where(ground3 < 1, soft, 0.0)
+    obstacle = (band >= 1) & (_box3(band) >= profile.obstacle_min_points)
+    over = g.above(height)
+    overhead = over > 0
+    roof = overhead & (_box(ground, profile.roof_window) < 1) & (
+        _box3(g.deep) < profile.roof_deep_share * _box3(over))
+    step = np.zeros(g.grid.shape, dtype=bool)
+    if profile.max_step_m is not None:
+        with np.errstate(invalid="ignore"):
+            step = g.step > profile.max_step_m
+    slope = np.zeros(g.grid.shape, dtype=bool)
+    if profile.max_slope_deg is not None:
+        with np.errstate(invalid="ignore"):
+            slope = g.slope > profile.max_slope_deg
+    if reasons:
+        return {"obstacle": obstacle, "roof": roof, "step": step, "slope": slope}
+    return obstacle | roof | step | slope
+
+
+def large_unknown(unknown: np.ndarray, *, max_gap_cells: int) -> np.ndarray:
+    """Unknown cells in areas too wide to cross: those covered by a square of ``max_gap_cells + 1`` cells
+    lying wholly in unknown cells (a binary opening); narrower gaps and single cells are left out."""
+    u = np.asarray(unknown, dtype=bool)
+    side = int(max_gap_cells) + 1
+    if side > min(u.shape):
+        return np.zeros_like(u)
+    if not u.any():
+        return u.copy()
+    return ndimage.binary_opening(u, structure=np.ones((side, side), dtype=bool))
+
+
 def cost_from_classes(classes: np.ndarray, class_names: list[str], profile: VehicleProfile, *,
                       cell_size: float, probabilities: np.ndarray | None = None,
-                      dtm: np.ndarray | None = None) -> np.ndarray:
+                      dtm: np.ndarray | None = None, geometry: TerrainLayer | None = None) -> np.ndarray:
     """Cost per metre of every cell for a vehicle.
 
     Parameters
@@ -229,14 +350,19 @@ def cost_from_classes(classes: np.ndarray, class_names: list[str], profile: Vehi
     profile : VehicleProfile
         The vehicle.
     cell_size : float
-        Cell edge in metres (for the slope and the inflation radius).
+        Cell edge in metres (for the slope, the unknown gaps and the inflation radius).
     probabilities : (rows, cols, K) array, optional
-        Class probabilities (K = ``len(class_names)``); used when ``profile.expected_cost`` is set. The
-        expected cost is ``sum_k p_k c_k / sum_k p_k`` over the passable classes; a cell is impassable when
-        the share of probability on impassable classes exceeds ``profile.impassable_probability``. Cells with
-        class ``-1`` or non-finite probabilities get the unknown-cell cost.
+        Class probabilities (K = ``len(class_names)``): cells are priced by their expected cost unless
+        ``profile.expected_cost`` is false. The expected cost is ``sum_k p_k c_k / sum_k p_k`` over the
+        passable classes; a cell is impassable when the share of probability on impassable classes exceeds
+        ``profile.impassable_probability``. Cells with class ``-1`` or non-finite probabilities get the
+        unknown-cell cost.
     dtm : (rows, cols) array, optional
-        Ground elevation in metres at cell centres; needed for ``profile.max_slope_deg``.
+        Ground elevation in metres at cell centres; for ``profile.max_slope_deg`` when no ``geometry``.
+    geometry : TerrainLayer, optional
+        The geometry layer of the same grid: cells it marks impassable for the vehicle
+        (:func:`geometry_impassable`) are impassable whatever their class (its slope band serves the slope
+        limit).
 
     Returns
     -------
@@ -257,22 +383,31 @@ def cost_from_classes(classes: np.ndarray, class_names: list[str], profile: Vehi
     lut = np.append(costs, profile.unknown_cost())  # index -1 -> unknown cost
     cost = lut[c]
 
-    if profile.expected_cost:
-        if probabilities is None:
-            warnings.warn(f"vehicle profile '{profile.name}' asks for expected cost but no class "
-                          f"probabilities were given; pricing the most probable class instead", stacklevel=2)
-        else:
-            p = np.asarray(probabilities)
-            if p.shape != c.shape + (len(class_names),):
-                raise InputError(f"probabilities have shape {p.shape}, expected "
-                                 f"{c.shape + (len(class_names),)} (rows, cols, one per class)")
-            expected, imp, no_prob = _expected_cost(p, costs, unknown, profile.impassable_probability)
-            use = ~unknown & ~no_prob
-            cost = np.where(use, expected, cost)
-            cost[imp] = np.inf
-            cost[no_prob & ~unknown] = profile.unknown_cost()
+    if probabilities is None and profile.expected_cost:
+        warnings.warn(f"vehicle profile '{profile.name}' asks for expected cost but no class "
+                      f"probabilities were given; pricing the most probable class instead", stacklevel=2)
+    if probabilities is not None and profile.expected_cost is not False:
+        p = np.asarray(probabilities)
+        if p.shape != c.shape + (len(class_names),):
+            raise InputError(f"probabilities have shape {p.shape}, expected "
+                             f"{c.shape + (len(class_names),)} (rows, cols, one per class)")
+        expected, imp, no_prob = _expected_cost(p, costs, unknown, profile.impassable_probability)
+        use = ~unknown & ~no_prob
+        cost = np.where(use, expected, cost)
+        cost[imp] = np.inf
+        cost[no_prob & ~unknown] = profile.unknown_cost()
+        unknown = unknown | no_prob
 
-    if profile.max_slope_deg is not None:
+    if profile.unknown_max_gap_m is not None:
+        gap = int(math.floor(profile.unknown_max_gap_m / cell_size + 1e-9))
+        cost[large_unknown(unknown, max_gap_cells=gap)] = np.inf
+
+    if geometry is not None:
+        if geometry.grid.shape != c.shape:
+            raise InputError(f"geometry layer shape {geometry.grid.shape} does not match the class raster "
+                             f"shape {c.shape}; compute it on the class raster's grid")
+        cost[geometry_impassable(geometry, profile)] = np.inf
+    elif profile.max_slope_deg is not None:
         if dtm is None:
             warnings.warn(f"vehicle profile '{profile.name}' limits slope to {profile.max_slope_deg} deg but "
                           f"no ground surface (DTM) was given; the slope limit is not applied", stacklevel=2)
@@ -299,6 +434,8 @@ class CostmapResult:
     impassable_fraction: float
     nodata_fraction: float
     mean_cost: float
+    inputs: dict = field(default_factory=dict)  # role (probabilities, dtm, geometry) -> file used
+    geometry_fraction: float = 0.0  # share of cells the geometry layer alone makes impassable (no inflation)
 
 
 def _same_grid(a, b, what: str, path) -> None:
@@ -314,9 +451,22 @@ def preview_path(out_tif: str | Path) -> Path:
     return Path(out_tif).with_suffix(".png")
 
 
+SIBLINGS = {"probabilities": "probabilities.tif", "dtm": "dtm.tif", "geometry": "geometry.tif"}
+
+
+def sibling_inputs(classes_tif: str | Path, *, probabilities: bool = True, dtm: bool = True,
+                   geometry: bool = True) -> dict[str, Path]:
+    """The rasters ``aerialmap classify`` writes beside a class raster that exist (role -> path)."""
+    d = Path(classes_tif).parent
+    want = {"probabilities": probabilities, "dtm": dtm, "geometry": geometry}
+    return {k: d / name for k, name in SIBLINGS.items() if want[k] and (d / name).is_file()}
+
+
 def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
                  vehicle: str | Path | VehicleProfile = "ugv",
                  probabilities_tif: str | Path | None = None, dtm_tif: str | Path | None = None,
+                 geometry_tif: str | Path | None = None, siblings: bool = True,
+                 use_probabilities: bool = True, use_geometry: bool = True,
                  overwrite: bool = False, preview: bool = True) -> CostmapResult:
     """Read a class raster, price it for a vehicle, write the cost GeoTIFF (and a PNG preview beside it).
 
@@ -331,7 +481,15 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
     probabilities_tif : path, optional
         Multi-band probability raster (one band per class) on the same grid, for expected cost.
     dtm_tif : path, optional
-        Ground elevation raster on the same grid, for the slope limit.
+        Ground elevation raster on the same grid, for the slope limit (when no geometry layer is used).
+    geometry_tif : path, optional
+        Geometry raster (``geometry.tif`` of ``aerialmap classify``) on the same grid: cells it says the
+        vehicle cannot enter are impassable whatever their class.
+    siblings : bool
+        Use ``probabilities.tif``, ``dtm.tif`` and ``geometry.tif`` found beside the class raster for the
+        inputs not given (:func:`sibling_inputs`).
+    use_probabilities, use_geometry : bool
+        False: use no probabilities (price the most probable class) / no geometry layer, given or found.
     overwrite : bool
         Replace existing outputs; without it an existing ``out_tif`` or preview is an error.
     preview : bool
@@ -352,6 +510,12 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
             if p is not None and p.exists():
                 raise OutputExistsError(f"{p} exists; pass --overwrite to replace it or choose another --out")
     classes, grid, names, _meta = read_class_raster(require_file(classes_tif, "class raster"))
+    found = sibling_inputs(classes_tif, probabilities=use_probabilities, geometry=use_geometry) if siblings else {}
+    probabilities_tif = (probabilities_tif or found.get("probabilities")) if use_probabilities else None
+    geometry_tif = (geometry_tif or found.get("geometry")) if use_geometry else None
+    dtm_tif = dtm_tif or found.get("dtm")
+    inputs = {k: Path(v) for k, v in (("probabilities", probabilities_tif), ("dtm", dtm_tif),
+                                      ("geometry", geometry_tif)) if v is not None}
 
     probabilities = None
     if probabilities_tif is not None:
@@ -372,10 +536,20 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
         if zmeta["nodata"] is not None:
             dtm[z == zmeta["nodata"]] = np.nan
 
+    layer = None
+    if geometry_tif is not None:
+        from .io.raster import read_geometry_raster
+
+        bands, ggrid, gnames, edges, _t = read_geometry_raster(require_file(geometry_tif, "geometry raster"))
+        _same_grid(grid, ggrid, "geometry raster", geometry_tif)
+        layer = TerrainLayer(grid, bands, gnames, edges)
+    if layer is not None or profile.max_slope_deg is None:
+        inputs.pop("dtm", None)  # not used: the geometry layer's slope band serves the slope limit
     cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, probabilities=probabilities,
-                             dtm=dtm)
+                             dtm=dtm, geometry=layer)
     tags = {"vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
-            "classes": ",".join(names), "classes_file": Path(classes_tif).name}
+            "classes": ",".join(names), "classes_file": Path(classes_tif).name,
+            **{f"{k}_file": v.name for k, v in inputs.items()}}
     write_cost_raster(out, cost, grid, tags=tags)
     if png is not None:
         from .io.preview import cost_preview
@@ -385,7 +559,10 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
     res = CostmapResult(cost_tif=out, preview_png=png, vehicle=profile.name,
                         impassable_fraction=float(np.isposinf(cost).mean()) if cost.size else 0.0,
                         nodata_fraction=float(np.isnan(cost).mean()) if cost.size else 0.0,
-                        mean_cost=float(cost[finite].mean()) if finite.any() else float("nan"))
+                        mean_cost=float(cost[finite].mean()) if finite.any() else float("nan"),
+                        inputs=inputs,
+                        geometry_fraction=float(geometry_impassable(layer, profile).mean())
+                        if layer is not None and cost.size else 0.0)
     log.info("cost map %s for %s: %.1f%% impassable, %.1f%% no data", out, profile.name,
              100 * res.impassable_fraction, 100 * res.nodata_fraction)
     return res

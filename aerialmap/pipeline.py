@@ -23,6 +23,7 @@ from .classify.labels import labels_from_asprs, labels_from_polygons, labels_fro
 from .config import StrictModel
 from .errors import ConfigError, CRSError, LabelError, ModelError
 from .features.stack import FeatureConfig, FeatureCube, compute_features
+from .features.terrain import TerrainLayer
 from .grid import Grid
 from .io.pointcloud import PointCloud, read_points
 
@@ -220,17 +221,21 @@ def classify_tile(cloud: PointCloud, tile: Grid, model: CellModel, *, halo_m: fl
 
 @dataclass
 class ClassifiedGrid:
-    """Result of classifying a whole cloud strip by strip: classes, probabilities and DTM on ``grid``."""
+    """Result of classifying a whole cloud strip by strip: classes, probabilities, DTM and the geometry
+    layer (:class:`~aerialmap.features.terrain.TerrainLayer`, None when not asked for) on ``grid``;
+    ``probs`` is None for classes taken from the file's own codes."""
 
     grid: Grid
     classes: np.ndarray
-    probs: np.ndarray
+    probs: np.ndarray | None
     dtm: np.ndarray
+    geometry: TerrainLayer | None = None
 
 
 def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
                           max_cells: int = 262_144, progress: Progress | None = None,
-                          timings: Timings | None = None, release: bool = False) -> ClassifiedGrid:
+                          timings: Timings | None = None, release: bool = False,
+                          geometry: bool = True) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -239,7 +244,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     (:func:`~aerialmap.classify.context.projection_weights`); the feature cube itself never exists for the
     whole grid. The context chain finally runs on those projections. The result equals
     :func:`classify_cloud` on the whole grid (tested). With ``release`` the cloud's arrays are dropped once
-    sorted (the caller's cloud is emptied), which saves a copy of the points.
+    sorted (the caller's cloud is emptied), which saves a copy of the points. With ``geometry`` the
+    geometry layer (:func:`aerialmap.features.terrain.terrain_layer`) is computed from the same sorted
+    heights once the coordinates are dropped.
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features._cell_kernels import window_project
@@ -275,7 +282,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     # the ground model (mostly serial) runs in a thread meanwhile the PCA kernel (parallel, without the
     # GIL) works on the same sorted points, so both cores stay busy
     with ThreadPoolExecutor(max_workers=1) as pool:
-        ground = pool.submit(_ground_and_hag, sp.x, sp.y, sp.z, g, fc.ground, "height" in groups)
+        ground = pool.submit(_ground_and_hag, sp.x, sp.y, sp.z, g, fc.ground, geometry or "height" in groups)
         pca = None
         if "pca" in groups:
             pca = np.empty(g.shape + (3,), dtype=np.float32)
@@ -286,6 +293,15 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     if timings:
         t0 = timings.add("ground (rest)", t0)
     sp.x = sp.y = sp.z = None  # done with the coordinates (PCA computed): the cell channels read attributes
+    layer = None
+    if geometry:
+        from .features.terrain import terrain_layer
+
+        layer = terrain_layer(sp.hag, sp.start, dtm, g)
+        if "height" not in groups:
+            sp.hag = None
+        if timings:
+            t0 = timings.add("geometry", t0)
     stages = chain_stages(model)
     width = sum(st.b.size for st in stages)
     # projections in row-strip blocks: small blocks fit the memory the sorted coordinates leave behind
@@ -326,7 +342,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     classes, probs = run_chain_projected(model, pieces, valid, valid & has_points, stages=stages)
     if timings:
         timings.add("classify", t0)
-    return ClassifiedGrid(g, classes, probs, dtm)
+    return ClassifiedGrid(g, classes, probs, dtm, layer)
 
 
 def _ground_and_hag(x, y, z, grid: Grid, config, need_hag: bool):
@@ -338,15 +354,60 @@ def _ground_and_hag(x, y, z, grid: Grid, config, need_hag: bool):
     return dtm, (height_above_ground(x, y, z, dtm, grid, dtype=np.float32) if need_hag else None)
 
 
-def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = False,
-                  progress: Progress | None = None, timings: Timings | None = None) -> dict:
-    """Apply a trained model to one tile: writes classes.tif, dtm.tif and classes.png into ``out_dir``.
+def classes_from_file(x: np.ndarray, y: np.ndarray, classification: np.ndarray | None, grid: Grid,
+                      classes: ClassList, *, window: int = 5, min_valid: int = 3) -> np.ndarray:
+    """Class raster from the points' own ASPRS codes, mapped through the class list (no model).
 
-    ``timings`` collects the seconds of every stage (read, sort, pca, ground, features, classify, write).
+    Each cell takes the majority class of its points whose code the class list maps
+    (:func:`~aerialmap.classify.labels.labels_from_asprs`); a cell with none takes the majority class of
+    the labelled cells of its ``window`` x ``window`` window when at least ``min_valid`` of them are
+    labelled (as a model classifies cells from their window), else stays unknown (-1).
     """
+    labels = labels_from_asprs(x, y, classification, grid, classes).astype(np.int16)
+    k = len(classes.names)
+    empty = labels < 0
+    if not empty.any() or empty.all():
+        return labels
+    from scipy import ndimage
+
+    votes = np.empty((k,) + labels.shape, dtype=np.float32)
+    for i in range(k):
+        votes[i] = ndimage.uniform_filter((labels == i).astype(np.float32), size=window, mode="constant")
+    n_lab = votes.sum(axis=0) * window * window
+    fill = empty & (n_lab >= min_valid - 1e-3)
+    labels[fill] = np.argmax(votes[:, fill], axis=0).astype(np.int16)
+    return labels
+
+
+def read_geometry(path) -> TerrainLayer:
+    """The geometry layer of a ``geometry.tif`` written by :func:`classify_tool` (or a batch tile)."""
+    from .io.raster import read_geometry_raster
+
+    bands, grid, names, edges, _tags = read_geometry_raster(path)
+    return TerrainLayer(grid, bands, names, edges)
+
+
+def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = True,
+                  geometry: bool = True, classes_from_file: bool = False, class_list: str = "asprs",
+                  cell_size: float = 0.3, progress: Progress | None = None, timings: Timings | None = None) -> dict:
+    """Classify one tile: writes classes.tif, dtm.tif, geometry.tif, probabilities.tif and classes.png.
+
+    With a model (``model_path``) the cells are classified by it; with ``classes_from_file`` (and no model)
+    the class raster comes from the points' own ASPRS codes through ``class_list``
+    (:func:`classes_from_file`; no probabilities then), on a grid of ``cell_size``. ``geometry`` writes the
+    geometry layer (:mod:`aerialmap.features.terrain`), ``probabilities`` the class probabilities (one band
+    per class; what ``aerialmap costmap`` prices by expected cost). ``timings`` collects the seconds of
+    every stage (read, sort, pca, ground, geometry, features, classify, write).
+    """
+    if classes_from_file and model_path is not None:
+        raise ConfigError("give either a model (--model) or --classes-from-file, not both")
+    if not classes_from_file and model_path is None:
+        raise ConfigError("give a model (--model FILE, from aerialmap train) or --classes-from-file to use the "
+                          "points' own ASPRS classes")
     t0 = time.perf_counter()
-    model = CellModel.load(model_path)
-    cloud = read_points(las_path, crs=crs, classification=False, warn_missing_crs=False)
+    model = CellModel.load(model_path) if model_path is not None else None
+    cls_list = load_class_list(class_list) if classes_from_file else None
+    cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)
     if cloud.crs is None:
         raise CRSError(f"{las_path} has no CRS in its header; pass --crs EPSG:XXXX (the CRS the survey was "
                        f"delivered in) so that the rasters are georeferenced")
@@ -354,33 +415,66 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     if progress:
         progress(f"read {n_points:,} points")
     if timings:
-        timings.add("read", t0)
-    res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings)
+        t0 = timings.add("read", t0)
+    if model is not None:
+        res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
+                                    geometry=geometry)
+        names, colors = model.class_names, model.class_colors
+        source_tags = {"source": str(las_path), "model": str(model_path)}
+    else:
+        res = _classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
+        names, colors = cls_list.names, cls_list.colors
+        source_tags = {"source": str(las_path), "classes_from": f"file (ASPRS codes, class list '{class_list}')"}
+        probabilities = False
     del cloud
     t0 = time.perf_counter()
     from .io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
-    from .io.raster import write_class_raster, write_raster
+    from .io.raster import write_class_raster, write_geometry_raster, write_raster
 
     classes = res.classes
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    written = {}
     # the DTM is written in a thread meanwhile (GDAL works without the GIL; building a file's overviews
     # and copying it into the cloud-optimised layout run on one core each)
     with ThreadPoolExecutor(max_workers=1) as pool:
         dtm_done = pool.submit(write_raster, out / "dtm.tif", res.dtm.astype(np.float32), res.grid, nodata=None,
                                resampling="average", description="ground elevation")
-        write_class_raster(out / "classes.tif", classes, res.grid, model.class_names, model.class_colors,
-                           tags={"source": str(las_path), "model": str(model_path)})
+        write_class_raster(out / "classes.tif", classes, res.grid, names, colors, tags=source_tags)
+        if res.geometry is not None:
+            written["geometry"] = str(write_geometry_raster(out / "geometry.tif", res.geometry,
+                                                            tags={"source": str(las_path)}))
+            res.geometry = None
         if probabilities:
             from .io.raster import write_probability_raster
 
-            write_probability_raster(out / "probabilities.tif", res.probs, res.grid, model.class_names)
+            written["probabilities"] = str(write_probability_raster(out / "probabilities.tif", res.probs,
+                                                                    res.grid, names))
         if preview:
-            class_preview(out / "classes.png", classes, model.class_names, model.class_colors,
-                          title=f"classes: {Path(las_path).name}")
+            class_preview(out / "classes.png", classes, names, colors, title=f"classes: {Path(las_path).name}")
         dtm_done.result()
     if timings:
         timings.add("write", t0)
-    counts = {n: int((classes == i).sum()) for i, n in enumerate(model.class_names)}
-    return {"classes": str(out / "classes.tif"), "points": n_points, "cells": res.grid.size,
-            "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
+    counts = {n: int((classes == i).sum()) for i, n in enumerate(names)}
+    return {"classes": str(out / "classes.tif"), "dtm": str(out / "dtm.tif"), **written, "points": n_points,
+            "cells": res.grid.size, "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
+
+
+def _classes_from_file_grid(cloud: PointCloud, classes: ClassList, cell_size: float, *, geometry: bool,
+                            timings: Timings | None) -> ClassifiedGrid:
+    """Classes from the file's codes, the DTM and the geometry layer of a cloud on its own grid."""
+    from .features.ground import ground_surface
+    from .features.terrain import terrain_from_points
+
+    t0 = time.perf_counter()
+    g = grid_for(cloud, cell_size)
+    cls = classes_from_file(cloud.x, cloud.y, cloud.classification, g, classes)
+    if timings:
+        t0 = timings.add("classes", t0)
+    dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, FeatureConfig(cell_size=cell_size).ground)
+    if timings:
+        t0 = timings.add("ground", t0)
+    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, dtm, g) if geometry else None
+    if timings:
+        timings.add("geometry", t0)
+    return ClassifiedGrid(g, cls, None, dtm, layer)

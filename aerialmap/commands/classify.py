@@ -1,4 +1,4 @@
-"""``aerialmap classify``: apply a trained model to tiles."""
+"""``aerialmap classify``: apply a trained model to tiles, or take the classes the files already hold."""
 
 from __future__ import annotations
 
@@ -11,30 +11,48 @@ from ._common import progress_printer
 
 def classify(
     las: list[Path] = typer.Argument(..., help="LAS/LAZ tiles to classify."),
-    model: Path = typer.Option(..., "--model", "-m", help="Model file written by 'aerialmap train'."),
+    model: Path | None = typer.Option(None, "--model", "-m", help="Model file written by 'aerialmap train'."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    classes_from_file: bool = typer.Option(False, "--classes-from-file", help="No model: the class raster from "
+                                           "the points' own ASPRS classes (LiDAR HD, 3DEP, AHN ...) mapped "
+                                           "through --classes."),
+    classes: str = typer.Option("asprs", "--classes", help="Class list mapping ASPRS codes to classes, with "
+                                "--classes-from-file: a shipped name (asprs, default) or a YAML file."),
     crs: str = typer.Option(None, "--crs", help="CRS of the tiles if their headers have none."),
-    probabilities: bool = typer.Option(False, "--probabilities", help="Also write probabilities.tif (one band "
-                                                                       "per class) for expected-cost maps."),
+    probabilities: bool = typer.Option(True, "--probabilities/--no-probabilities", help="Write "
+                                       "probabilities.tif (one band per class), for expected-cost maps."),
+    geometry: bool = typer.Option(True, "--geometry/--no-geometry", help="Write geometry.tif (obstacles, "
+                                  "steps, slope, roofs) for the cost maps."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Classify tiles: OUT/classes.tif, dtm.tif, classes.png (one tile); for many tiles the same per tile
-    in OUT/<tile>/ and as mosaics in OUT (with halos: no seams).
+    """Classify tiles: OUT/classes.tif, dtm.tif, geometry.tif, probabilities.tif, classes.png (one tile); for
+    many tiles the same per tile in OUT/<tile>/ and as mosaics in OUT (with halos: no seams).
     """
+    from ..errors import ConfigError
     from ..pipeline import classify_tool
 
+    if model is not None and classes_from_file:
+        raise ConfigError("give either --model or --classes-from-file, not both")
+    if model is None and not classes_from_file:
+        raise ConfigError("give --model FILE (from aerialmap train), or --classes-from-file to use the points' "
+                          "own ASPRS classes")
     with progress_printer(quiet) as show:
         if len(las) == 1:
             show(f"classifying {las[0].name}")
-            r = classify_tool(las[0], model, out, crs=crs, probabilities=probabilities, progress=show)
+            r = classify_tool(las[0], model, out, crs=crs, probabilities=probabilities, geometry=geometry,
+                              classes_from_file=classes_from_file, class_list=classes, progress=show)
             typer.echo(f"wrote {r['classes']}: {r['points']} points, {r['cells']} cells, "
                        f"{r['unclassified_cells']} unclassified")
+            for key in ("geometry", "probabilities"):
+                if r.get(key):
+                    typer.echo(f"wrote {r[key]}")
             return
         from ..batch.runner import classify_tiles_tool
 
-        r = classify_tiles_tool(list(las), model, out, crs=crs, probabilities=probabilities, progress=show)
+        r = classify_tiles_tool(list(las), model, out, crs=crs, probabilities=probabilities, geometry=geometry,
+                                classes_from_file=classes_from_file, class_list=classes, progress=show)
         typer.echo(f"wrote {r['mosaic']}: {r['tiles']} tiles")
-        for key in ("dtm", "probabilities", "preview"):
+        for key in ("dtm", "geometry", "probabilities", "preview"):
             if r.get(key):
                 typer.echo(f"wrote {r[key]}")
 

@@ -4,6 +4,8 @@ On-disk conventions (documented in docs/formats.md):
 
 * class rasters: uint8, one band, ``CLASS_NODATA`` (255) for unknown cells, a colour table, the class names
   in the dataset tags (``classes`` = comma-separated names in code order, and ``class_<code>`` = name);
+* geometry rasters: float32, one band per geometry band (named), NaN nodata, tags ``layer``, ``bands``,
+  ``edges_m`` (:func:`write_geometry_raster`);
 * cost rasters: float32, one band, ``COST_NODATA`` (-9999) for cells with no data, ``COST_IMPASSABLE_ON_DISK``
   (-1) for impassable cells (``+inf`` in memory); tags ``impassable_value`` and ``vehicle``.
 """
@@ -251,3 +253,54 @@ def read_probability_raster(path) -> tuple[np.ndarray, Grid, list[str]]:
     if nd is not None and not np.isnan(nd):
         data[data == nd] = np.nan
     return np.moveaxis(data, 0, -1), grid, names
+
+
+GEOMETRY_LAYER_TAG = "geometry"
+
+
+def write_geometry_raster(path, layer, *, tags: dict | None = None) -> Path:
+    """Write a geometry layer (:class:`aerialmap.features.terrain.TerrainLayer`) as a float32 GeoTIFF.
+
+    One band per layer band, in order, each described by its name (``count``, ``above_0.1``, ...,
+    ``top``, ``deep``, ``step``, ``slope``, ``roughness``); tags ``layer=geometry``, ``bands`` (the names,
+    comma-separated) and ``edges_m`` (the height edges, JSON); NaN is the nodata value (``top`` of empty
+    cells). ``layer`` is any object with ``grid``, ``bands`` (rows, cols, B), ``names`` and ``edges_m``.
+    """
+    bands = np.asarray(layer.bands, dtype=np.float32)
+    names = list(layer.names)
+    if bands.ndim != 3 or bands.shape[-1] != len(names):
+        raise InputError(f"geometry bands must be (rows, cols, {len(names)}), got shape {bands.shape}")
+    t = {"layer": GEOMETRY_LAYER_TAG, "bands": ",".join(names), "edges_m": [float(e) for e in layer.edges_m],
+         "units": "counts of returns; top, step, roughness in m; slope in degrees"}
+    if tags:
+        t.update(tags)
+    return write_raster(path, np.ascontiguousarray(np.moveaxis(bands, -1, 0)), layer.grid, nodata=float("nan"),
+                        tags=t, resampling="average", description=names)
+
+
+def read_geometry_raster(path) -> tuple[np.ndarray, Grid, list[str], tuple[float, ...], dict]:
+    """Read a geometry raster: ``(bands (rows, cols, B) float32, grid, names, edges_m, tags)``.
+
+    ``aerialmap.features.terrain.TerrainLayer(grid, bands, names, edges_m)`` rebuilds the layer.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise MissingPathError(f"raster not found: {p} (check the path)")
+    try:
+        with rasterio.open(p) as src:
+            tags = src.tags()
+            data = src.read()
+            crs = src.crs.to_wkt() if src.crs else None
+            grid = Grid.from_transform(src.transform, (src.height, src.width), crs)
+    except RasterioIOError as err:
+        raise InputError(f"cannot read raster {p}: {err}; is it a GeoTIFF?") from None
+    if tags.get("layer") != GEOMETRY_LAYER_TAG or "edges_m" not in tags or "bands" not in tags:
+        raise InputError(f"{p} is not a geometry raster written by aerialmap classify (no 'layer=geometry', "
+                         f"'bands' and 'edges_m' tags); write it again with aerialmap classify")
+    names = tags["bands"].split(",")
+    if len(names) != data.shape[0]:
+        raise InputError(f"{p} has {data.shape[0]} bands but its 'bands' tag names {len(names)}; the file is "
+                         f"damaged: write it again with aerialmap classify")
+    edges = tuple(float(e) for e in json.loads(tags["edges_m"]))
+    bands = np.ascontiguousarray(np.moveaxis(data.astype(np.float32, copy=False), 0, -1))
+    return bands, grid, names, edges, tags

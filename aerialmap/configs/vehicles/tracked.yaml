@@ -15,3 +15,8 @@ expected_cost: true
 impassable_probability: 0.5
 radius_m: 1.0
 max_slope_deg: 35
+# body: 0.4 m clearance, 2.5 m tall; climbs 0.5 m steps; no-return gaps up to 2 m
+clearance_m: 0.4
+height_m: 2.5
+max_step_m: 0.5
+unknown_max_gap_m: 2.0
