@@ -205,7 +205,10 @@ def load_labelled(path, config: PipelineConfig, classes: ClassList, *, truth: st
     """Read a file and compute its feature cube and truth raster."""
     cloud = read_points(path, crs=crs)
     cube = features_for(cloud, config.features)
-    labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
+    try:
+        labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
+    except LabelError as err:  # name the file among several
+        raise LabelError(f"{Path(path).name}: {err}") from None
     return LabelledFile(Path(path), cube, labels, len(cloud), _sparse(cloud, cube, config))
 
 
