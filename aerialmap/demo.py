@@ -1,6 +1,7 @@
 """The demo: the whole aerial job on the embedded synthetic survey.
 
-survey.laz -> features -> model trained on a labelled ~10 % box -> classes.tif -> cost.tif -> path.geojson,
+survey.laz -> features -> model trained on a labelled ~10 % box -> classes.tif -> cost.tif (with the geometry
+layer of the same points) -> path.geojson,
 with metrics.json (accuracy on every labelled cell outside the training box) and PNG previews.
 """
 
@@ -88,7 +89,14 @@ def demo_tool(out_dir, *, seed: int = 0, size_m: float = 120.0, vehicle: str = "
     write_class_raster(out / "classes.tif", classes, grid, names, colors, tags={"source": "aerialmap demo"})
     show("cost map and route")
     profile = load_vehicle(vehicle)
-    cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=cube.dtm)
+    from .features.terrain import terrain_from_points
+
+    # the geometry layer of the same points and DTM: walls, steps, slopes and roofs block whatever the class
+    geometry = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid)
+    # the most probable class is priced: the demo's probabilities come from a model scored on its own survey
+    # and are not calibrated; expected cost lengthened its route by 0.3 m and raised its cost on the true
+    # classes by 0.6 % (measured at issue 16)
+    cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, dtm=cube.dtm, geometry=geometry)
     write_cost_raster(out / "cost.tif", cost, grid, tags={"vehicle": profile.name})
     wps = pick_waypoints(classes, cost, grid, road=names.index("road"))
     route = plan_route(cost, grid, wps, planner=planner)

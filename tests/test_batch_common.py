@@ -84,7 +84,7 @@ def tile_against_merged(pts: PointCloud, tile, work, model, cube, grid):
     from aerialmap.features.stack import compute_features
 
     tcube = compute_features(pts, work, model.feature_config, groups=model.groups).crop(tile)
-    c, p, dtm = classify_on_grid(pts, tile, work, model)
+    c, p, dtm, _geometry = classify_on_grid(pts, tile, work, model)
     assert len(pts) == 0 and np.array_equal(~np.isnan(p[..., 0]), c >= 0)
     rs, cs = tile.window_in(grid)
     np.testing.assert_allclose(dtm, cube.dtm[rs, cs], atol=1e-9, rtol=0)

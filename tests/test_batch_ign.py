@@ -16,7 +16,8 @@ from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_g
 from aerialmap.classify.context import CellModel, ModelConfig
 from aerialmap.classify.mlp import MLPConfig
 from aerialmap.io.pointcloud import read_points
-from aerialmap.io.raster import read_class_raster
+from aerialmap.features.terrain import terrain_from_points
+from aerialmap.io.raster import read_class_raster, read_geometry_raster
 from aerialmap.pipeline import PipelineConfig, classify_cloud, grid_for, model_halo_m, train_tool
 
 # default features (SMRF ground, PCA, 5x5 windows); a tiny network: the test is about tiling, not accuracy
@@ -51,6 +52,7 @@ def ign(tmp_path_factory):
     merged = read_points(merge_las(paths, d / "merged.laz"))
     grid = grid_for(merged, model.feature_config.cell_size)
     classes, probs, cube = classify_cloud(merged, model, grid=grid)
+    cube.merged_geometry = terrain_from_points(merged.x, merged.y, merged.z, cube.dtm, grid)
     return paths, d, model, grid, classes, cube
 
 
@@ -65,6 +67,16 @@ def test_ign_mosaic_equals_merged_file_run(ign):
     # the first tile's points stop 8 m short of its east edge: its lattice footprint still owns those cells
     first = read_class_raster(d / "out" / paths[0].stem / "classes.tif")[1]
     assert first.xmax == pytest.approx(770550.0, abs=0.3)
+    # the geometry mosaic equals the geometry layer of the merged run (counts exact; DTM bands within mm)
+    bands, ggrid, names, _edges, _tags = read_geometry_raster(r["geometry"])
+    ref = cube.merged_geometry
+    assert names == ref.names and ggrid.shape == grid.shape
+    counts = [i for i, n in enumerate(names) if n == "count" or n.startswith("above_") or n == "deep"]
+    same = float((bands[..., counts] == ref.bands[..., counts]).all(axis=2).mean())
+    assert same >= 0.999, f"only {same:.4%} of cells have the merged run's counts"
+    step = names.index("step")
+    close = float((np.abs(bands[..., step] - ref.bands[..., step]) <= 0.005).mean())
+    assert close >= 0.999
 
 
 def test_ign_tile_features_equal_merged_features(ign):

@@ -128,3 +128,65 @@ def test_polygon_labels_train_a_model(survey_files, tmp_path):
          "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [2, 0], [2, 1], [0, 1], [0, 0]]]}}]}))
     lab = labels_from_polygons(p, g, ["a", "b"])
     assert lab.tolist() == [[-1, -1, -1], [-1, -1, -1], [1, 1, -1]]
+
+
+def test_classify_writes_geometry_and_costmap_uses_the_rasters_beside(survey_files, trained, tmp_path, capsys):
+    from aerialmap.io.raster import read_cost_raster, read_geometry_raster
+
+    d, las, _ = survey_files
+    out = tmp_path / "cls"
+    assert main(["classify", str(las), "--model", str(trained), "--out", str(out), "-q"]) == 0
+    assert (out / "geometry.tif").is_file() and (out / "probabilities.tif").is_file()
+    bands, g, names, edges, tags = read_geometry_raster(out / "geometry.tif")
+    assert names[0] == "count" and "step" in names and edges[0] == 0.1 and bands.shape[:2] == g.shape
+    capsys.readouterr()
+    assert main(["costmap", str(out / "classes.tif"), "--vehicle", "ugv", "--out", str(tmp_path / "c.tif")]) == 0
+    said = capsys.readouterr().out
+    assert "geometry.tif" in said and "probabilities.tif" in said
+    cost, _, meta = read_cost_raster(tmp_path / "c.tif")
+    assert meta["tags"]["geometry_file"] == "geometry.tif" and meta["tags"]["impassable_value"] == "-1.0"
+    assert main(["costmap", str(out / "classes.tif"), "--vehicle", "ugv", "--out", str(tmp_path / "n.tif"),
+                 "--no-geometry", "--no-probabilities"]) == 0
+    said = capsys.readouterr().out
+    assert "geometry.tif" not in said and "probabilities.tif" not in said and "dtm.tif" in said
+    plain, _, meta = read_cost_raster(tmp_path / "n.tif")
+    assert "geometry_file" not in meta["tags"]
+    # on the same (most probable) classes the geometry only adds impassable cells (walls, roofs)
+    assert main(["costmap", str(out / "classes.tif"), "--vehicle", "ugv", "--out", str(tmp_path / "g.tif"),
+                 "--no-probabilities"]) == 0
+    capsys.readouterr()
+    geo, _, _ = read_cost_raster(tmp_path / "g.tif")
+    assert (np.isinf(geo) >= np.isinf(plain)).all() and np.isinf(geo).sum() > np.isinf(plain).sum()
+    assert np.isfinite(cost).any()
+    # explicit files still work, and the model with --classes-from-file is a one-line error
+    assert main(["costmap", str(out / "classes.tif"), "--out", str(tmp_path / "e.tif"), "--no-geometry",
+                 "--probabilities", str(out / "probabilities.tif"), "--dtm", str(out / "dtm.tif")]) == 0
+    capsys.readouterr()
+    assert main(["classify", str(las), "--model", str(trained), "--classes-from-file", "--out",
+                 str(tmp_path / "x"), "-q"]) == 2
+    e = _err(capsys)
+    assert len(e) == 1 and "not both" in e[0]
+
+
+def test_classes_from_file_on_a_lidar_hd_tile(tmp_path, capsys):
+    from conftest import shared
+
+    from aerialmap.cost import geometry_impassable, load_vehicle
+    from aerialmap.io.raster import read_class_raster
+    from aerialmap.pipeline import read_geometry
+
+    tile = shared("lidar", "ign_tiles", "test_data_77055_627755_LA93_IGN69.laz")
+    out = tmp_path / "hd"
+    assert main(["classify", str(tile), "--classes-from-file", "--out", str(out), "-q"]) == 0
+    classes, grid, names, meta = read_class_raster(out / "classes.tif")
+    assert names == ["ground", "low_vegetation", "tree", "building", "water"]
+    assert "file" in meta["tags"]["classes_from"]
+    assert not (out / "probabilities.tif").exists() and (out / "geometry.tif").is_file()
+    assert (classes == 3).mean() > 0.05 and (classes >= 0).mean() > 0.95
+    layer = read_geometry(out / "geometry.tif")
+    blocked = geometry_impassable(layer, load_vehicle("ugv"))
+    assert blocked[classes == 3].mean() > 0.4  # roofs, without their class (measured: 0.58 on the six tiles)
+    assert blocked[classes == 0].mean() < 0.05  # ground cells (0.027; mostly cars and street furniture)
+    capsys.readouterr()
+    assert main(["costmap", str(out / "classes.tif"), "--out", str(out / "cost.tif")]) == 0
+    assert "geometry.tif" in capsys.readouterr().out

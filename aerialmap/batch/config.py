@@ -72,6 +72,9 @@ class OutputSpec(StrictModel):
         Also write per-tile class probability rasters.
     dtm : bool
         Also write per-tile ground elevation rasters (and their mosaic).
+    geometry : bool
+        Also write per-tile geometry rasters (``geometry.tif``: obstacles, steps, slope, roofs) and their
+        mosaic; the cost rasters use the geometry layer either way.
     write_las : bool
         Write every tile back as LAZ (``las/<tile>.laz``) with classification from its cell's class.
     las_keep_codes : list of int
@@ -83,6 +86,7 @@ class OutputSpec(StrictModel):
     dir: Path
     probabilities: bool = False
     dtm: bool = False
+    geometry: bool = True
     write_las: bool = False
     las_keep_codes: tuple[int, ...] = (7, 18)
     unknown_code: int = Field(default=1, ge=0, le=255)

@@ -207,14 +207,19 @@ def execute(tasks: list[TileTask], *, scheduler: str = "local", workers: int | N
 
 # ---------------------------------------------------------------------------------------------- planning
 def cost_pad_cells(vehicle, cell_size: float) -> int:
-    """Cells around a tile the cost stage reads: the inflation radius plus one for the slope gradient."""
+    """Cells around a tile the cost stage reads: the inflation radius plus the widest window of the
+    geometry policy (the roof window, the 3 x 3 obstacle window, the slope gradient) and the square of the
+    unknown-area opening (twice its side: erosion then dilation)."""
     if vehicle is None:
         return 0
-    return int(math.ceil(vehicle.radius_m / cell_size)) + 1
+    reach = max(1, vehicle.roof_window // 2)
+    if vehicle.unknown_max_gap_m is not None:
+        reach += 2 * (int(math.floor(vehicle.unknown_max_gap_m / cell_size + 1e-9)) + 1)
+    return int(math.ceil(vehicle.radius_m / cell_size)) + reach + 1
 
 
 def make_tasks(index: TileIndex, model_path: Path, out_root: Path, *, tile_dir: Callable[[str], Path],
-               vehicle=None, probabilities: bool = False, dtm: bool = False,
+               vehicle=None, probabilities: bool = False, dtm: bool = False, geometry: bool = False,
                las: Callable[[str], LasSpec] | None = None) -> list[TileTask]:
     """One task per usable tile of the index, with its grids, neighbours and resume key."""
     from ..classify.context import CellModel
@@ -234,7 +239,7 @@ def make_tasks(index: TileIndex, model_path: Path, out_root: Path, *, tile_dir: 
         task = TileTask(tile=t, neighbours=neigh, crs=index.crs, tile_grid=tg.to_dict(),
                         work_grid=wg.to_dict(), survey_grid=survey.to_dict(), cost_pad=cpad,
                         model_path=str(model_path), model_hash=digest, out_dir=str(tile_dir(t.name)),
-                        vehicle=vehicle, probabilities=probabilities, dtm=dtm,
+                        vehicle=vehicle, probabilities=probabilities, dtm=dtm, geometry=geometry,
                         las=las(t.name) if las else None)
         tasks.append(replace(task, key=task_key(task)))
     return tasks
@@ -279,8 +284,9 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
 MOSAIC_FORMAT = 2
 
 
-def mosaic_kinds(*, cost: bool, probabilities: bool, dtm: bool) -> dict[str, str]:
-    """The mosaics of a batch and their overview resampling: classes, then cost, probabilities, DTM."""
+def mosaic_kinds(*, cost: bool, probabilities: bool, dtm: bool, geometry: bool = False) -> dict[str, str]:
+    """The mosaics of a batch and their overview resampling: classes, then cost, probabilities, DTM,
+    geometry."""
     kinds = {"classes": "nearest"}
     if cost:
         kinds["cost"] = "nearest"
@@ -288,6 +294,8 @@ def mosaic_kinds(*, cost: bool, probabilities: bool, dtm: bool) -> dict[str, str
         kinds["probabilities"] = "average"
     if dtm:
         kinds["dtm"] = "average"
+    if geometry:
+        kinds["geometry"] = "average"
     return kinds
 
 
@@ -543,14 +551,14 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
                                unknown_code=o.unknown_code, keep_codes=tuple(o.las_keep_codes))
         tasks = make_tasks(index, model_path, out_dir, tile_dir=lambda n: out_dir / "tiles" / n,
                            vehicle=vehicle, probabilities=cfg.output.probabilities, dtm=cfg.output.dtm,
-                           las=las)
+                           geometry=cfg.output.geometry, las=las)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=cfg.run.memory_limit, tile_function=tile_function)
         prog.stage("mosaics")
         t0 = time.perf_counter()
         kinds = mosaic_kinds(cost=vehicle is not None, probabilities=cfg.output.probabilities,
-                             dtm=cfg.output.dtm)
+                             dtm=cfg.output.dtm, geometry=cfg.output.geometry)
         try:
             report.outputs.update(build_mosaics(tasks, records, out_dir, kinds))
         except AerialmapError as err:
@@ -569,6 +577,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
 
 
 def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, probabilities: bool = False,
+                        geometry: bool = True, classes_from_file: bool = False, class_list: str = "asprs",
                         preview: bool = True, progress=None, scheduler: str | None = None,
                         workers: int | None = None, force: bool = False, raise_on_failure: bool = True) -> dict:
     """Apply a trained model to many tiles with halos: per tile and as mosaics, the products of one tile.
@@ -591,6 +600,10 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
         CRS of the tiles when their headers have none (or a wrong one).
     probabilities : bool
         Also write the class probabilities (one band per class), per tile and as a mosaic.
+    geometry : bool
+        Also write the geometry layer (``geometry.tif``), per tile and as a mosaic.
+    classes_from_file, class_list :
+        Not supported for many tiles yet (one tile at a time: :func:`aerialmap.pipeline.classify_tool`).
     preview : bool
         Write ``classes.png``, a preview of the class mosaic.
     progress : callable(str) or JobProgress, optional
@@ -611,6 +624,11 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     """
     from ..classify.context import CellModel
 
+    if classes_from_file:
+        raise ConfigError("--classes-from-file takes one tile at a time for now: run aerialmap classify once per "
+                          "tile")
+    if model_path is None:
+        raise ConfigError("give a model (--model FILE, from aerialmap train)")
     prog = as_progress(progress)
     scheduler = scheduler or default_scheduler()
     out = Path(out_dir)
@@ -625,14 +643,14 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
             raise AerialmapError(f"no usable tile among {len(las_paths)}: {index.bad[0].error}")
         # the DTM as for one tile (classify_tool always writes it); no vehicle: no cost
         tasks = make_tasks(index, model_path, out, tile_dir=lambda n: out / n, probabilities=probabilities,
-                           dtm=True)
+                           dtm=True, geometry=geometry)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=None, tile_function=None)
         prog.stage("mosaics")
         t0 = time.perf_counter()
         outputs = build_mosaics(tasks, records, out, mosaic_kinds(cost=False, probabilities=probabilities,
-                                                                  dtm=True))
+                                                                  dtm=True, geometry=geometry))
         report.outputs.update(outputs)
         if preview and "classes_mosaic" in outputs:
             tif, png = Path(outputs["classes_mosaic"]), out / "classes.png"
@@ -650,6 +668,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     n_ok = sum(r.status in ("ok", "skipped") for r in records)
     return {"mosaic": outputs.get("classes_mosaic", str(out / "classes.tif")),
             "vrt": outputs.get("classes_vrt"), "dtm": outputs.get("dtm_mosaic"),
+            "geometry": outputs.get("geometry_mosaic"),
             "probabilities": outputs.get("probabilities_mosaic"),
             "preview": report.outputs.get("classes_preview"), "tiles": n_ok, "failed": len(report.failed),
             "report": str(out / "report.json")}

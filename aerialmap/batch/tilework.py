@@ -27,6 +27,7 @@ import aerialmap
 
 from ..classify.context import CellModel
 from ..errors import AerialmapError, PointCloudError
+from ..features.terrain import TerrainLayer
 from ..grid import Grid
 from ..io.pointcloud import PointCloud
 from ..pipeline import Timings, classify_cloud_strips
@@ -38,7 +39,7 @@ log = logging.getLogger(__name__)
 
 SIDECAR = "tile.json"
 # what a tile writes (files, tags); part of the resume key, so tiles written before a change are redone
-TILE_FORMAT = 2
+TILE_FORMAT = 3  # 3: geometry.tif (issue 16)
 
 
 @dataclass(frozen=True)
@@ -74,8 +75,9 @@ class TileTask:
         The tile's output folder.
     vehicle : VehicleProfile or None
         Vehicle for the cost raster (None: classes only).
-    probabilities, dtm : bool
-        Also write probability / ground rasters.
+    probabilities, dtm, geometry : bool
+        Also write probability / ground / geometry rasters (the cost uses the geometry layer whenever
+        there is a vehicle, written or not).
     las : LasSpec or None
         LAZ write-back.
     key : str
@@ -95,6 +97,7 @@ class TileTask:
     vehicle: object | None = None
     probabilities: bool = False
     dtm: bool = False
+    geometry: bool = False
     las: LasSpec | None = None
     key: str = ""
 
@@ -108,6 +111,8 @@ class TileTask:
             out["probabilities"] = d / "probabilities.tif"
         if self.dtm:
             out["dtm"] = d / "dtm.tif"
+        if self.geometry:
+            out["geometry"] = d / "geometry.tif"
         if self.las is not None:
             out["las"] = Path(self.las.path)
         return out
@@ -129,7 +134,7 @@ def task_key(task: TileTask) -> str:
         "neighbours": sorted([t.name, t.fingerprint] for t in task.neighbours),
         "crs": task.crs, "tile_grid": task.tile_grid, "work_grid": task.work_grid,
         "survey_grid": task.survey_grid, "cost_pad": task.cost_pad, "model": task.model_hash, "vehicle": veh,
-        "probabilities": task.probabilities, "dtm": task.dtm,
+        "probabilities": task.probabilities, "dtm": task.dtm, "geometry": task.geometry,
         "las": None if task.las is None else [task.las.path, list(task.las.codes), task.las.unknown_code,
                                               list(task.las.keep_codes)],
         "version": aerialmap.__version__, "format": TILE_FORMAT,
@@ -156,22 +161,25 @@ def load_model_cached(path: str, digest: str) -> CellModel:
 
 
 def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellModel, *,
-                     timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     timings: Timings | None = None, geometry: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, TerrainLayer | None]:
     """Classify on ``work`` (the tile padded by the halo, clipped to the survey) and crop to ``out_grid``.
 
     Like :func:`aerialmap.pipeline.classify_tile`, except that the work grid is given: clipping it to the
     survey extent makes edge tiles see the raster edges a whole-survey run sees (the ground filter fills the
     empty cells of its raster, so a grid padded past the data changes the ground near the survey edge).
-    Returns ``(classes, probabilities, dtm)`` on ``out_grid``; the cloud's arrays are released on the way.
+    Returns ``(classes, probabilities, dtm, geometry layer or None)`` on ``out_grid``; the cloud's arrays
+    are released on the way.
     """
     inside = work.contains_point(cloud.x, cloud.y)
     if not inside.all():
         cloud = cloud.subset(inside)
     if len(cloud) == 0:
         raise PointCloudError("no points in the tile or its halo; the tile is empty")
-    res = classify_cloud_strips(cloud, model, grid=work, timings=timings, release=True)
+    res = classify_cloud_strips(cloud, model, grid=work, timings=timings, release=True, geometry=geometry)
     rs, cs = out_grid.window_in(work)
-    return res.classes[rs, cs], res.probs[rs, cs], res.dtm[rs, cs]
+    layer = res.geometry.crop(out_grid) if res.geometry is not None else None
+    return res.classes[rs, cs], res.probs[rs, cs], res.dtm[rs, cs], layer
 
 
 def process_tile(task: TileTask) -> dict:
@@ -210,7 +218,8 @@ def _run(task: TileTask, rec: TileRecord) -> None:
     t0 = timings.add("read", t0)
     model = load_model_cached(task.model_path, task.model_hash)
     cost_grid = clip_grid(tile_grid.pad(task.cost_pad), survey)
-    classes, probs, dtm = classify_on_grid(cloud, cost_grid, work, model, timings=timings)
+    classes, probs, dtm, layer = classify_on_grid(cloud, cost_grid, work, model, timings=timings,
+                                                  geometry=task.geometry or task.vehicle is not None)
     del cloud
     t0 = time.perf_counter()
     rs, cs = tile_grid.window_in(cost_grid)
@@ -223,8 +232,8 @@ def _run(task: TileTask, rec: TileRecord) -> None:
 
         profile = task.vehicle
         cost = cost_from_classes(classes, model.class_names, profile, cell_size=cost_grid.cell_size,
-                                 probabilities=probs if profile.expected_cost else None,
-                                 dtm=dtm if profile.max_slope_deg is not None else None)
+                                 probabilities=probs if profile.expected_cost is not False else None,
+                                 dtm=dtm if profile.max_slope_deg is not None else None, geometry=layer)
         t0 = timings.add("cost", t0)
         # the tags of aerialmap costmap's cost rasters (docs/formats.md); the class raster is the sibling
         write_cost_raster(out["cost"], cost[rs, cs], tile_grid,
@@ -232,6 +241,10 @@ def _run(task: TileTask, rec: TileRecord) -> None:
                                 "classes": ",".join(model.class_names), "classes_file": out["classes"].name})
     if task.probabilities:
         write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, model.class_names, tags=tags)
+    if task.geometry:
+        from ..io.raster import write_geometry_raster
+
+        write_geometry_raster(out["geometry"], layer.crop(tile_grid), tags=tags)
     if task.dtm:
         write_raster(out["dtm"], dtm[rs, cs].astype(np.float32), tile_grid, nodata=None,
                      resampling="average", description="ground elevation", tags=tags)
