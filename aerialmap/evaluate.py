@@ -645,8 +645,9 @@ def summarise(results: dict) -> dict:
                     vals.setdefault(c, []).append(v)
             if vals:
                 out[key] = {c: mean(v) for c, v in vals.items()}
-        if all("mean_iou" in r for r in ms):
-            out["mean_iou"] = mean([r["mean_iou"] for r in ms])
+        for key in ("mean_iou", "mean_iou_truth_classes"):
+            if all(key in r for r in ms):
+                out[key] = mean([r[key] for r in ms])
         return out
 
     s = {"files": list(results), "per_file": {Path(f).stem: {"mean_class_accuracy": r["mean_class_accuracy"],

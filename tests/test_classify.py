@@ -53,10 +53,13 @@ def test_metrics_hand_checked():
     assert m["per_class_iou"] == {"a": pytest.approx(66.667, abs=1e-3), "b": pytest.approx(33.333, abs=1e-3),
                                   "c": 100.0}
     assert m["mean_iou"] == pytest.approx((200 / 3 + 100 / 3 + 100) / 3, abs=1e-3)
+    assert m["mean_iou_truth_classes"] == pytest.approx(m["mean_iou"], abs=1e-3)  # every class is in the truth
     # a class predicted but absent from the truth has precision and IoU 0, and no accuracy
     m2 = metrics_dict(np.array([0, 0]), np.array([0, 1]), ["a", "b"])
     assert m2["per_class_precision"] == {"a": 100.0, "b": 0.0} and m2["per_class_iou"]["b"] == 0.0
     assert "b" not in m2["per_class_accuracy"]
+    # IoU a 1 / 2, b 0: mean_iou averages both, mean_iou_truth_classes only a (the truth has no b)
+    assert m2["mean_iou"] == pytest.approx(25.0) and m2["mean_iou_truth_classes"] == pytest.approx(50.0)
     # kappa of a perfect diagonal is 1, of chance-level agreement ~0
     assert kappa(np.diag([5, 5])) == 1.0
     assert kappa(np.array([[5, 5], [5, 5]])) == pytest.approx(0.0)

@@ -41,7 +41,9 @@ def metrics_dict(truth: np.ndarray, pred: np.ndarray, class_names: list[str]) ->
     ``per_class_precision`` (name -> % of the test cells predicted as that class that are that class; the
     accuracy above is the recall, and a class predicted far too often scores well on recall alone) and
     ``per_class_iou`` (true positives over true positives, false positives and misses, unclassified cells
-    counting as misses), both over the classes present in the truth or the prediction, and ``mean_iou``.
+    counting as misses), both over the classes present in the truth or the prediction, and ``mean_iou``;
+    ``mean_iou_truth_classes`` is the mean IoU over the classes present in the truth only (a class predicted
+    on a file whose truth lacks it lowers ``mean_iou`` by a zero, not this one).
     """
     k = len(class_names)
     truth = np.asarray(truth).ravel()
@@ -78,6 +80,8 @@ def metrics_dict(truth: np.ndarray, pred: np.ndarray, class_names: list[str]) ->
         "per_class_precision": precision,
         "per_class_iou": iou,
         "mean_iou": round(float(np.mean(list(iou.values()))), 3) if iou else float("nan"),
+        "mean_iou_truth_classes": round(float(np.mean([iou[class_names[i]] for i in range(k) if present[i]])), 3)
+        if present.any() else float("nan"),
     }
 
 

@@ -218,7 +218,7 @@ def routes_preview(path, pred_cost: np.ndarray, true_cost: np.ndarray, paths: li
         else np.array([1.0])
     cmap = plt.get_cmap("viridis").with_extremes(bad="white")
     rows, cols = maps[1].shape
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.4 * rows / max(cols, 1) + 0.9))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2 * rows / max(cols, 1) + 0.9), layout="constrained")
     intrusions = intrusions or [False] * len(paths)
     best_paths = best_paths or []
     im = None
