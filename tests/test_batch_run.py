@@ -76,11 +76,18 @@ def test_mosaic_equals_whole_survey_run(data, merged, reference_run):
     assert mgrid.with_crs(None) == grid.with_crs(None) and names == model.class_names
     assert (got == classes).mean() >= 0.999
     np.testing.assert_array_equal(got, classes)
-    # cost with a 0.6 m inflation radius: the cost pad makes it seamless too
-    want = cost_from_classes(classes, model.class_names, load_vehicle(vehicle), cell_size=grid.cell_size)
+    # cost with a 0.6 m inflation radius, expected cost and the geometry layer: the cost pad makes it
+    # seamless too
+    from aerialmap.features.terrain import terrain_from_points
+
+    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid)
+    want = cost_from_classes(classes, model.class_names, load_vehicle(vehicle), cell_size=grid.cell_size,
+                             probabilities=probs, dtm=cube.dtm, geometry=layer)
     cost, cgrid, _ = read_cost_raster(d / "out" / "cost.tif")
     assert cgrid.with_crs(None) == grid.with_crs(None)
-    np.testing.assert_allclose(cost, want.astype(np.float32), rtol=0, atol=0)
+    # impassable cells exactly; expected costs within the float rounding of the strip-wise probabilities
+    np.testing.assert_array_equal(np.isinf(cost), np.isinf(want))
+    np.testing.assert_allclose(cost, want.astype(np.float32), rtol=1e-5, atol=0)
     dtm, dgrid, _ = read_raster(d / "out" / "dtm.tif")
     np.testing.assert_allclose(dtm, cube.dtm.astype(np.float32), atol=1e-4)
     assert not partial_files(d / "out")
