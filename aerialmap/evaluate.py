@@ -36,6 +36,7 @@ from .errors import InputError, LabelError, ModelError
 from .features.stack import FeatureCube
 from .grid import Grid
 from .io.pointcloud import read_points
+from .models import resolve_model
 from .pipeline import (
     PipelineConfig,
     Progress,
@@ -550,7 +551,8 @@ def leave_one_out_tool(las_paths: list, out_dir, *, config: PipelineConfig | Non
 def apply_tool(las_paths: list, model_path, out_dir, *, config: PipelineConfig | None = None,
                truth: str = "asprs", labels_path=None, crs=None, previews: bool = True,
                progress: Progress | None = None, routes: RouteOptions | None = None) -> dict:
-    """Apply a trained model to labelled files (no training) and score every labelled cell.
+    """Apply a trained model (a file, or a built-in name such as ``lidarhd``) to labelled files, without
+    training, and score every labelled cell.
 
     The truth comes from ``config``'s class list; the model's classes are matched to it by name
     (:func:`match_classes`). Writes ``metrics.json`` (one file) or one per file plus ``summary.json``.
@@ -560,7 +562,7 @@ def apply_tool(las_paths: list, model_path, out_dir, *, config: PipelineConfig |
     if not las_paths:
         raise InputError("no input files given")
     profile = _vehicle(routes)
-    model = CellModel.load(model_path)
+    model = CellModel.load(resolve_model(model_path))
     classes = config.class_list()
     match_classes(model.class_names, classes.names, [])  # a model that fits no truth class fails before any work
     out = Path(out_dir)

@@ -129,6 +129,11 @@ def test_model_applied_to_other_files_scores_what_classify_writes(surveys, model
     assert json.loads((out_in / "s0" / "metrics.json").read_text())["in_sample"] is True
     s = json.loads((out_in / "summary.json").read_text())
     assert s["protocol"] == "apply" and s["routes"] is None
+    # a built-in model by name
+    out_b = tmp_path / "apply_builtin"
+    assert main(["evaluate", str(s1), "--model", "lidarhd", "--route-pairs", "4", "--out", str(out_b), "-q"]) == 0
+    mb = json.loads((out_b / "metrics.json").read_text())
+    assert mb["model"] == "lidarhd" and mb["protocol"] == "apply" and mb["test_cells"] == m["test_cells"]
 
 
 def test_model_with_other_class_names_is_reported_not_a_crash(surveys, model, tmp_path):

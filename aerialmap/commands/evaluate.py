@@ -30,7 +30,8 @@ def evaluate(
     crs: str = typer.Option(None, "--crs", help="CRS of the files if their headers have none."),
     leave_one_out: bool = typer.Option(
         False, "--leave-one-out", help="Test each file on a model trained on all the other files."),
-    model: Path = typer.Option(None, "--model", "-m", help="Apply this trained model (no training) and score it."),
+    model: str = typer.Option(None, "--model", "-m", help="Apply this trained model (no training) and score it: a "
+                                                         "model file or a built-in name ('aerialmap models')."),
     route_pairs: int = typer.Option(100, "--route-pairs", help="Random start/goal pairs of the route scores "
                                                                "(0: no route scores).", min=0),
     vehicle: str = typer.Option("ugv", "--vehicle", help="Vehicle profile of the route scores (name or YAML)."),
