@@ -422,7 +422,7 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         names, colors = model.class_names, model.class_colors
         source_tags = {"source": str(las_path), "model": str(model_path)}
     else:
-        res = _classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
+        res = classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
         names, colors = cls_list.names, cls_list.colors
         source_tags = {"source": str(las_path), "classes_from": f"file (ASPRS codes, class list '{class_list}')"}
         probabilities = False
@@ -460,18 +460,24 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
             "cells": res.grid.size, "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
 
 
-def _classes_from_file_grid(cloud: PointCloud, classes: ClassList, cell_size: float, *, geometry: bool,
-                            timings: Timings | None) -> ClassifiedGrid:
-    """Classes from the file's codes, the DTM and the geometry layer of a cloud on its own grid."""
+def classes_from_file_grid(cloud: PointCloud, classes: ClassList, cell_size: float, *, geometry: bool = True,
+                           grid: Grid | None = None, ground=None, timings: Timings | None = None) -> ClassifiedGrid:
+    """Classes from the file's own codes (:func:`classes_from_file`), the DTM and the geometry layer of a
+    cloud on its own grid (or on ``grid``); ``ground``: the :class:`~aerialmap.features.ground.GroundConfig`
+    (default: that of the default features). ``probs`` is None."""
     from .features.ground import ground_surface
     from .features.terrain import terrain_from_points
 
     t0 = time.perf_counter()
-    g = grid_for(cloud, cell_size)
+    g = grid or grid_for(cloud, cell_size)
+    if grid is not None:
+        inside = g.contains_point(cloud.x, cloud.y)
+        if not inside.all():
+            cloud = cloud.subset(inside)
     cls = classes_from_file(cloud.x, cloud.y, cloud.classification, g, classes)
     if timings:
         t0 = timings.add("classes", t0)
-    dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, FeatureConfig(cell_size=cell_size).ground)
+    dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, ground or FeatureConfig(cell_size=cell_size).ground)
     if timings:
         t0 = timings.add("ground", t0)
     layer = terrain_from_points(cloud.x, cloud.y, cloud.z, dtm, g) if geometry else None

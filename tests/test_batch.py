@@ -57,6 +57,13 @@ def test_config_errors_name_the_key(tmp_path):
                  "  - {name: a, waypoints: [[0, 0], [1, 1]]}\n  - {name: a, waypoints: [[0, 0], [1, 1]]}\n")
     with pytest.raises(ConfigError, match="unique"):
         load_job(p)
+    # an already-classified survey: no model; with a model too it is a one-line error
+    p.write_text("tiles: x\ntrain: {classes_from_file: true}\noutput: {dir: out}\n")
+    assert load_job(p).train.classes_from_file
+    p.write_text("tiles: x\ntrain: {classes_from_file: true, model: m.pt}\noutput: {dir: out}\n")
+    with pytest.raises(ConfigError, match="classes_from_file") as err:
+        load_job(p)
+    assert "\n" not in str(err.value)
 
 
 def test_find_tiles_folder_glob_and_list(tmp_path):

@@ -15,8 +15,8 @@ from aerialmap.batch.runner import classify_tiles_tool
 from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
 from aerialmap.classify.context import CellModel, ModelConfig
 from aerialmap.classify.mlp import MLPConfig
-from aerialmap.io.pointcloud import read_points
 from aerialmap.features.terrain import terrain_from_points
+from aerialmap.io.pointcloud import read_points
 from aerialmap.io.raster import read_class_raster, read_geometry_raster
 from aerialmap.pipeline import PipelineConfig, classify_cloud, grid_for, model_halo_m, train_tool
 
@@ -92,3 +92,30 @@ def test_ign_tile_features_equal_merged_features(ign):
         assert not problems
         c, rs, cs = tile_against_merged(pts, tg, wg, model, cube, grid)
         assert (c == classes[rs, cs]).mean() >= 0.999
+
+
+def test_ign_classes_from_file_mosaic_equals_merged_run(ign, tmp_path):
+    """The batch form of --classes-from-file: tiles with halos give the merged file's classes and cost."""
+    from aerialmap.batch.config import JobConfig, OutputSpec, TrainSpec
+    from aerialmap.batch.runner import run_job
+    from aerialmap.classes import load_class_list
+    from aerialmap.cost import cost_from_classes, load_vehicle
+    from aerialmap.io.raster import read_cost_raster
+    from aerialmap.pipeline import classes_from_file_grid
+
+    paths, d, model, grid, classes, cube = ign
+    merged = read_points(d / "merged.laz")
+    ref = classes_from_file_grid(merged, load_class_list("asprs"), grid.cell_size, grid=grid)
+    cfg = JobConfig(tiles=[str(p) for p in paths], train=TrainSpec(classes_from_file=True),
+                    output=OutputSpec(dir=tmp_path / "out"), vehicle="ugv")
+    report = run_job(cfg, scheduler="sync")
+    assert report.ok, report.summary()
+    got, mgrid, names, _ = read_class_raster(tmp_path / "out" / "classes.tif")
+    assert mgrid.shape == grid.shape and names == load_class_list("asprs").names
+    assert float((got == ref.classes).mean()) >= 0.999
+    cost, _, _ = read_cost_raster(tmp_path / "out" / "cost.tif")
+    want = cost_from_classes(ref.classes, names, load_vehicle("ugv"), cell_size=grid.cell_size, dtm=ref.dtm,
+                             geometry=ref.geometry)
+    same = float(((np.isinf(cost) == np.isinf(want)) & ((cost == want.astype(np.float32)) | np.isinf(want))).mean())
+    assert same >= 0.999, f"only {same:.4%} of cost cells equal the merged run's"
+    assert (tmp_path / "out" / "geometry.tif").is_file() and "model" not in report.outputs

@@ -222,17 +222,18 @@ def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch, cap
     assert main(["classify", str(paths[0]), "--model", str(model), "--out", str(one), "--probabilities",
                  "-q"]) == 0
     single = {p.name for p in one.iterdir()}
-    assert single == {"classes.tif", "dtm.tif", "probabilities.tif", "classes.png"}
+    assert single == {"classes.tif", "dtm.tif", "probabilities.tif", "geometry.tif", "classes.png"}
     out = tmp_path / "cls"
     assert main(["classify", *map(str, paths), "--model", str(model), "--out", str(out), "--probabilities",
                  "-q"]) == 0
     printed = capsys.readouterr().out
     assert single <= {p.name for p in out.iterdir()}
-    for name in ("dtm.tif", "probabilities.tif", "classes.png"):
+    for name in ("dtm.tif", "probabilities.tif", "geometry.tif", "classes.png"):
         assert f"wrote {out / name}" in printed
     for p in paths:
-        assert {"classes.tif", "dtm.tif", "probabilities.tif"} <= {f.name for f in (out / p.stem).iterdir()}
-    for kind in ("classes", "dtm", "probabilities"):
+        assert {"classes.tif", "dtm.tif", "probabilities.tif", "geometry.tif"} <= {
+            f.name for f in (out / p.stem).iterdir()}
+    for kind in ("classes", "dtm", "probabilities", "geometry"):
         assert (out / f"{kind}.vrt").is_file()
     got, mgrid, _, _ = read_class_raster(out / "classes.tif")
     assert mgrid.with_crs(None) == grid.with_crs(None)

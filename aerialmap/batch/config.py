@@ -34,17 +34,27 @@ class TrainSpec(StrictModel):
         Train on the tiles' own ASPRS classes.
     labels : path, optional
         Polygons (.geojson, ``class`` property) or a label raster (.tif) of class indices.
+    classes_from_file : bool
+        No model: every tile's class raster comes from its points' own ASPRS classes mapped through the
+        pipeline's class list (an already-classified survey: LiDAR HD, 3DEP, AHN).
     """
 
     model: Path | None = None
     tiles: list[str] | None = None
     truth: Literal["asprs"] | None = None
     labels: Path | None = None
+    classes_from_file: bool = False
 
     @model_validator(mode="after")
     def _one_source(self) -> TrainSpec:
+        if self.classes_from_file:
+            if self.model is not None or self.truth is not None or self.labels is not None or self.tiles:
+                raise ValueError("'classes_from_file: true' takes the tiles' own classes: give no 'model', "
+                                 "'truth', 'labels' or 'tiles' with it")
+            return self
         if self.model is None and self.truth is None and self.labels is None:
-            raise ValueError("give 'model' (a trained model file), 'truth: asprs' or 'labels' (a label file)")
+            raise ValueError("give 'model' (a trained model file), 'truth: asprs', 'labels' (a label file) or "
+                             "'classes_from_file: true'")
         if self.model is not None and (self.truth is not None or self.labels is not None):
             raise ValueError("give either 'model' or training labels ('truth'/'labels'), not both")
         if self.truth is not None and self.labels is not None:

@@ -218,19 +218,37 @@ def cost_pad_cells(vehicle, cell_size: float) -> int:
     return int(math.ceil(vehicle.radius_m / cell_size)) + reach + 1
 
 
-def make_tasks(index: TileIndex, model_path: Path, out_root: Path, *, tile_dir: Callable[[str], Path],
+def from_file_spec(pipeline) -> dict:
+    """The ``classes_from_file`` settings of tile tasks from a :class:`~aerialmap.pipeline.PipelineConfig`."""
+    return {"classes": pipeline.classes, "cell_size": pipeline.features.cell_size,
+            "ground": pipeline.features.ground.model_dump(mode="json")}
+
+
+def make_tasks(index: TileIndex, model_path: Path | None, out_root: Path, *, tile_dir: Callable[[str], Path],
                vehicle=None, probabilities: bool = False, dtm: bool = False, geometry: bool = False,
-               las: Callable[[str], LasSpec] | None = None) -> list[TileTask]:
-    """One task per usable tile of the index, with its grids, neighbours and resume key."""
+               las: Callable[[str], LasSpec] | None = None, classes_from_file: dict | None = None
+               ) -> list[TileTask]:
+    """One task per usable tile of the index, with its grids, neighbours and resume key.
+
+    With ``classes_from_file`` (:func:`from_file_spec`) and no model, tiles take their points' own classes;
+    the halo then covers the ground model and the 5 x 5 label window."""
     from ..classify.context import CellModel
     from ..pipeline import model_halo_m
 
-    model = CellModel.load(model_path)
-    digest = sha256_file(model_path)
-    cell = model.feature_config.cell_size
+    if classes_from_file is not None:
+        from ..features.ground import GroundConfig, required_halo_m
+
+        cell = float(classes_from_file["cell_size"])
+        halo = float(required_halo_m(GroundConfig.model_validate(classes_from_file["ground"]))) + 3 * cell
+        digest, model_path = "", ""
+    else:
+        model = CellModel.load(model_path)
+        digest = sha256_file(model_path)
+        cell = model.feature_config.cell_size
+        halo = model_halo_m(model)
     survey = index.survey_grid(cell)
     cpad = cost_pad_cells(vehicle, cell)
-    pad = int(math.ceil(model_halo_m(model) / cell - 1e-9)) + cpad
+    pad = int(math.ceil(halo / cell - 1e-9)) + cpad
     tasks = []
     for t in index.tiles:
         tg = footprint_grid(t, survey)
@@ -240,7 +258,7 @@ def make_tasks(index: TileIndex, model_path: Path, out_root: Path, *, tile_dir: 
                         work_grid=wg.to_dict(), survey_grid=survey.to_dict(), cost_pad=cpad,
                         model_path=str(model_path), model_hash=digest, out_dir=str(tile_dir(t.name)),
                         vehicle=vehicle, probabilities=probabilities, dtm=dtm, geometry=geometry,
-                        las=las(t.name) if las else None)
+                        las=las(t.name) if las else None, classes_from_file=classes_from_file)
         tasks.append(replace(task, key=task_key(task)))
     return tasks
 
@@ -534,7 +552,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
             report.write(out_dir / "report.json")
             return report
         t0 = time.perf_counter()
-        model_path = obtain_model(cfg, index, out_dir, force=force, progress=prog)
+        from_file = from_file_spec(cfg.pipeline_config()) if cfg.train.classes_from_file else None
+        model_path = None if from_file else obtain_model(cfg, index, out_dir, force=force, progress=prog)
         report.stages["train"] = time.perf_counter() - t0
         vehicle = load_vehicle(cfg.vehicle)
         las = None
@@ -543,7 +562,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
             from ..classify.context import CellModel
 
             lists = [cfg.pipeline_config().class_list(), load_class_list("asprs"), load_class_list("default")]
-            codes = tile_codes(CellModel.load(model_path).class_names, lists)
+            names = lists[0].names if from_file else CellModel.load(model_path).class_names
+            codes = tile_codes(names, lists)
             o = cfg.output
 
             def las(name: str) -> LasSpec:
@@ -551,7 +571,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
                                unknown_code=o.unknown_code, keep_codes=tuple(o.las_keep_codes))
         tasks = make_tasks(index, model_path, out_dir, tile_dir=lambda n: out_dir / "tiles" / n,
                            vehicle=vehicle, probabilities=cfg.output.probabilities, dtm=cfg.output.dtm,
-                           geometry=cfg.output.geometry, las=las)
+                           geometry=cfg.output.geometry, las=las, classes_from_file=from_file)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=cfg.run.memory_limit, tile_function=tile_function)
@@ -563,7 +583,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
             report.outputs.update(build_mosaics(tasks, records, out_dir, kinds))
         except AerialmapError as err:
             report.errors.append(f"mosaic: {err}")
-        report.outputs["model"] = str(model_path)
+        if model_path is not None:
+            report.outputs["model"] = str(model_path)
         report.stages["mosaic"] = time.perf_counter() - t0
         if cfg.routes and "cost_mosaic" in report.outputs:
             prog.stage(f"planning {len(cfg.routes)} route(s)")
@@ -603,7 +624,8 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     geometry : bool
         Also write the geometry layer (``geometry.tif``), per tile and as a mosaic.
     classes_from_file, class_list :
-        Not supported for many tiles yet (one tile at a time: :func:`aerialmap.pipeline.classify_tool`).
+        No model (``model_path`` None): the tiles' own ASPRS classes mapped through ``class_list``
+        (as :func:`aerialmap.pipeline.classify_tool`; no probabilities then).
     preview : bool
         Write ``classes.png``, a preview of the class mosaic.
     progress : callable(str) or JobProgress, optional
@@ -622,20 +644,29 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     (DIR/probabilities.tif or None), ``preview`` (DIR/classes.png or None), ``tiles`` (tiles in the
     mosaic), ``failed`` and ``report``.
     """
+    from ..classes import load_class_list
     from ..classify.context import CellModel
+    from ..pipeline import PipelineConfig
 
-    if classes_from_file:
-        raise ConfigError("--classes-from-file takes one tile at a time for now: run aerialmap classify once per "
-                          "tile")
-    if model_path is None:
-        raise ConfigError("give a model (--model FILE, from aerialmap train)")
+    if classes_from_file and model_path is not None:
+        raise ConfigError("give either a model (--model) or --classes-from-file, not both")
+    if not classes_from_file and model_path is None:
+        raise ConfigError("give a model (--model FILE, from aerialmap train) or --classes-from-file")
     prog = as_progress(progress)
     scheduler = scheduler or default_scheduler()
     out = Path(out_dir)
     t_start = time.perf_counter()
     report = RunReport(scheduler=scheduler)
-    model_path = Path(model_path)
-    model = CellModel.load(model_path)  # a clear error for a bad model before any work
+    from_file = None
+    if classes_from_file:
+        cl = load_class_list(class_list)  # a clear error for a bad class list before any work
+        from_file = from_file_spec(PipelineConfig(classes=class_list))
+        class_names, class_colors = cl.names, cl.colors
+        probabilities = False
+    else:
+        model_path = Path(model_path)
+        model = CellModel.load(model_path)  # a clear error for a bad model before any work
+        class_names, class_colors = model.class_names, model.class_colors
     with run_lock(out):
         remove_partial_files(out)
         index = build_index(find_tiles([str(p) for p in las_paths]), crs=crs, crs_fix=CRS_FIX_CLI)
@@ -643,7 +674,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
             raise AerialmapError(f"no usable tile among {len(las_paths)}: {index.bad[0].error}")
         # the DTM as for one tile (classify_tool always writes it); no vehicle: no cost
         tasks = make_tasks(index, model_path, out, tile_dir=lambda n: out / n, probabilities=probabilities,
-                           dtm=True, geometry=geometry)
+                           dtm=True, geometry=geometry, classes_from_file=from_file)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=None, tile_function=None)
@@ -657,7 +688,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
             # drawn again only when the mosaic is newer (a rerun that changed nothing leaves it)
             if not png.is_file() or png.stat().st_mtime_ns < tif.stat().st_mtime_ns:
                 n = sum(r.status in ("ok", "skipped") for r in records)
-                mosaic_preview(tif, png, model.class_names, model.class_colors,
+                mosaic_preview(tif, png, class_names, class_colors,
                                title=f"classes: mosaic of {n} tiles")
             report.outputs["classes_preview"] = str(png)
         report.stages["mosaic"] = time.perf_counter() - t0

@@ -70,7 +70,7 @@ class TileTask:
     cost_pad : int
         Cells around the tile grid that the cost stage needs (inflation radius, slope).
     model_path, model_hash : str
-        The model file and the SHA-256 of its content.
+        The model file and the SHA-256 of its content (empty with ``classes_from_file``).
     out_dir : str
         The tile's output folder.
     vehicle : VehicleProfile or None
@@ -80,6 +80,9 @@ class TileTask:
         there is a vehicle, written or not).
     las : LasSpec or None
         LAZ write-back.
+    classes_from_file : dict or None
+        No model: the classes from the points' own ASPRS codes; ``{"classes": class list name or file,
+        "cell_size": m, "ground": GroundConfig as a dict}``.
     key : str
         Resume key (see :func:`task_key`).
     """
@@ -99,6 +102,7 @@ class TileTask:
     dtm: bool = False
     geometry: bool = False
     las: LasSpec | None = None
+    classes_from_file: dict | None = None
     key: str = ""
 
     def outputs(self) -> dict[str, Path]:
@@ -135,6 +139,7 @@ def task_key(task: TileTask) -> str:
         "crs": task.crs, "tile_grid": task.tile_grid, "work_grid": task.work_grid,
         "survey_grid": task.survey_grid, "cost_pad": task.cost_pad, "model": task.model_hash, "vehicle": veh,
         "probabilities": task.probabilities, "dtm": task.dtm, "geometry": task.geometry,
+        "classes_from_file": task.classes_from_file,
         "las": None if task.las is None else [task.las.path, list(task.las.codes), task.las.unknown_code,
                                               list(task.las.keep_codes)],
         "version": aerialmap.__version__, "format": TILE_FORMAT,
@@ -182,6 +187,23 @@ def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellM
     return res.classes[rs, cs], res.probs[rs, cs], res.dtm[rs, cs], layer
 
 
+def _classes_from_file_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, spec: dict,
+                               timings: Timings | None):
+    """The file's own classes, the DTM and the geometry layer on ``work``, cropped to ``out_grid``;
+    returns ``(classes, None, dtm, layer, class names, class colours)``."""
+    from ..classes import load_class_list
+    from ..features.ground import GroundConfig
+    from ..pipeline import classes_from_file_grid
+
+    if len(cloud) == 0 or not work.contains_point(cloud.x, cloud.y).any():
+        raise PointCloudError("no points in the tile or its halo; the tile is empty")
+    cl = load_class_list(spec["classes"])
+    res = classes_from_file_grid(cloud, cl, float(spec["cell_size"]), grid=work,
+                                 ground=GroundConfig.model_validate(spec["ground"]), timings=timings)
+    rs, cs = out_grid.window_in(work)
+    return res.classes[rs, cs], None, res.dtm[rs, cs], res.geometry.crop(out_grid), cl.names, cl.colors
+
+
 def process_tile(task: TileTask) -> dict:
     """Process one tile; returns its :class:`TileRecord` as a dict (status ``ok`` or ``error``)."""
     t_start = time.perf_counter()
@@ -216,31 +238,35 @@ def _run(task: TileTask, rec: TileRecord) -> None:
                      for n, e in problems.items()]
     rec.halo_points = len(cloud)
     t0 = timings.add("read", t0)
-    model = load_model_cached(task.model_path, task.model_hash)
     cost_grid = clip_grid(tile_grid.pad(task.cost_pad), survey)
-    classes, probs, dtm, layer = classify_on_grid(cloud, cost_grid, work, model, timings=timings,
-                                                  geometry=task.geometry or task.vehicle is not None)
+    if task.classes_from_file is not None:
+        classes, probs, dtm, layer, names, colors = _classes_from_file_on_grid(cloud, cost_grid, work,
+                                                                               task.classes_from_file, timings)
+    else:
+        model = load_model_cached(task.model_path, task.model_hash)
+        classes, probs, dtm, layer = classify_on_grid(cloud, cost_grid, work, model, timings=timings,
+                                                      geometry=task.geometry or task.vehicle is not None)
+        names, colors = model.class_names, model.class_colors
     del cloud
     t0 = time.perf_counter()
     rs, cs = tile_grid.window_in(cost_grid)
     out = task.outputs()
     tags = {"tile": task.tile.name, "source": str(task.tile.path)}
-    write_class_raster(out["classes"], classes[rs, cs], tile_grid, model.class_names, model.class_colors,
-                       tags=tags)
+    write_class_raster(out["classes"], classes[rs, cs], tile_grid, names, colors, tags=tags)
     if task.vehicle is not None:
         from ..cost import cost_from_classes
 
         profile = task.vehicle
-        cost = cost_from_classes(classes, model.class_names, profile, cell_size=cost_grid.cell_size,
+        cost = cost_from_classes(classes, names, profile, cell_size=cost_grid.cell_size,
                                  probabilities=probs if profile.expected_cost is not False else None,
                                  dtm=dtm if profile.max_slope_deg is not None else None, geometry=layer)
         t0 = timings.add("cost", t0)
         # the tags of aerialmap costmap's cost rasters (docs/formats.md); the class raster is the sibling
         write_cost_raster(out["cost"], cost[rs, cs], tile_grid,
                           tags={**tags, "vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
-                                "classes": ",".join(model.class_names), "classes_file": out["classes"].name})
-    if task.probabilities:
-        write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, model.class_names, tags=tags)
+                                "classes": ",".join(names), "classes_file": out["classes"].name})
+    if task.probabilities and probs is not None:
+        write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, names, tags=tags)
     if task.geometry:
         from ..io.raster import write_geometry_raster
 
