@@ -122,10 +122,15 @@ class RouteOptions(StrictModel):
 
 # ------------------------------------------------------------------------------------------- route scores
 def predicted_cost(classes: np.ndarray, class_names: list[str], profile: VehicleProfile, *, cell_size: float,
-                   probabilities: np.ndarray | None = None, dtm: np.ndarray | None = None) -> np.ndarray:
-    """Cost map of the predicted classes (the map a planner would be given), probabilities passed."""
+                   probabilities: np.ndarray | None = None, dtm: np.ndarray | None = None,
+                   geometry=None) -> np.ndarray:
+    """Cost map of the predicted classes (the map a planner would be given), probabilities passed.
+
+    ``geometry`` (a :class:`aerialmap.features.terrain.TerrainLayer` of the same grid) is handed to
+    :func:`aerialmap.cost.cost_from_classes`; the evaluation does not pass one yet.
+    """
     return cost_from_classes(classes, class_names, profile, cell_size=cell_size, probabilities=probabilities,
-                             dtm=dtm)
+                             dtm=dtm, geometry=geometry)
 
 
 def true_cost_maps(truth: np.ndarray, class_names: list[str], profile: VehicleProfile, *, cell_size: float,
@@ -133,7 +138,9 @@ def true_cost_maps(truth: np.ndarray, class_names: list[str], profile: VehiclePr
     """Cost map of the true classes (unlabelled cells at the profile's unknown cost) and the mask of cells
     whose true class is impassable for the profile."""
     t = np.asarray(truth).astype(np.int64)
-    cost = cost_from_classes(t, class_names, profile, cell_size=cell_size, dtm=dtm)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the truth has no probabilities: its classes are priced as they are
+        cost = cost_from_classes(t, class_names, profile, cell_size=cell_size, dtm=dtm)
     imp_k = np.isposinf(profile.class_costs(list(class_names)))
     impassable = (t >= 0) & imp_k[np.clip(t, 0, len(class_names) - 1)]
     return cost, impassable
@@ -166,10 +173,8 @@ def score_routes(pred: np.ndarray, pred_names: list[str], probs: np.ndarray | No
 
     if routes.pairs == 0:
         return None, None, None, None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the profile's advice (no DTM, no probabilities) was given at the start
-        pc = predicted_cost(pred, pred_names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=dtm)
-        tc, imp = true_cost_maps(truth, truth_names, profile, cell_size=grid.cell_size, dtm=dtm)
+    pc = predicted_cost(pred, pred_names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=dtm)
+    tc, imp = true_cost_maps(truth, truth_names, profile, cell_size=grid.cell_size, dtm=dtm)
     # cells without truth (no labelled point) keep the predicted cost: they neither add nor hide regret
     tc = np.where(np.asarray(truth) >= 0, tc, pc)
     sc = route_scores(pc, tc, imp, cell_size=grid.cell_size, pairs=routes.pairs, seed=routes.seed,
