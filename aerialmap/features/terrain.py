@@ -135,7 +135,8 @@ class TerrainLayer:
     def crop(self, inner: Grid) -> TerrainLayer:
         """The layer restricted to a grid inside this one (a tile without its halo)."""
         rs, cs = inner.window_in(self.grid)
-        return TerrainLayer(inner, np.ascontiguousarray(self.bands[rs, cs]), list(self.names), self.edges_m)
+        by_band = np.ascontiguousarray(np.moveaxis(self.bands[rs, cs], -1, 0))  # band by band, as computed
+        return TerrainLayer(inner, np.moveaxis(by_band, 0, -1), list(self.names), self.edges_m)
 
 
 def slope_degrees(dtm: np.ndarray, *, cell_size: float) -> np.ndarray:
@@ -222,7 +223,9 @@ def terrain_layer(hag: np.ndarray, start: np.ndarray, dtm: np.ndarray, grid: Gri
     if h.size != int(st[-1]):
         raise InputError(f"{h.size} heights for {int(st[-1])} sorted points; give SortedPoints.hag and .start")
     names = band_names(tuple(float(v) for v in e))
-    bands = np.empty(grid.shape + (len(names),), dtype=np.float32)
+    # stored band by band (each band contiguous), seen as (rows, cols, B): a band is read and written to a
+    # GeoTIFF without a copy of the whole layer
+    bands = np.moveaxis(np.empty((len(names),) + grid.shape, dtype=np.float32), 0, -1)
     n_e = e.size
     height_counts(st, h, 0, grid.rows, grid.cols, e, DEEP_M, bands, 0, 1, 1 + n_e, 2 + n_e)
     bands[:, :, 3 + n_e:] = dem_bands(z, cell_size=grid.cell_size)

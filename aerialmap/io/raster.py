@@ -5,7 +5,7 @@ On-disk conventions (documented in docs/formats.md):
 * class rasters: uint8, one band, ``CLASS_NODATA`` (255) for unknown cells, a colour table, the class names
   in the dataset tags (``classes`` = comma-separated names in code order, and ``class_<code>`` = name);
 * geometry rasters: float32, one band per geometry band (named), NaN nodata, tags ``layer``, ``bands``,
-  ``edges_m`` (:func:`write_geometry_raster`);
+  ``edges_m``; tiled, no overviews (:func:`write_geometry_raster`);
 * cost rasters: float32, one band, ``COST_NODATA`` (-9999) for cells with no data, ``COST_IMPASSABLE_ON_DISK``
   (-1) for impassable cells (``+inf`` in memory); tags ``impassable_value`` and ``vehicle``.
 """
@@ -68,7 +68,7 @@ def cog_options(dtype) -> dict[str, str]:
 
 def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
                  tags: dict | None = None, resampling: str = "nearest",
-                 description: str | list[str] | None = None) -> Path:
+                 description: str | list[str] | None = None, cog: bool = True) -> Path:
     """Write a single-band array as a cloud-optimised GeoTIFF, atomically.
 
     Parameters
@@ -89,12 +89,15 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
         Overview resampling ("nearest" for classes, "average" for continuous values).
     description : str or list of str, optional
         Band description(s), one per band.
+    cog : bool
+        False: a tiled, compressed GeoTIFF without overviews written block by block straight from ``data``
+        (no copy of the raster in memory; for large analysis layers such as the geometry raster).
     """
     if data.shape[-2:] != grid.shape or data.ndim not in (2, 3):
         raise InputError(f"array shape {data.shape} does not match grid shape {grid.shape}")
     bands = data[np.newaxis] if data.ndim == 2 else data
     p = Path(path)
-    cog = cog_options(data.dtype)
+    cog_opts = cog_options(data.dtype)
     descriptions = [description] if isinstance(description, str) else (description or [])
     base = dict(height=grid.rows, width=grid.cols, count=bands.shape[0], dtype=data.dtype.name, crs=grid.crs,
                 transform=grid.transform, nodata=nodata)
@@ -109,7 +112,12 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
             dst.set_band_description(i + 1, d)
 
     with atomic_path(p) as tmp:
-        if bands.nbytes <= _STAGED_MAX_BYTES:
+        if not cog:
+            opts = {k: v for k, v in cog_opts.items() if k != "BLOCKSIZE"}
+            with rasterio.open(tmp, "w", driver="GTiff", tiled=True, blockxsize=256, blockysize=256,
+                               interleave="band", **base, **opts) as dst:
+                fill(dst)
+        elif bands.nbytes <= _STAGED_MAX_BYTES:
             # staged: an uncompressed tiled GeoTIFF in memory gets its overviews, then one copy compresses
             # it into the cloud-optimised layout. The COG driver alone compresses its overviews into a
             # temporary file and decompresses them again: 1.7x (elevation) to 3.5x (classes) the time.
@@ -124,9 +132,9 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
                     if factors:
                         dst.build_overviews(factors, Resampling[resampling])
                 with mem.open() as src:
-                    copy(src, tmp, driver="COG", overviews="FORCE_USE_EXISTING", **cog)
+                    copy(src, tmp, driver="COG", overviews="FORCE_USE_EXISTING", **cog_opts)
         else:  # very large mosaics: the COG driver's own temporary files rather than a copy in memory
-            with rasterio.open(tmp, "w", driver="COG", overview_resampling=resampling, **base, **cog) as dst:
+            with rasterio.open(tmp, "w", driver="COG", overview_resampling=resampling, **base, **cog_opts) as dst:
                 fill(dst)
     return p
 
@@ -261,6 +269,10 @@ GEOMETRY_LAYER_TAG = "geometry"
 def write_geometry_raster(path, layer, *, tags: dict | None = None) -> Path:
     """Write a geometry layer (:class:`aerialmap.features.terrain.TerrainLayer`) as a float32 GeoTIFF.
 
+    A tiled, DEFLATE-compressed GeoTIFF without overviews (an analysis layer, not a picture), written
+    block by block from the layer's own memory (no copy: the memory of ``aerialmap classify`` stays at its
+    target); the batch mosaic of these is cloud-optimised.
+
     One band per layer band, in order, each described by its name (``count``, ``above_0.1``, ...,
     ``top``, ``deep``, ``step``, ``slope``, ``roughness``); tags ``layer=geometry``, ``bands`` (the names,
     comma-separated) and ``edges_m`` (the height edges, JSON); NaN is the nodata value (``top`` of empty
@@ -270,12 +282,15 @@ def write_geometry_raster(path, layer, *, tags: dict | None = None) -> Path:
     names = list(layer.names)
     if bands.ndim != 3 or bands.shape[-1] != len(names):
         raise InputError(f"geometry bands must be (rows, cols, {len(names)}), got shape {bands.shape}")
+    by_band = np.moveaxis(bands, -1, 0)
+    if not by_band.flags.c_contiguous:
+        by_band = np.ascontiguousarray(by_band)
     t = {"layer": GEOMETRY_LAYER_TAG, "bands": ",".join(names), "edges_m": [float(e) for e in layer.edges_m],
          "units": "counts of returns; top, step, roughness in m; slope in degrees"}
     if tags:
         t.update(tags)
-    return write_raster(path, np.ascontiguousarray(np.moveaxis(bands, -1, 0)), layer.grid, nodata=float("nan"),
-                        tags=t, resampling="average", description=names)
+    return write_raster(path, by_band, layer.grid, nodata=float("nan"), tags=t, resampling="average",
+                        description=names, cog=False)
 
 
 def read_geometry_raster(path) -> tuple[np.ndarray, Grid, list[str], tuple[float, ...], dict]:
