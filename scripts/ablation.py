@@ -24,6 +24,10 @@ VARIANTS = {
     "wide preset (2x32 tanh; Adam)": {"preset": "wide"},
     "paper features (window stats only; no returns)": {"features": "height,color,intensity,pca", "local_window": 0},
     "PCA by cell moments (fast; 2.5-D)": {"pca_method": "moments"},
+    "paper network (3 sigmoid; SGD; fully balanced)": {"preset": "paper"},
+    "1x16 tanh; Adam; balance 0.25": {"preset": "wide", "mlp": {"hidden": (16,), "class_balance": 0.25}},
+    "1x16 tanh; Adam; balance 0.2": {"preset": "wide", "mlp": {"hidden": (16,), "class_balance": 0.2}},
+    "1x16 tanh; Adam; fully balanced": {"preset": "wide", "mlp": {"hidden": (16,)}},
 }
 
 
@@ -35,6 +39,9 @@ def run_one(args):
     opts = VARIANTS[variant]
     cfg = build_config(None, classes="asprs", features=opts.get("features"), preset=opts.get("preset"),
                        context=opts.get("context"))
+    if "mlp" in opts:  # the preset's network with these settings changed
+        mlp = cfg.model.mlp_config().model_copy(update=opts["mlp"])
+        cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"mlp": mlp})})
     fupd = {k: opts[k] for k in ("local_window", "pca_method") if k in opts}
     if fupd:
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(update=fupd)})

@@ -55,9 +55,15 @@ def merge(base: dict, upd: dict) -> dict:
 
 
 def make_config(overrides: dict):
+    from aerialmap.classify.mlp import preset
     from aerialmap.pipeline import PipelineConfig
 
-    return PipelineConfig.model_validate(merge(PipelineConfig().model_dump(mode="json"), overrides))
+    merged = merge(PipelineConfig().model_dump(mode="json"), overrides)
+    mlp = overrides.get("model", {}).get("mlp")
+    if isinstance(mlp, dict):  # model.mlp.x=...: the preset's settings with those changed
+        base = preset(merged["model"].get("preset", "default")).model_dump(mode="json")
+        merged["model"]["mlp"] = merge(base, mlp)
+    return PipelineConfig.model_validate(merged)
 
 
 class TileCache:
@@ -178,7 +184,7 @@ def main(argv=None) -> int:
                     "(its fold is printed but not in the means over the six tiles)")
     ap.add_argument("--set", action="append", default=[], help="config override key=value (dotted), e.g. "
                     "model.preset=wide; applies to every variant")
-    ap.add_argument("--variant", action="append", default=[], help="NAME=key=value,key=value: an extra variant "
+    ap.add_argument("--variant", action="append", default=[], help="NAME=key=value;key=value: an extra variant "
                     "(several allowed); without any, the current defaults (with --set) are run")
     ap.add_argument("--tiles", default="", help="comma-separated tiles to leave out, e.g. 77055_627760 "
                     "(default: all six)")
@@ -194,7 +200,7 @@ def main(argv=None) -> int:
     variants = []
     for v in a.variant:
         name, _, spec = v.partition("=")
-        variants.append((name, merge(base, parse_sets([s for s in spec.split(",") if s]))))
+        variants.append((name, merge(base, parse_sets([s for s in spec.split(";") if s]))))
     if not variants:
         variants = [("defaults" + (" " + " ".join(a.set) if a.set else ""), base)]
     cache = TileCache()

@@ -285,3 +285,62 @@ def test_read_points_laz_equals_iter_points(tmp_path, point_format, rgb):
     again = read_points(p, chunk_size=10_000)  # one chunk larger than the file
     assert all(np.array_equal(getattr(again, f), getattr(whole, f)) for f in whole._array_fields()
                if getattr(whole, f) is not None)
+
+
+# ---------------------------------------------------------------------------------------------- class balance
+def test_partial_class_balance_draws_classes_by_a_power_of_their_counts():
+    from aerialmap.classify.mlp import _partial_draws
+
+    n = np.array([8000, 2000, 500])
+    by_class = [np.arange(a, a + c) for a, c in zip(np.r_[0, np.cumsum(n)[:-1]], n)]
+    rng = np.random.default_rng(0)
+    for power in (1.0, 0.5, 0.0):
+        d = _partial_draws(by_class, 4000, 30, power, rng)
+        assert d.shape == (4000, 30) and d.min() >= 0 and d.max() < n.sum()
+        share = np.bincount(np.searchsorted(np.cumsum(n), d.ravel(), side="right"), minlength=3) / d.size
+        want = n ** power / (n ** power).sum()  # 1: the data's frequencies; 0: every class alike
+        np.testing.assert_allclose(share, want, atol=0.005)
+    # every cell of a class can be drawn (uniform within the class)
+    d = _partial_draws(by_class, 20000, 30, 0.0, rng)
+    assert np.array_equal(np.unique(d[d >= 8500]), np.arange(8500, 10500))
+
+
+def test_partial_balance_raises_the_rare_class_precision(survey):
+    """Less balance: the rarest class is predicted on fewer cells that are not it (precision up)."""
+    _, fc, cube, truth, _, names = survey
+    rare = int(np.argmin(np.bincount(truth[truth >= 0])))
+    prec = []
+    for balance in (1.0, 0.0):
+        mlp = MLPConfig(hidden=(8,), steps=300, batch_per_class=16, class_balance=balance)
+        m = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=0))
+        classes, _ = m.predict_cube(cube)
+        pred_rare = (classes == rare) & (truth >= 0)
+        prec.append((truth[pred_rare] == rare).mean())
+    assert prec[1] > prec[0], prec
+
+
+def test_default_preset_depends_on_the_training_size():
+    from aerialmap.classify.mlp import LARGE_TRAINING_CELLS, PRESETS, preset
+
+    assert preset("default") == PRESETS["paper"]
+    assert preset("default", LARGE_TRAINING_CELLS - 1) == PRESETS["paper"]
+    assert preset("default", LARGE_TRAINING_CELLS) == PRESETS["large"]
+    assert preset("paper", 10 ** 6) == PRESETS["paper"]  # a named preset is what it says
+    assert PRESETS["large"].hidden == (16,) and PRESETS["large"].class_balance < 1
+    assert ModelConfig().mlp_config(10 ** 6) == PRESETS["large"]
+    assert ModelConfig(preset="wide").mlp_config(10 ** 6) == PRESETS["wide"]
+
+
+def test_model_files_without_class_balance_load_fully_balanced(model, survey, tmp_path):
+    good = model.save(tmp_path / "good.model")
+    with np.load(good) as z:
+        meta = json.loads(bytes(z["meta"]).decode())
+        arrays = {k: z[k] for k in z.files if k != "meta"}
+    del meta["mlp"]["class_balance"]  # a file of aerialmap before the option
+    _meta_file(tmp_path / "old.model", meta, **arrays)
+    old = CellModel.load(tmp_path / "old.model")
+    assert old.mlp.class_balance == 1.0
+    c1, p1 = model.predict_cube(survey[2])
+    c2, p2 = old.predict_cube(survey[2])
+    assert np.array_equal(c1, c2) and np.array_equal(p1, p2, equal_nan=True)

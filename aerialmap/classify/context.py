@@ -33,9 +33,11 @@ class ModelConfig(StrictModel):
 
     Attributes
     ----------
-    preset : {"default", "paper", "wide"}
-        Network and training settings by name (``default`` is ``paper``: one hidden layer of 3 sigmoid
-        units, trained by SGD; ``wide``: two tanh layers of 32, Adam).
+    preset : {"default", "paper", "large", "wide"}
+        Network and training settings by name (``paper``: one hidden layer of 3 sigmoid units, trained by
+        SGD, classes drawn in turn; ``large``: one tanh layer of 16, Adam, classes partly evened out;
+        ``default``: ``paper`` below 50 000 training cells, ``large`` from there on; ``wide``: two tanh
+        layers of 32, Adam).
     mlp : MLPConfig, optional
         Explicit network settings instead of the preset.
     context_iterations : int
@@ -53,8 +55,9 @@ class ModelConfig(StrictModel):
     context_window: int = Field(default=5, ge=3)
     scale_percentiles: tuple[float, float] = (0.5, 99.5)
 
-    def mlp_config(self) -> MLPConfig:
-        return self.mlp if self.mlp is not None else preset(self.preset)
+    def mlp_config(self, n_train: int | None = None) -> MLPConfig:
+        """The network settings for ``n_train`` training cells (the ``default`` preset depends on it)."""
+        return self.mlp if self.mlp is not None else preset(self.preset, n_train)
 
 
 @dataclass
@@ -443,7 +446,6 @@ def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_n
         Called with a short message before each training round.
     """
     config = config or ModelConfig()
-    mlp = config.mlp_config()
     if not cubes:
         raise LabelError("no training data given")
     names = cubes[0].names
@@ -466,6 +468,7 @@ def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_n
     if missing:
         raise LabelError(f"no labelled cells for class(es) {', '.join(missing)}: add training labels for them or "
                          f"remove them from the class list")
+    mlp = config.mlp_config(int(y.size))
     X_raw = np.concatenate([c.values.reshape(-1, c.n_features)[s] for c, s in zip(cubes, sels)])
     scaling = Scaling.fit(X_raw, config.scale_percentiles)
     X0 = scaling.apply(X_raw)

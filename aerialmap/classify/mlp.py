@@ -4,13 +4,17 @@ torch is imported only where a network is trained or built: applying a saved one
 presets) runs in compiled numpy kernels (:mod:`aerialmap.classify.context`), so classifying a tile does not
 load torch at all.
 
-Two presets:
+Presets:
 
 * ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
   examples alternating between classes (each step sees one example of each class in turn);
-* ``default``: the paper's network (it measured best, see docs/accuracy.md);
-* ``wide``: two hidden layers of 32 tanh units, Adam, class-balanced minibatches, weight decay (for large
-  training sets).
+* ``large``: one hidden layer of 16 tanh units, Adam, minibatches that only partly even out the classes
+  (``class_balance`` 0.2), for training sets of :data:`LARGE_TRAINING_CELLS` cells or more;
+* ``default``: ``paper`` below :data:`LARGE_TRAINING_CELLS` training cells, ``large`` from there on (both
+  measured best in their range, see docs/accuracy.md: the paper's network on a tile's 10 % split, the
+  wider one when whole tiles are the training data and the model is applied to tiles it never saw);
+* ``wide``: two hidden layers of 32 tanh units, Adam, class-balanced minibatches, weight decay (applied
+  through torch, slower than the one-layer presets).
 """
 
 from __future__ import annotations
@@ -52,6 +56,11 @@ class MLPConfig(StrictModel):
         Examples of each class drawn per step (class-balanced training).
     seed : int
         Seed of the initial weights and the draws.
+    class_balance : float
+        How much the draws even out the classes: 1 draws every class equally often (``batch_per_class`` of
+        each per step, in turn), 0 draws cells as they come (class frequencies of the training data), and in
+        between a class of ``n`` cells is drawn in proportion to ``n ** (1 - class_balance)``. Full balance
+        makes a rare class win every ambiguous cell (high recall, low precision).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -62,25 +71,37 @@ class MLPConfig(StrictModel):
     steps: int = Field(default=1500, ge=1)
     batch_per_class: int = Field(default=64, ge=1)
     seed: int = 0
+    class_balance: float = Field(default=1.0, ge=0, le=1)
 
 
 _PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
                    batch_per_class=1)
 
+_LARGE = MLPConfig(hidden=(16,), class_balance=0.2)
+
+#: Training cells from which the ``default`` preset is the ``large`` network (below: the paper's)
+LARGE_TRAINING_CELLS = 50_000
+
 PRESETS: dict[str, MLPConfig] = {
     "paper": _PAPER,
-    # measured best on the LiDAR HD sample tiles (docs/accuracy.md): with ~10 % of a tile labelled, the
-    # paper's tiny network generalises better than wider ones, so the default keeps it
+    # measured on the LiDAR HD sample tiles (docs/accuracy.md): with ~10 % of a tile labelled (2.5 k cells)
+    # the paper's tiny network generalises better than wider ones; trained on five whole tiles (125 k cells)
+    # and applied to the sixth, the 16-unit network with partial class balance is better on every class
     "default": _PAPER,
+    "large": _LARGE,
     "wide": MLPConfig(),
 }
 
 
-def preset(name: str) -> MLPConfig:
+def preset(name: str, n_train: int | None = None) -> MLPConfig:
+    """The settings of a preset; ``default`` depends on ``n_train``, the number of training cells (``None``:
+    the small-data network)."""
     from ..errors import ConfigError
 
     if name not in PRESETS:
         raise ConfigError(f"unknown model preset '{name}'; known: {', '.join(PRESETS)}")
+    if name == "default" and n_train is not None and n_train >= LARGE_TRAINING_CELLS:
+        return PRESETS["large"]
     return PRESETS[name]
 
 
@@ -158,10 +179,13 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
     net.train()
     b = config.batch_per_class
     # all draws up front: (steps, classes * b) indices, one example of each class in turn when b == 1
-    draws = np.stack([idx[rng.integers(0, idx.size, (config.steps, b))] for idx in by_class], axis=1)
-    draws = draws.reshape(config.steps, n_classes * b)
-    if b > 1:
-        draws = rng.permuted(draws, axis=1)
+    if config.class_balance >= 1.0:
+        draws = np.stack([idx[rng.integers(0, idx.size, (config.steps, b))] for idx in by_class], axis=1)
+        draws = draws.reshape(config.steps, n_classes * b)
+        if b > 1:
+            draws = rng.permuted(draws, axis=1)
+    else:
+        draws = _partial_draws(by_class, config.steps, n_classes * b, 1.0 - config.class_balance, rng)
     draws_t = torch.from_numpy(draws)
     with torch_threads(1):
         for step in range(config.steps):
@@ -173,6 +197,19 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
             sched.step()
     net.eval()
     return net
+
+
+def _partial_draws(by_class: list[np.ndarray], steps: int, size: int, power: float,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``(steps, size)`` example indices, each class drawn with probability proportional to ``n_k ** power``."""
+    n = np.array([idx.size for idx in by_class], dtype=np.float64)
+    p = n ** power
+    p /= p.sum()
+    cls = rng.choice(len(by_class), size=(steps, size), p=p)
+    pool = np.concatenate(by_class)
+    offset = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+    within = (rng.random((steps, size)) * n[cls]).astype(np.int64)
+    return pool[offset[cls] + np.minimum(within, n[cls].astype(np.int64) - 1)]
 
 
 def predict_proba(net: nn.Sequential, X: np.ndarray, *, batch: int = 262144) -> np.ndarray:
