@@ -97,7 +97,10 @@ class VehicleProfile(StrictModel):
         to count as a roof.
     roof_deep_share : float
         ... and in whose 3 x 3 window fewer than this share of the overhead returns' count are "deep"
-        returns (1 m or more below their cell's top; canopy has them, a roof does not).
+        returns (1 m or more below their cell's top; canopy has them, a roof does not) ...
+    roof_last_share : float, optional
+        ... or in whose 5 x 5 window at least this share of the returns above ground level end their
+        pulse (a roof stops the laser, canopy splits its pulses; needs return numbers, unset: not used).
     unknown_max_gap_m : float, optional
         Widest gap of unknown cells (no class: no returns, water, glass) a route may cross, in metres: unknown
         cells in areas holding a square of ``floor(gap / cell) + 1`` cells are impassable, narrower gaps cost
@@ -120,6 +123,7 @@ class VehicleProfile(StrictModel):
     obstacle_min_points: int = Field(default=3, ge=1)
     roof_window: int = Field(default=5, ge=1)
     roof_deep_share: float = Field(default=0.1, ge=0.0, le=1.0)
+    roof_last_share: float | None = Field(default=0.8, gt=0.0, le=1.0)
     unknown_max_gap_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
 
     _source: str = PrivateAttr(default="<in memory>")
@@ -283,9 +287,11 @@ def geometry_impassable(geometry: TerrainLayer, profile: VehicleProfile, *,
       returns below ``grass_height_m`` count only where the window holds no ground-level return (solid: a
       kerb, a rock; grass lets the laser reach the ground);
     * **roof**: returns above ``height_m`` in the cell, no ground-level return in its ``roof_window``
-      window, and fewer deep returns (1 m or more below their cell's top) in its 3 x 3 window than
-      ``roof_deep_share`` times the overhead returns there: a solid surface with nothing seen beneath.
-      Canopy, which the laser sees through, stays passable (priced by its class);
+      window, and either fewer deep returns (1 m or more below their cell's top) in its 3 x 3 window than
+      ``roof_deep_share`` times the overhead returns there, or (with return numbers) at least
+      ``roof_last_share`` of the above-ground returns of its 5 x 5 window the last of their pulse: a solid
+      surface with nothing seen beneath. Canopy, which the laser sees through, stays passable (priced by
+      its class);
     * **step**: a ground step to a neighbour above ``max_step_m``;
     * **slope**: ground steeper than ``max_slope_deg``.
 
@@ -309,8 +315,11 @@ def geometry_impassable(geometry: TerrainLayer, profile: VehicleProfile, *,
     obstacle = (band >= 1) & (_box3(band) >= profile.obstacle_min_points)
     over = g.above(height)
     overhead = over > 0
-    roof = overhead & (_box(ground, profile.roof_window) < 1) & (
-        _box3(g.deep) < profile.roof_deep_share * _box3(over))
+    solid = _box3(g.deep) < profile.roof_deep_share * _box3(over)
+    if profile.roof_last_share is not None and not np.isnan(g.last).all():
+        with np.errstate(invalid="ignore"):
+            solid |= _box(np.nan_to_num(g.last), 5) >= profile.roof_last_share * _box(g.count - ground, 5)
+    roof = overhead & (_box(ground, profile.roof_window) < 1) & solid
     step = np.zeros(g.grid.shape, dtype=bool)
     if profile.max_step_m is not None:
         with np.errstate(invalid="ignore"):

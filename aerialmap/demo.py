@@ -92,7 +92,8 @@ def demo_tool(out_dir, *, seed: int = 0, size_m: float = 120.0, vehicle: str = "
     from .features.terrain import terrain_from_points
 
     # the geometry layer of the same points and DTM: walls, steps, slopes and roofs block whatever the class
-    geometry = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid)
+    geometry = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid, return_number=cloud.return_number,
+                                   number_of_returns=cloud.number_of_returns)
     # the most probable class is priced: the demo's probabilities come from a model scored on its own survey
     # and are not calibrated; expected cost lengthened its route by 0.3 m and raised its cost on the true
     # classes by 0.6 % (measured at issue 16)

@@ -274,7 +274,11 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     part, order, start = cell_order(cloud, g)
     release = release or part is not cloud  # a subset (points outside the grid dropped) is ours
     cloud = part
-    sp = sort_points(cloud, g, fc, groups, None, release=release, order=(order, start))
+    # the geometry layer's "last" band reads the return numbers even when the model does not
+    extra = ("returns",) if (geometry and "returns" not in groups and cloud.return_number is not None
+                             and cloud.number_of_returns is not None) else ()
+    sp = sort_points(cloud, g, fc, tuple(groups) + extra, None, release=release, order=(order, start))
+    sp.groups = tuple(groups)
     del order, cloud
     has_points = np.diff(sp.start).reshape(g.shape) > 0
     if timings:
@@ -297,9 +301,13 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     if geometry:
         from .features.terrain import terrain_layer
 
-        layer = terrain_layer(sp.hag, sp.start, dtm, g)
+        # the return numbers are sorted when the model uses return features (the default models do)
+        layer = terrain_layer(sp.hag, sp.start, dtm, g, return_number=sp.return_number,
+                              number_of_returns=sp.number_of_returns)
         if "height" not in groups:
             sp.hag = None
+        if extra:
+            sp.return_number = sp.number_of_returns = None
         if timings:
             t0 = timings.add("geometry", t0)
     stages = chain_stages(model)
@@ -480,7 +488,8 @@ def classes_from_file_grid(cloud: PointCloud, classes: ClassList, cell_size: flo
     dtm = ground_surface(cloud.x, cloud.y, cloud.z, g, ground or FeatureConfig(cell_size=cell_size).ground)
     if timings:
         t0 = timings.add("ground", t0)
-    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, dtm, g) if geometry else None
+    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, dtm, g, return_number=cloud.return_number,
+                                number_of_returns=cloud.number_of_returns) if geometry else None
     if timings:
         timings.add("geometry", t0)
     return ClassifiedGrid(g, cls, None, dtm, layer)

@@ -49,7 +49,13 @@ def main() -> None:
         building = res.classes == cl.names.index("building")
         # building cells more than 1 m inside the building: where a route would have driven 1 m into it
         interior = ndimage.distance_transform_edt(building) * res.grid.cell_size > 1.0
-        masks = [(n, res.classes == i) for i, n in enumerate(cl.names)] + [("building >1 m in", interior)]
+        # ... of which a vehicle can reach from the open ground (8-connected passable cells of the geometry-only
+        # map, after inflation, joined to cells that are not building)
+        comp, _n = ndimage.label(~inflated, structure=np.ones((3, 3), dtype=bool))
+        open_labels = np.unique(comp[(~building) & (comp > 0)])
+        reachable = np.isin(comp, open_labels) & (comp > 0)
+        masks = [(n, res.classes == i) for i, n in enumerate(cl.names)] + [
+            ("building >1 m in", interior), ("  reachable", interior & reachable)]
         for n, s in masks:
             v = tot.setdefault(n, np.zeros(3 + len(reasons)))
             v += [s.sum(), (blocked & s).sum(), (inflated & s).sum(), *((why[r] & s).sum() for r in reasons)]
@@ -58,13 +64,17 @@ def main() -> None:
           + " ".join(f"{r + ' %':>10s}" for r in reasons))
     out = {}
     for n, v in tot.items():
-        if v[0] == 0:
+        if v[0] == 0 or n == "  reachable":
             continue
         pct = 100 * v[1:] / v[0]
         out[n] = {"cells": int(v[0]), "blocked_percent": round(pct[0], 2), "inflated_percent": round(pct[1], 2),
                   **{f"{r}_percent": round(x, 2) for r, x in zip(reasons, pct[2:])}}
         print(f"{n:15s} {int(v[0]):8d} {pct[0]:10.1f} {pct[1]:11.1f} " + " ".join(f"{x:10.2f}" for x in pct[2:]))
-    print(json.dumps({"vehicle": veh.name, "tiles": len(paths), "classes": out}))
+    reach = tot["  reachable"][0] / tot["building >1 m in"][0]
+    print(f"building cells more than 1 m inside a building that a vehicle reaches from open ground through cells "
+          f"the geometry leaves passable (after inflation): {100 * reach:.1f} %")
+    print(json.dumps({"vehicle": veh.name, "tiles": len(paths), "classes": out,
+                      "interior_reachable_percent": round(100 * reach, 2)}))
 
 
 if __name__ == "__main__":

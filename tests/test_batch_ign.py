@@ -52,7 +52,9 @@ def ign(tmp_path_factory):
     merged = read_points(merge_las(paths, d / "merged.laz"))
     grid = grid_for(merged, model.feature_config.cell_size)
     classes, probs, cube = classify_cloud(merged, model, grid=grid)
-    cube.merged_geometry = terrain_from_points(merged.x, merged.y, merged.z, cube.dtm, grid)
+    cube.merged_geometry = terrain_from_points(merged.x, merged.y, merged.z, cube.dtm, grid,
+                                               return_number=merged.return_number,
+                                               number_of_returns=merged.number_of_returns)
     return paths, d, model, grid, classes, cube
 
 
@@ -71,7 +73,7 @@ def test_ign_mosaic_equals_merged_file_run(ign):
     bands, ggrid, names, _edges, _tags = read_geometry_raster(r["geometry"])
     ref = cube.merged_geometry
     assert names == ref.names and ggrid.shape == grid.shape
-    counts = [i for i, n in enumerate(names) if n == "count" or n.startswith("above_") or n == "deep"]
+    counts = [i for i, n in enumerate(names) if n in ("count", "deep", "last") or n.startswith("above_")]
     same = float((bands[..., counts] == ref.bands[..., counts]).all(axis=2).mean())
     assert same >= 0.999, f"only {same:.4%} of cells have the merged run's counts"
     step = names.index("step")

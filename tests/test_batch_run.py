@@ -80,7 +80,8 @@ def test_mosaic_equals_whole_survey_run(data, merged, reference_run):
     # seamless too
     from aerialmap.features.terrain import terrain_from_points
 
-    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid)
+    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid, return_number=cloud.return_number,
+                                number_of_returns=cloud.number_of_returns)
     want = cost_from_classes(classes, model.class_names, load_vehicle(vehicle), cell_size=grid.cell_size,
                              probabilities=probs, dtm=cube.dtm, geometry=layer)
     cost, cgrid, _ = read_cost_raster(d / "out" / "cost.tif")

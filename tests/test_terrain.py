@@ -294,3 +294,40 @@ def test_geometry_raster_round_trip(tmp_path):
 
         write_raster(tmp_path / "other.tif", np.zeros(g.shape, dtype=np.float32), g)
         read_geometry_raster(tmp_path / "other.tif")
+
+
+def test_last_band_counts_pulse_ends_and_single_return_data_gives_nan():
+    g = grid(3, 3)
+    dtm = np.zeros(g.shape)
+    x, y, z = cell_points(g, [1], [1], [0.0, 2.0, 3.0, 4.0], dtm)
+    rn = np.array([3, 1, 2, 1], dtype=np.uint8)
+    nr = np.array([3, 3, 3, 1], dtype=np.uint8)  # a three-return pulse (ground last) and a single return
+    layer = terrain_from_points(x, y, z, dtm, g, return_number=rn, number_of_returns=nr)
+    assert layer.last[1, 1] == 1  # the single return at 4 m; the ground return is not above ground level
+    assert np.isnan(terrain_from_points(x, y, z, dtm, g).last).all()
+    ones = np.ones(4, dtype=np.uint8)
+    assert np.isnan(terrain_from_points(x, y, z, dtm, g, return_number=ones, number_of_returns=ones).last).all()
+
+
+def test_roof_with_superstructures_is_told_from_canopy_by_pulse_ends():
+    """A roof with returns 2 m below its top (a higher roof part) is still solid: every pulse ends on it;
+    a dense crown with the same heights splits its pulses."""
+    g = grid(30, 30)
+    dtm = np.zeros(g.shape)
+    patch = np.zeros(g.shape, dtype=bool)
+    patch[8:22, 8:22] = True
+    rr, cc = np.nonzero(patch)
+    ground = ground_everywhere(g, dtm, skip=patch)
+    parts = [ground, _pts(g, rr, cc, 6.0, dtm), _pts(g, rr, cc, 4.0, dtm)]
+    x, y, z = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    n_g, n_p = ground[0].size, rr.size
+    # roof returns end their pulses (single returns); the survey has multi-return pulses elsewhere
+    rn = np.concatenate([np.full(n_g, 2), np.ones(2 * n_p)]).astype(np.uint8)
+    nr = np.concatenate([np.full(n_g, 2), np.ones(2 * n_p)]).astype(np.uint8)
+    roof = terrain_from_points(x, y, z, dtm, g, return_number=rn, number_of_returns=nr)
+    assert geometry_impassable(roof, UGV, reasons=True)["roof"][10:20, 10:20].all()
+    # the same heights as first and second of three-return pulses (the third lost): canopy
+    rn = np.concatenate([np.ones(n_g), np.ones(n_p), np.full(n_p, 2)]).astype(np.uint8)
+    nr = np.concatenate([np.full(n_g, 2), np.full(2 * n_p, 3)]).astype(np.uint8)
+    crown = terrain_from_points(x, y, z, dtm, g, return_number=rn, number_of_returns=nr)
+    assert not geometry_impassable(crown, UGV, reasons=True)["roof"].any()

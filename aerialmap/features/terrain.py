@@ -10,6 +10,8 @@ of the terrain, whatever the vehicle (one ``geometry.tif`` serves every profile)
 * ``top``: the highest return above ground (m; NaN where the cell is empty);
 * ``deep``: returns above ground level lying :data:`DEEP_M` (1 m) or more below the cell's top: canopy
   lets the laser through to branches, shrubs and ground beneath, a roof does not;
+* ``last``: returns above ground level that are the last (or only) return of their pulse: a roof stops
+  every pulse, canopy splits many (NaN when the data has no return numbers);
 * ``step``: the largest ground-height difference to one of the four neighbouring cells (m), from the DTM;
 * ``slope``: slope of the DTM (degrees; central differences, one-sided at the edges);
 * ``roughness``: the DTM's departure from the mean of its 3 x 3 window (m; 0 on a plane).
@@ -36,6 +38,7 @@ HEIGHT_EDGES_M: tuple[float, ...] = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.
 GROUND_LEVEL_M = HEIGHT_EDGES_M[0]  # returns below this height above the DTM are ground-level returns
 DEEP_M = 1.0  # returns this far below their cell's top are "deep" (seen through the top surface)
 DEM_BANDS = ("step", "slope", "roughness")
+_EMPTY = np.zeros(0, dtype=np.uint8)
 
 
 def _edge_name(e: float) -> str:
@@ -44,7 +47,7 @@ def _edge_name(e: float) -> str:
 
 def band_names(edges_m: tuple[float, ...] = HEIGHT_EDGES_M) -> list[str]:
     """Band names of a layer with height edges ``edges_m``, in band order."""
-    return ["count", *(_edge_name(e) for e in edges_m), "top", "deep", *DEM_BANDS]
+    return ["count", *(_edge_name(e) for e in edges_m), "top", "deep", "last", *DEM_BANDS]
 
 
 @dataclass
@@ -121,6 +124,10 @@ class TerrainLayer:
         return self.band("deep")
 
     @property
+    def last(self) -> np.ndarray:
+        return self.band("last")
+
+    @property
     def step(self) -> np.ndarray:
         return self.band("step")
 
@@ -186,6 +193,7 @@ def dem_bands(dtm: np.ndarray, *, cell_size: float) -> np.ndarray:
 
 
 def terrain_layer(hag: np.ndarray, start: np.ndarray, dtm: np.ndarray, grid: Grid, *,
+                  return_number: np.ndarray | None = None, number_of_returns: np.ndarray | None = None,
                   edges_m: tuple[float, ...] = HEIGHT_EDGES_M) -> TerrainLayer:
     """The geometry layer from points sorted by cell.
 
@@ -199,6 +207,9 @@ def terrain_layer(hag: np.ndarray, start: np.ndarray, dtm: np.ndarray, grid: Gri
         Ground elevation at the cell centres (for step, slope and roughness).
     grid : Grid
         The cells.
+    return_number, number_of_returns : (n,) int arrays, optional
+        Of every point, in the same order (``SortedPoints.return_number`` / ``.number_of_returns``), for
+        the ``last`` band (NaN without them, with only one of them, or when every pulse has one return).
     edges_m : tuple of float
         Height edges of the ``above_<e>`` bands (ascending, positive).
 
@@ -227,12 +238,22 @@ def terrain_layer(hag: np.ndarray, start: np.ndarray, dtm: np.ndarray, grid: Gri
     # GeoTIFF without a copy of the whole layer
     bands = np.moveaxis(np.empty((len(names),) + grid.shape, dtype=np.float32), 0, -1)
     n_e = e.size
-    height_counts(st, h, 0, grid.rows, grid.cols, e, DEEP_M, bands, 0, 1, 1 + n_e, 2 + n_e)
-    bands[:, :, 3 + n_e:] = dem_bands(z, cell_size=grid.cell_size)
+    if return_number is None or number_of_returns is None:
+        return_number = number_of_returns = None
+    if return_number is not None and not (np.asarray(return_number).size == np.asarray(number_of_returns).size
+                                          == h.size):
+        raise InputError(f"return numbers for {np.asarray(return_number).size} points, heights for {h.size}")
+    rn = _EMPTY if return_number is None else np.asarray(return_number)
+    nr = _EMPTY if number_of_returns is None else np.asarray(number_of_returns)
+    if nr.size and int(nr.max()) <= 1:  # single-return data: "last" would say nothing (every return is)
+        rn = nr = _EMPTY
+    height_counts(st, h, rn, nr, 0, grid.rows, grid.cols, e, DEEP_M, bands, 0, 1, 1 + n_e, 2 + n_e, 3 + n_e)
+    bands[:, :, 4 + n_e:] = dem_bands(z, cell_size=grid.cell_size)
     return TerrainLayer(grid, bands, names, tuple(float(v) for v in e))
 
 
 def terrain_from_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, dtm: np.ndarray, grid: Grid, *,
+                        return_number: np.ndarray | None = None, number_of_returns: np.ndarray | None = None,
                         edges_m: tuple[float, ...] = HEIGHT_EDGES_M) -> TerrainLayer:
     """The geometry layer from unsorted points (those outside ``grid`` are ignored).
 
@@ -244,6 +265,8 @@ def terrain_from_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, dtm: np.nda
         Ground elevation at the cell centres of ``grid`` (e.g. ``FeatureCube.dtm``).
     grid : Grid
         The cells.
+    return_number, number_of_returns : (n,) int arrays, optional
+        Per point (``PointCloud.return_number`` / ``.number_of_returns``), for the ``last`` band.
     """
     from ._pca_kernels import counting_sort
     from .ground import height_above_ground
@@ -255,8 +278,19 @@ def terrain_from_points(x: np.ndarray, y: np.ndarray, z: np.ndarray, dtm: np.nda
         raise InputError(f"x, y and z must have the same length, got {x.shape}, {y.shape}, {z.shape}")
     idx = grid.flat_index(x, y)
     inside = idx >= 0
+    rn, nr = return_number, number_of_returns
+    if rn is None or nr is None:
+        rn = nr = None
+    if rn is not None:
+        rn, nr = np.asarray(rn), np.asarray(nr)
+        if not (rn.shape == nr.shape == x.shape):
+            raise InputError(f"return numbers for {rn.size} points, coordinates for {x.size}")
     if not inside.all():
         x, y, z, idx = x[inside], y[inside], z[inside], idx[inside]
+        if rn is not None:
+            rn, nr = rn[inside], nr[inside]
     order, start = counting_sort(idx, grid.size)
     hag = height_above_ground(x[order], y[order], z[order], dtm, grid, dtype=np.float32)
-    return terrain_layer(hag, start, dtm, grid, edges_m=edges_m)
+    if rn is not None:
+        rn, nr = rn[order], nr[order]
+    return terrain_layer(hag, start, dtm, grid, return_number=rn, number_of_returns=nr, edges_m=edges_m)
