@@ -49,7 +49,8 @@ def test_hidden_wall_is_an_intrusion_of_the_right_length():
         assert r.best_price == pytest.approx(4 * 5.0 + 2 * 5.0 * R2)
     d = s.to_dict()
     assert d["obstacle_intrusions"] == 4 and d["obstacle_intrusion_percent"] == 100.0
-    assert d["infinite_price"] == 4 and d["regret_routes"] == 0 and d["median_regret_percent"] is None
+    assert d["infinite_price"] == 4 and d["infinite_price_percent"] == 100.0
+    assert d["regret_routes"] == 0 and d["median_regret_percent"] is None
     assert d["mean_intrusion_m"] == pytest.approx(5.0)
     # below the threshold it is not an intrusion (but the route still has an infinite price)
     s2 = route_scores(pred, true, np.isinf(true), cell_size=5.0, pairs=2, seed=0, min_distance_m=30.0,

@@ -8,8 +8,9 @@ comes from :class:`skimage.graph.MCP_Geometric` on the true cost (the same graph
 ``docs/architecture.md``, "Planning contract"), one search from each start.
 
 * **regret** = price on the true map / best price on the true map - 1, over the routes the predicted map
-  connects and whose true price is finite (a route that touches a truly impassable cell costs ``+inf``; it
-  is counted in ``infinite_price``, and as an intrusion if it runs 1 m or more through such cells);
+  connects and whose true price is finite (a route that enters a cell the true map makes impassable, a
+  truly impassable class or, with a vehicle radius, the band around it, costs ``+inf``; it is counted in
+  ``infinite_price``, and as an intrusion if it runs 1 m or more through truly impassable classes);
 * **intrusion** = a route running ``intrusion_m`` (1 m) or more through cells that are truly impassable
   (``true_impassable``); a path step's length is shared half and half between the two cells it joins;
 * **unreachable** = pairs the predicted map cannot connect (start or goal predicted impassable, or no path);
@@ -125,6 +126,7 @@ class RouteScores:
         planned = self.planned
         reg = self.regrets()
         n_plan = len(planned)
+        n_inf = sum(1 for r in planned if not math.isfinite(r.price))
         pct = lambda a, b: round(100.0 * a / b, 3) if b else None  # noqa: E731
         return {
             "pairs": self.pairs,
@@ -136,7 +138,8 @@ class RouteScores:
             "median_regret_percent": round(100.0 * float(np.median(reg)), 3) if reg.size else None,
             "mean_regret_percent": round(100.0 * float(np.mean(reg)), 3) if reg.size else None,
             "regret_routes": int(reg.size),
-            "infinite_price": sum(1 for r in planned if not math.isfinite(r.price)),
+            "infinite_price": n_inf,
+            "infinite_price_percent": pct(n_inf, n_plan),
             "obstacle_intrusions": self.intrusions,
             "obstacle_intrusion_percent": pct(self.intrusions, n_plan),
             "intrusion_threshold_m": self.intrusion_m,
