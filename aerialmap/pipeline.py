@@ -448,11 +448,11 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     with ThreadPoolExecutor(max_workers=1) as pool:
         dtm_done = pool.submit(write_raster, out / "dtm.tif", res.dtm.astype(np.float32), res.grid, nodata=None,
                                resampling="average", description="ground elevation")
+        geometry_done = None
+        if res.geometry is not None:  # in the same thread, after the DTM (compression runs without the GIL)
+            geometry_done = pool.submit(write_geometry_raster, out / "geometry.tif", res.geometry,
+                                        tags={"source": str(las_path)})
         write_class_raster(out / "classes.tif", classes, res.grid, names, colors, tags=source_tags)
-        if res.geometry is not None:
-            written["geometry"] = str(write_geometry_raster(out / "geometry.tif", res.geometry,
-                                                            tags={"source": str(las_path)}))
-            res.geometry = None
         if probabilities:
             from .io.raster import write_probability_raster
 
@@ -461,6 +461,9 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         if preview:
             class_preview(out / "classes.png", classes, names, colors, title=f"classes: {Path(las_path).name}")
         dtm_done.result()
+        if geometry_done is not None:
+            written["geometry"] = str(geometry_done.result())
+    res.geometry = None
     if timings:
         timings.add("write", t0)
     counts = {n: int((classes == i).sum()) for i, n in enumerate(names)}

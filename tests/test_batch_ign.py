@@ -121,3 +121,17 @@ def test_ign_classes_from_file_mosaic_equals_merged_run(ign, tmp_path):
     same = float(((np.isinf(cost) == np.isinf(want)) & ((cost == want.astype(np.float32)) | np.isinf(want))).mean())
     assert same >= 0.999, f"only {same:.4%} of cost cells equal the merged run's"
     assert (tmp_path / "out" / "geometry.tif").is_file() and "model" not in report.outputs
+
+
+def test_ign_classify_many_tiles_from_their_own_classes(ign, tmp_path):
+    paths, d, model, grid, classes, cube = ign
+    r = classify_tiles_tool(paths[:2], None, tmp_path / "cf", classes_from_file=True, scheduler="sync")
+    assert r["tiles"] == 2 and r["failed"] == 0 and r["probabilities"] is None
+    got, _, names, _ = read_class_raster(r["mosaic"])
+    assert names[3] == "building" and (got == 3).any()
+    bands, _, gnames, _, _ = read_geometry_raster(r["geometry"])
+    assert "last" in gnames and np.isfinite(bands[..., gnames.index("last")]).any()
+    from aerialmap.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="not both"):
+        classify_tiles_tool(paths[:2], d / "model.pt", tmp_path / "x", classes_from_file=True, scheduler="sync")

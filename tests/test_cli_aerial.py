@@ -185,7 +185,7 @@ def test_classes_from_file_on_a_lidar_hd_tile(tmp_path, capsys):
     assert (classes == 3).mean() > 0.05 and (classes >= 0).mean() > 0.95
     layer = read_geometry(out / "geometry.tif")
     blocked = geometry_impassable(layer, load_vehicle("ugv"))
-    assert blocked[classes == 3].mean() > 0.4  # roofs, without their class (measured: 0.58 on the six tiles)
+    assert blocked[classes == 3].mean() > 0.5  # roofs, without their class (measured: 0.67 on the six tiles)
     assert blocked[classes == 0].mean() < 0.05  # ground cells (0.027; mostly cars and street furniture)
     capsys.readouterr()
     assert main(["costmap", str(out / "classes.tif"), "--out", str(out / "cost.tif")]) == 0

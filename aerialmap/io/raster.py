@@ -113,7 +113,9 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
 
     with atomic_path(p) as tmp:
         if not cog:
-            opts = {k: v for k, v in cog_opts.items() if k != "BLOCKSIZE"}
+            # no predictor: the floating-point one costs time and bytes on counts (measured on geometry layers)
+            opts = {k: v for k, v in cog_opts.items() if k not in ("BLOCKSIZE", "PREDICTOR", "LEVEL")}
+            opts["ZLEVEL"] = cog_opts["LEVEL"]  # the GTiff driver's name of the DEFLATE level
             with rasterio.open(tmp, "w", driver="GTiff", tiled=True, blockxsize=256, blockysize=256,
                                interleave="band", **base, **opts) as dst:
                 fill(dst)
