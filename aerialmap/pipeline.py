@@ -235,7 +235,8 @@ class ClassifiedGrid:
 def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
                           max_cells: int = 262_144, progress: Progress | None = None,
                           timings: Timings | None = None, release: bool = False,
-                          geometry: bool = True) -> ClassifiedGrid:
+                          geometry: bool = True,
+                          geometry_sink: Callable[[TerrainLayer], None] | None = None) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -246,7 +247,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     :func:`classify_cloud` on the whole grid (tested). With ``release`` the cloud's arrays are dropped once
     sorted (the caller's cloud is emptied), which saves a copy of the points. With ``geometry`` the
     geometry layer (:func:`aerialmap.features.terrain.terrain_layer`) is computed from the same sorted
-    heights once the coordinates are dropped.
+    heights once the coordinates are dropped; with ``geometry_sink`` it is handed to that callable as soon
+    as computed (e.g. to write it in a thread while the features are computed) and not kept in the result,
+    so the peak memory of the classification does not hold it.
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features._cell_kernels import window_project
@@ -310,6 +313,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
             sp.return_number = sp.number_of_returns = None
         if timings:
             t0 = timings.add("geometry", t0)
+        if geometry_sink is not None:
+            geometry_sink(layer)
+            layer = None
     stages = chain_stages(model)
     width = sum(st.b.size for st in stages)
     # projections in row-strip blocks: small blocks fit the memory the sorted coordinates leave behind
@@ -424,9 +430,22 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         progress(f"read {n_points:,} points")
     if timings:
         t0 = timings.add("read", t0)
+    out = Path(out_dir)
+    geometry_done = []
     if model is not None:
-        res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
-                                    geometry=geometry)
+        from .io.raster import write_geometry_raster
+
+        out.mkdir(parents=True, exist_ok=True)
+        # the geometry layer is written in a thread while the features are computed, then dropped: the
+        # peak memory of the classification never holds it
+        with ThreadPoolExecutor(max_workers=1) as early:
+            def sink(layer: TerrainLayer) -> None:
+                geometry_done.append(early.submit(write_geometry_raster, out / "geometry.tif", layer,
+                                                  tags={"source": str(las_path)}))
+
+            res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
+                                        geometry=geometry, geometry_sink=sink if geometry else None)
+            del cloud
         names, colors = model.class_names, model.class_colors
         source_tags = {"source": str(las_path), "model": str(model_path)}
     else:
@@ -434,15 +453,14 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         names, colors = cls_list.names, cls_list.colors
         source_tags = {"source": str(las_path), "classes_from": f"file (ASPRS codes, class list '{class_list}')"}
         probabilities = False
-    del cloud
+        del cloud
     t0 = time.perf_counter()
     from .io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
     from .io.raster import write_class_raster, write_geometry_raster, write_raster
 
     classes = res.classes
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written = {}
+    written = {"geometry": str(geometry_done[0].result())} if geometry_done else {}
     # the DTM is written in a thread meanwhile (GDAL works without the GIL; building a file's overviews
     # and copying it into the cloud-optimised layout run on one core each)
     with ThreadPoolExecutor(max_workers=1) as pool:
