@@ -307,7 +307,8 @@ def geometry_impassable(geometry: TerrainLayer, profile: VehicleProfile, *,
     g = geometry
     ground = g.ground_count
     ground3 = _box3(ground)
-    clear, height = profile.clearance_m, profile.height_m
+    # returns within the first height edge (0.1 m) of the ground model are the ground itself
+    clear, height = max(profile.clearance_m, g.edges_m[0]), profile.height_m
     soft_top = min(max(profile.grass_height_m, clear), height)
     soft = g.between(clear, soft_top)  # low returns: obstacles only where solid
     hard = g.between(soft_top, height)  # higher returns: obstacles wherever they are

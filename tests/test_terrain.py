@@ -331,3 +331,11 @@ def test_roof_with_superstructures_is_told_from_canopy_by_pulse_ends():
     nr = np.concatenate([np.full(n_g, 2), np.full(2 * n_p, 3)]).astype(np.uint8)
     crown = terrain_from_points(x, y, z, dtm, g, return_number=rn, number_of_returns=nr)
     assert not geometry_impassable(crown, UGV, reasons=True)["roof"].any()
+
+
+def test_zero_clearance_does_not_take_the_ground_for_an_obstacle():
+    g = grid(10, 10)
+    dtm = np.zeros(g.shape)
+    layer = terrain_from_points(*ground_everywhere(g, dtm), dtm, g)
+    flat = UGV.model_copy(update={"clearance_m": 0.0})
+    assert not geometry_impassable(layer, flat).any()
