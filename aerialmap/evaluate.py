@@ -416,7 +416,10 @@ def _write_outputs(sub: Path, name: str, m: dict, arr: dict, previews: bool, rou
                   title="predicted (labelled cells)", truth=arr["truth"])
     sc = arr.get("scores")
     if sc is not None and sc.routes and routes.shown:
-        picked = sc.routes[:routes.shown]
+        # intrusions first (at most half the picture), then the other routes in the order drawn
+        bad = [p for p in sc.routes if p.reachable and p.intrusion_m >= sc.intrusion_m]
+        bad = bad[:max(1, routes.shown // 2)]
+        picked = bad + [p for p in sc.routes if all(p is not b for b in bad)][:routes.shown - len(bad)]
         r = m["routes"]
         reg = "-" if r["median_regret_percent"] is None else f"{r['median_regret_percent']:.1f} %"
         routes_preview(sub / "routes.png", arr["pred_cost"], arr["true_cost"],
