@@ -28,6 +28,8 @@ VARIANTS = {
     "1x16 tanh; Adam; balance 0.25": {"preset": "wide", "mlp": {"hidden": (16,), "class_balance": 0.25}},
     "1x16 tanh; Adam; balance 0.2": {"preset": "wide", "mlp": {"hidden": (16,), "class_balance": 0.2}},
     "1x16 tanh; Adam; fully balanced": {"preset": "wide", "mlp": {"hidden": (16,)}},
+    "height bands 0.1/0.3/1.5 m": {"height_bands_m": (0.1, 0.3, 1.5)},
+    "height bands 0.1/0.5/1.5 m": {"height_bands_m": (0.1, 0.5, 1.5)},
 }
 
 
@@ -42,7 +44,7 @@ def run_one(args):
     if "mlp" in opts:  # the preset's network with these settings changed
         mlp = cfg.model.mlp_config().model_copy(update=opts["mlp"])
         cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"mlp": mlp})})
-    fupd = {k: opts[k] for k in ("local_window", "pca_method") if k in opts}
+    fupd = {k: opts[k] for k in ("local_window", "pca_method", "height_bands_m") if k in opts}
     if fupd:
         cfg = cfg.model_copy(update={"features": cfg.features.model_copy(update=fupd)})
     try:

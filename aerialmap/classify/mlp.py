@@ -77,7 +77,7 @@ class MLPConfig(StrictModel):
 _PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
                    batch_per_class=1)
 
-_LARGE = MLPConfig(hidden=(16,), class_balance=0.2)
+_LARGE = MLPConfig(hidden=(16,), steps=3000, class_balance=0.2)
 
 #: Training cells from which the ``default`` preset is the ``large`` network (below: the paper's)
 LARGE_TRAINING_CELLS = 50_000

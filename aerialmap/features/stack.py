@@ -65,8 +65,9 @@ class FeatureConfig(StrictModel):
     window: int = Field(default=5, ge=1)
     min_valid: int = Field(default=3, ge=1)
     height_bands_m: tuple[float, float, float] = Field(
-        default=(0.15, 0.5, 1.5), description="heights above ground splitting the points of a cell into four bands; "
-                                              "the share of each band is a feature")
+        default=(0.1, 0.5, 1.5), description="heights above ground splitting the points of a cell into four bands; "
+                                             "the share of each band is a feature (0.1 m: measured best against "
+                                             "0.15 m for low vegetation, docs/accuracy.md)")
     local_window: int = Field(default=1, ge=0, description="also the mean over this smaller window: 1 = the "
                               "cell's own values (0: off, window features only as in the paper)")
 
