@@ -118,6 +118,8 @@ class RouteOptions(StrictModel):
     min_distance_m: float = Field(default=20.0, gt=0)
     planner: str = "dstar"
     shown: int = Field(default=6, ge=0)  # routes drawn in routes.png
+    geometry: bool = Field(default=True, description="price both maps with the geometry layer of the file's "
+                           "points (what 'aerialmap classify' + 'costmap' give a user); false: classes only")
 
 
 # ------------------------------------------------------------------------------------------- route scores
@@ -127,33 +129,40 @@ def predicted_cost(classes: np.ndarray, class_names: list[str], profile: Vehicle
     """Cost map of the predicted classes (the map a planner would be given), probabilities passed.
 
     ``geometry`` (a :class:`aerialmap.features.terrain.TerrainLayer` of the same grid) is handed to
-    :func:`aerialmap.cost.cost_from_classes`; the evaluation does not pass one yet.
+    :func:`aerialmap.cost.cost_from_classes`, as ``aerialmap costmap`` does with the geometry.tif beside
+    the class raster.
     """
     return cost_from_classes(classes, class_names, profile, cell_size=cell_size, probabilities=probabilities,
                              dtm=dtm, geometry=geometry)
 
 
 def true_cost_maps(truth: np.ndarray, class_names: list[str], profile: VehicleProfile, *, cell_size: float,
-                   dtm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   dtm: np.ndarray | None = None, geometry=None) -> tuple[np.ndarray, np.ndarray]:
     """Cost map of the true classes (unlabelled cells at the profile's unknown cost) and the mask of cells
-    whose true class is impassable for the profile."""
+    whose true class is impassable for the profile.
+
+    With ``geometry`` the true map also holds what the geometry layer blocks (a parked car on true ground
+    is as impassable as it is on the predicted map), so the regret measures the classes alone; intrusions
+    are always counted in the cells of impassable true *classes*.
+    """
     t = np.asarray(truth).astype(np.int64)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the truth has no probabilities: its classes are priced as they are
-        cost = cost_from_classes(t, class_names, profile, cell_size=cell_size, dtm=dtm)
+        cost = cost_from_classes(t, class_names, profile, cell_size=cell_size, dtm=dtm, geometry=geometry)
     imp_k = np.isposinf(profile.class_costs(list(class_names)))
     impassable = (t >= 0) & imp_k[np.clip(t, 0, len(class_names) - 1)]
     return cost, impassable
 
 
 def check_route_pairs(truth: np.ndarray, class_names: list[str], grid: Grid, routes: RouteOptions,
-                      profile: VehicleProfile, path, dtm: np.ndarray | None = None) -> None:
+                      profile: VehicleProfile, path, dtm: np.ndarray | None = None, geometry=None) -> None:
     """Fail at once (before any training) when no route pair can be drawn on a file's true map."""
     from .plan.score import RoutePairsError, draw_pairs
 
     if routes.pairs == 0:
         return
-    cost, imp = true_cost_maps(truth, class_names, profile, cell_size=grid.cell_size, dtm=dtm)
+    geometry = geometry if routes.geometry else None
+    cost, imp = true_cost_maps(truth, class_names, profile, cell_size=grid.cell_size, dtm=dtm, geometry=geometry)
     try:
         draw_pairs(cost, ~imp, cell_size=grid.cell_size, pairs=1, seed=routes.seed,
                    min_distance_m=routes.min_distance_m)
@@ -163,23 +172,27 @@ def check_route_pairs(truth: np.ndarray, class_names: list[str], grid: Grid, rou
 
 def score_routes(pred: np.ndarray, pred_names: list[str], probs: np.ndarray | None, truth: np.ndarray,
                  truth_names: list[str], grid: Grid, routes: RouteOptions, profile: VehicleProfile,
-                 dtm: np.ndarray | None = None):
+                 dtm: np.ndarray | None = None, geometry=None):
     """``(routes block of metrics.json, RouteScores, predicted cost, true cost)``; ``(None, ...)`` if off.
 
     The true cost map is that of the true classes where the truth has a class and the predicted cost
-    elsewhere (cells without labelled points).
+    elsewhere (cells without labelled points). ``geometry`` (the file's geometry layer) prices both maps
+    when ``routes.geometry`` is set.
     """
     from .plan.score import route_scores
 
     if routes.pairs == 0:
         return None, None, None, None
-    pc = predicted_cost(pred, pred_names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=dtm)
-    tc, imp = true_cost_maps(truth, truth_names, profile, cell_size=grid.cell_size, dtm=dtm)
+    geometry = geometry if routes.geometry else None
+    pc = predicted_cost(pred, pred_names, profile, cell_size=grid.cell_size, probabilities=probs, dtm=dtm,
+                        geometry=geometry)
+    tc, imp = true_cost_maps(truth, truth_names, profile, cell_size=grid.cell_size, dtm=dtm, geometry=geometry)
     # cells without truth (no labelled point) keep the predicted cost: they neither add nor hide regret
     tc = np.where(np.asarray(truth) >= 0, tc, pc)
     sc = route_scores(pc, tc, imp, cell_size=grid.cell_size, pairs=routes.pairs, seed=routes.seed,
                       min_distance_m=routes.min_distance_m, planner=routes.planner)
-    block = {"vehicle": profile.name, "pairs_requested": routes.pairs, **sc.to_dict(), "seed": routes.seed}
+    block = {"vehicle": profile.name, "pairs_requested": routes.pairs, **sc.to_dict(), "seed": routes.seed,
+             "geometry": geometry is not None}
     return block, sc, pc, tc
 
 
@@ -197,6 +210,7 @@ class LabelledFile:
     labels: np.ndarray
     points: int
     sparse: str  # density, cell and PCA radius, for the advice on sparse surveys
+    geometry: object = None  # TerrainLayer of the file's points on the cube's grid (route scores)
 
     @property
     def name(self) -> str:
@@ -215,7 +229,16 @@ def load_labelled(path, config: PipelineConfig, classes: ClassList, *, truth: st
         labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
     except LabelError as err:  # name the file among several
         raise LabelError(f"{Path(path).name}: {err}") from None
-    return LabelledFile(Path(path), cube, labels, len(cloud), _sparse(cloud, cube, config))
+    return LabelledFile(Path(path), cube, labels, len(cloud), _sparse(cloud, cube, config),
+                        geometry_of(cloud, cube))
+
+
+def geometry_of(cloud, cube: FeatureCube):
+    """The geometry layer of a cloud on its feature cube's grid and DTM (as ``aerialmap classify`` writes)."""
+    from .features.terrain import terrain_from_points
+
+    return terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, cube.grid,
+                               return_number=cloud.return_number, number_of_returns=cloud.number_of_returns)
 
 
 def training_data(cubes: list[FeatureCube], labels: list[np.ndarray], classes: ClassList, *,
@@ -303,7 +326,7 @@ def _score_prediction(lf: LabelledFile, chain, model: CellModel, classes: ClassL
     block, sc, pc, tc = (None, None, None, None)
     if profile is not None:
         block, sc, pc, tc = score_routes(chain[-1][0], model.class_names, chain[-1][1], lf.labels, classes.names,
-                                         lf.cube.grid, routes, profile, dtm=lf.cube.dtm)
+                                         lf.cube.grid, routes, profile, dtm=lf.cube.dtm, geometry=lf.geometry)
     m["routes"] = block
     arrays = {"pred": final, "truth": lf.labels, "train": np.zeros(lf.labels.shape, bool), "grid": lf.cube.grid,
               "names": names, "colors": list(classes.colors) + [model.class_colors[model.class_names.index(n)]
@@ -341,8 +364,10 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
             fix = (f"check that the file's ASPRS codes match the class list '{classes.name}', or give labels "
                    f"with --labels")
         require_two_classes(names_present, fix)
+    geometry = geometry_of(cloud, cube) if profile is not None and routes.geometry else None
     if profile is not None:
-        check_route_pairs(labels, classes.names, cube.grid, routes, profile, path or "the file", dtm=cube.dtm)
+        check_route_pairs(labels, classes.names, cube.grid, routes, profile, path or "the file", dtm=cube.dtm,
+                          geometry=geometry)
     # train only on classes present in this file; map them back to the full list afterwards
     remap = np.full(k, -1, dtype=np.int16)
     remap[present] = np.arange(len(present))
@@ -384,7 +409,7 @@ def evaluate_cloud(cloud, config: PipelineConfig, split: SplitConfig, *, truth: 
         if progress:
             progress(f"routes: {routes.pairs} pairs, vehicle {profile.name}")
         block, sc, pc, tc = score_routes(chain[-1][0], names_present, chain[-1][1], labels, classes.names,
-                                         cube.grid, routes, profile, dtm=cube.dtm)
+                                         cube.grid, routes, profile, dtm=cube.dtm, geometry=geometry)
     m["routes"] = block
     m["seconds"] = {"features": round(t_feat, 2), "train": round(t_train, 2), "classify": round(t_cls, 2),
                     "routes": round(time.perf_counter() - t3, 2)}
@@ -511,7 +536,8 @@ def leave_one_out_tool(las_paths: list, out_dir, *, config: PipelineConfig | Non
                              f"codes match the class list '{classes.name}', or give labels with --labels); "
                              f"leave it out of --leave-one-out")
         if profile is not None:
-            check_route_pairs(lf.labels, classes.names, lf.cube.grid, routes, profile, p, dtm=lf.cube.dtm)
+            check_route_pairs(lf.labels, classes.names, lf.cube.grid, routes, profile, p, dtm=lf.cube.dtm,
+                              geometry=lf.geometry)
         files.append(lf)
     out = Path(out_dir)
     results = {}
@@ -586,12 +612,14 @@ def apply_tool(las_paths: list, model_path, out_dir, *, config: PipelineConfig |
         labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
         chain = model.predict_cube(cube, all_iterations=True)
         t_cls = time.perf_counter() - t0
-        lf = LabelledFile(p, cube, labels, len(cloud), "")
+        lf = LabelledFile(p, cube, labels, len(cloud), "",
+                          geometry_of(cloud, cube) if profile is not None and routes.geometry else None)
         if not (labels >= 0).any():
             raise LabelError(f"{p.name} has no labelled cell to test on; check that its ASPRS codes match the "
                              f"class list '{classes.name}' (--classes), or give labels with --labels")
         if profile is not None:
-            check_route_pairs(labels, classes.names, cube.grid, routes, profile, p, dtm=cube.dtm)
+            check_route_pairs(labels, classes.names, cube.grid, routes, profile, p, dtm=cube.dtm,
+                              geometry=lf.geometry)
         t1 = time.perf_counter()
         m, arr = _score_prediction(lf, chain, model, classes, routes, profile)
         m["preset"] = None  # a model file keeps its network settings, not the preset's name

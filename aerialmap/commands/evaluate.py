@@ -35,6 +35,9 @@ def evaluate(
     route_pairs: int = typer.Option(100, "--route-pairs", help="Random start/goal pairs of the route scores "
                                                                "(0: no route scores).", min=0),
     vehicle: str = typer.Option("ugv", "--vehicle", help="Vehicle profile of the route scores (name or YAML)."),
+    geometry: bool = typer.Option(True, "--geometry/--no-geometry", help="Price the route scores' maps with the "
+                                  "geometry layer of the points, as classify + costmap do (--no-geometry: "
+                                  "classes only)."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Accuracy and route scores on labelled files.
@@ -62,7 +65,7 @@ def evaluate(
     if cfg.model.mlp is not None or seed:
         mlp = cfg.model.mlp_config().model_copy(update={"seed": seed})
         cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"mlp": mlp})})
-    routes = RouteOptions(pairs=route_pairs, vehicle=vehicle, seed=seed)
+    routes = RouteOptions(pairs=route_pairs, vehicle=vehicle, seed=seed, geometry=geometry)
     with progress_printer(quiet) as show:
         if model is not None:
             r = apply_tool(list(las), model, out, config=cfg, truth=truth, labels_path=labels, crs=crs,
