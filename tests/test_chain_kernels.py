@@ -209,3 +209,14 @@ def test_classes_and_nan_equal_numpy_argmax_and_masks(seed, rows, cols, k, share
     classes_and_nan(probs, valid, cls, out)
     assert np.array_equal(cls, want_cls)
     assert np.array_equal(out, want, equal_nan=True)
+
+
+def test_tanh_head_matches_libm_tanh_over_its_range():
+    """The vectorised tanh (through exp_inplace) within 1e-14 of the C library's, saturating to +-1."""
+    from aerialmap.classify._chain_kernels import _tanh_inplace
+
+    x = np.concatenate([np.linspace(-30, 30, 20001), [-1e300, -800.0, -1e-300, 0.0, 1e-300, 800.0, 1e300]])
+    got = x.copy()
+    _tanh_inplace(got, np.empty_like(got))
+    np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=1e-14)
+    assert got[-1] == 1.0 and got[-7] == -1.0

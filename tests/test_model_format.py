@@ -327,7 +327,7 @@ def test_default_preset_depends_on_the_training_size():
     assert preset("default", LARGE_TRAINING_CELLS - 1) == PRESETS["paper"]
     assert preset("default", LARGE_TRAINING_CELLS) == PRESETS["large"]
     assert preset("paper", 10 ** 6) == PRESETS["paper"]  # a named preset is what it says
-    assert PRESETS["large"].hidden == (16,) and PRESETS["large"].class_balance < 1
+    assert PRESETS["large"].hidden == (8,) and PRESETS["large"].class_balance < 1
     assert ModelConfig().mlp_config(10 ** 6) == PRESETS["large"]
     assert ModelConfig(preset="wide").mlp_config(10 ** 6) == PRESETS["wide"]
 

@@ -212,6 +212,18 @@ def _sigmoid_inplace(x, t):
         x[i] = 1.0 / (1.0 + x[i])
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _tanh_inplace(x, t):
+    """``x[:] = tanh(x) = 2 / (1 + exp(-2x)) - 1`` through the vectorised :func:`exp_inplace` (the C library's
+    ``tanh`` does not vectorise: it cost 5x the rest of a 16-unit head)."""
+    n = x.shape[0]
+    for i in range(n):
+        x[i] = -2.0 * x[i]
+    exp_inplace(x, t)
+    for i in range(n):
+        x[i] = 2.0 / (1.0 + x[i]) - 1.0
+
+
 @nb.njit(parallel=True, cache=True, nogil=True, error_model="numpy")
 def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
     """Class probabilities of a one-hidden-layer network from first-layer projections, per valid cell.
@@ -221,8 +233,9 @@ def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
     1 tanh, 2 relu), probabilities = softmax(hidden @ w_out + b_out). Invalid cells get 0.
 
     The arithmetic of :func:`aerialmap.features._cell_kernels.mlp_head` in the same order, except that
-    the exponentials are :func:`exp_inplace`. One task per row, in blocks of ``_COLS`` cells laid out
-    channel-major; every cell of a block is computed (invalid ones too), then only valid ones written.
+    the exponentials are :func:`exp_inplace` (tanh too: ``2 / (1 + exp(-2x)) - 1``). One task per row, in
+    blocks of ``_COLS`` cells laid out channel-major; every cell of a block is computed (invalid ones too),
+    then only valid ones written.
     """
     rows, cols = valid.shape
     h = w_out.shape[0]
@@ -260,8 +273,7 @@ def mlp_head(proj, off, valid, ctx, w_ctx, w_out, b_out, act, out):
             if act == 0:
                 _sigmoid_inplace(pre_flat, tmp[:h * nc])
             elif act == 1:
-                for i in range(h * nc):
-                    pre_flat[i] = np.tanh(pre_flat[i])
+                _tanh_inplace(pre_flat, tmp[:h * nc])
             else:
                 for i in range(h * nc):
                     v = pre_flat[i]

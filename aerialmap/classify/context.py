@@ -35,7 +35,7 @@ class ModelConfig(StrictModel):
     ----------
     preset : {"default", "paper", "large", "wide"}
         Network and training settings by name (``paper``: one hidden layer of 3 sigmoid units, trained by
-        SGD, classes drawn in turn; ``large``: one tanh layer of 16, Adam, classes partly evened out;
+        SGD, classes drawn in turn; ``large``: one tanh layer of 8, Adam, classes partly evened out;
         ``default``: ``paper`` below 50 000 training cells, ``large`` from there on; ``wide``: two tanh
         layers of 32, Adam).
     mlp : MLPConfig, optional

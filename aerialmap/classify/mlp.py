@@ -8,7 +8,7 @@ Presets:
 
 * ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
   examples alternating between classes (each step sees one example of each class in turn);
-* ``large``: one hidden layer of 16 tanh units, Adam, minibatches that only partly even out the classes
+* ``large``: one hidden layer of 8 tanh units, Adam, minibatches that only partly even out the classes
   (``class_balance`` 0.2), for training sets of :data:`LARGE_TRAINING_CELLS` cells or more;
 * ``default``: ``paper`` below :data:`LARGE_TRAINING_CELLS` training cells, ``large`` from there on (both
   measured best in their range, see docs/accuracy.md: the paper's network on a tile's 10 % split, the
@@ -77,7 +77,7 @@ class MLPConfig(StrictModel):
 _PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
                    batch_per_class=1)
 
-_LARGE = MLPConfig(hidden=(16,), steps=3000, class_balance=0.2)
+_LARGE = MLPConfig(hidden=(8,), steps=3000, class_balance=0.2)
 
 #: Training cells from which the ``default`` preset is the ``large`` network (below: the paper's)
 LARGE_TRAINING_CELLS = 50_000
@@ -86,7 +86,7 @@ PRESETS: dict[str, MLPConfig] = {
     "paper": _PAPER,
     # measured on the LiDAR HD sample tiles (docs/accuracy.md): with ~10 % of a tile labelled (2.5 k cells)
     # the paper's tiny network generalises better than wider ones; trained on five whole tiles (125 k cells)
-    # and applied to the sixth, the 16-unit network with partial class balance is better on every class
+    # and applied to the sixth, the 8-unit tanh network with partial class balance is better on every class
     "default": _PAPER,
     "large": _LARGE,
     "wide": MLPConfig(),
