@@ -419,6 +419,10 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         raise ConfigError("give a model (--model FILE, from aerialmap train) or --classes-from-file to use the "
                           "points' own ASPRS classes")
     t0 = time.perf_counter()
+    if model_path is not None:
+        from .models import resolve_model
+
+        model_path = resolve_model(model_path)  # a file, or a built-in model's name ('aerialmap models')
     model = CellModel.load(model_path) if model_path is not None else None
     cls_list = load_class_list(class_list) if classes_from_file else None
     cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)

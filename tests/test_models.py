@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 import rasterio
 
@@ -55,23 +54,53 @@ def test_models_command_lists_the_builtins(capsys):
 
 
 def test_classify_with_the_builtin_model_by_name(tmp_path):
-    s = make_survey(SurveyConfig(size_m=(40.0, 40.0), seed=3))
+    """The built-in model finds the buildings and trees of the synthetic survey, which it never saw."""
+    from aerialmap.classify.labels import labels_from_point_classes
+    from aerialmap.grid import Grid
+
+    s = make_survey(SurveyConfig(size_m=(60.0, 60.0), seed=0))
     las = write_survey(s, tmp_path / "s.laz")
     out = tmp_path / "cls"
     assert main(["classify", str(las), "--model", "lidarhd", "--out", str(out), "-q"]) == 0
-    with rasterio.open(out / "classes.tif") as src:
-        assert src.tags()["classes"] == ",".join(model_card("lidarhd").classes)
-        data = src.read(1)
     names = model_card("lidarhd").classes
-    # the synthetic survey's buildings are found by a model that never saw it
-    assert (s.point_class == s.class_names.index("building")).any()
-    assert (data == names.index("building")).mean() > 0.02
-    assert np.isin(np.unique(data), list(range(len(names))) + [255]).all()
+    with rasterio.open(out / "classes.tif") as src:
+        assert src.tags()["classes"] == ",".join(names)
+        data = src.read(1)
+    grid = Grid.from_points(s.cloud.x, s.cloud.y, 0.3, s.cloud.crs)
+    truth = labels_from_point_classes(s.cloud.x, s.cloud.y, s.point_class, grid, len(s.class_names))
+    assert data.shape == truth.shape
+    for name in ("building", "tree"):
+        t = truth == s.class_names.index(name)
+        assert t.sum() > 1000
+        assert (data[t] == names.index(name)).mean() > 0.85, name
+    road = truth == s.class_names.index("road")
+    assert (data[road] == names.index("ground")).mean() > 0.9
 
 
 def test_classify_with_unknown_model_name_is_one_line(tmp_path, capsys):
     s = make_survey(SurveyConfig(size_m=(20.0, 20.0), seed=1))
     las = write_survey(s, tmp_path / "s.laz")
-    assert main(["classify", str(las), "--model", "lidarhdd", "--out", str(tmp_path / "o")]) == 2
+    assert main(["classify", str(las), "--model", "lidarhdd", "--out", str(tmp_path / "o"), "-q"]) == 2
     err = [e for e in capsys.readouterr().err.strip().splitlines() if not e.startswith("warning:")]
-    assert len(err) == 1 and "aerialmap models" in err[0]
+    assert len(err) == 1 and err[0].startswith("error: ") and "aerialmap models" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_batch_job_takes_a_builtin_model_by_name(tmp_path):
+    from aerialmap.batch.config import load_job
+
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    write_survey(make_survey(SurveyConfig(size_m=(30.0, 30.0), seed=5)), tiles / "a.laz")
+    job = tmp_path / "job.yaml"
+    job.write_text("tiles: tiles/*.laz\ntrain:\n  model: lidarhd\nvehicle: ugv\n"
+                   "output:\n  dir: out\nrun:\n  scheduler: sync\n")
+    assert load_job(job).train.model == __import__("pathlib").Path("lidarhd")
+    assert main(["run", str(job)]) == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["outputs"]["model"] == str(resolve_model("lidarhd"))
+    with rasterio.open(tmp_path / "out" / "classes.tif") as src:
+        assert src.tags()["classes"] == ",".join(model_card("lidarhd").classes)
+    # a file of that name beside the job wins over the built-in model
+    (tmp_path / "lidarhd").write_bytes(b"not a model")
+    assert main(["run", str(job), "--force"]) == 2

@@ -27,7 +27,8 @@ class TrainSpec(StrictModel):
     Attributes
     ----------
     model : path, optional
-        An existing model file (``aerialmap train``); nothing is trained.
+        An existing model file (``aerialmap train``) or the name of a built-in model (``lidarhd``;
+        ``aerialmap models`` lists them); nothing is trained.
     tiles : list of str, optional
         Tiles to train on: file names, stems or globs matched against the job's tiles (default: all).
     truth : {"asprs"}, optional
@@ -231,6 +232,13 @@ def _resolve(base: Path, value):
     return str(p if p.is_absolute() else base / p)
 
 
+def _builtin_model(base: Path, value) -> bool:
+    """``model: lidarhd`` names a built-in model when no file of that name lies beside the job file."""
+    from ..models import builtin_names
+
+    return isinstance(value, str) and value in builtin_names() and not (base / value).exists()
+
+
 def resolve_paths(data: dict, base: Path) -> dict:
     """Make the relative paths of a raw job mapping relative to ``base`` (the YAML file's folder)."""
     d = dict(data)
@@ -243,7 +251,7 @@ def resolve_paths(data: dict, base: Path) -> dict:
     if isinstance(d.get("train"), dict):
         t = dict(d["train"])
         for k in ("model", "labels"):
-            if t.get(k) is not None:
+            if t.get(k) is not None and not (k == "model" and _builtin_model(base, t[k])):
                 t[k] = _resolve(base, t[k])
         d["train"] = t
     if isinstance(d.get("output"), dict) and d["output"].get("dir") is not None:

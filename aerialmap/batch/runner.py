@@ -381,9 +381,12 @@ def obtain_model(cfg: JobConfig, index: TileIndex, out_dir: Path, *, force: bool
     from ..pipeline import train_tool
 
     if cfg.train.model is not None:
-        if not Path(cfg.train.model).is_file():
-            raise ModelError(f"train.model {cfg.train.model} not found; train one with 'aerialmap train'")
-        return Path(cfg.train.model)
+        from ..models import resolve_model
+
+        try:
+            return resolve_model(cfg.train.model)  # a file, or a built-in model's name
+        except ModelError as err:
+            raise ModelError(f"train.model: {err}") from None
     paths = training_tiles(cfg, index)
     key = _train_key(cfg, paths, index)
     model_path, side = out_dir / "model.pt", out_dir / "model.json"
@@ -664,7 +667,9 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
         class_names, class_colors = cl.names, cl.colors
         probabilities = False
     else:
-        model_path = Path(model_path)
+        from ..models import resolve_model
+
+        model_path = resolve_model(model_path)  # a file, or a built-in model's name
         model = CellModel.load(model_path)  # a clear error for a bad model before any work
         class_names, class_colors = model.class_names, model.class_colors
     with run_lock(out):

@@ -11,7 +11,8 @@ from ._common import progress_printer
 
 def classify(
     las: list[Path] = typer.Argument(..., help="LAS/LAZ tiles to classify."),
-    model: Path | None = typer.Option(None, "--model", "-m", help="Model file written by 'aerialmap train'."),
+    model: str | None = typer.Option(None, "--model", "-m", help="Model file written by 'aerialmap train', or a "
+                                     "built-in model's name ('aerialmap models' lists them: lidarhd)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
     classes_from_file: bool = typer.Option(False, "--classes-from-file", help="No model: the class raster from "
                                            "the points' own ASPRS classes (LiDAR HD, 3DEP, AHN ...) mapped "
