@@ -344,3 +344,41 @@ def test_model_files_without_class_balance_load_fully_balanced(model, survey, tm
     c1, p1 = model.predict_cube(survey[2])
     c2, p2 = old.predict_cube(survey[2])
     assert np.array_equal(c1, c2) and np.array_equal(p1, p2, equal_nan=True)
+
+
+@pytest.mark.parametrize("hidden", [(4,), (4, 3)])
+def test_shared_first_layer_needs_one_projection_and_predicts_as_the_full_networks(survey, hidden):
+    _, fc, cube, truth, _, names = survey
+    mlp = MLPConfig(hidden=hidden, steps=150, batch_per_class=8, share_first_layer=True)
+    model = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    w0 = model.networks[0]["0.weight"][:, :len(model.feature_names)]
+    for net in model.networks[1:]:  # the feature weights and biases stayed those of the first network
+        assert np.array_equal(net["0.weight"][:, :w0.shape[1]], w0)
+        assert np.array_equal(net["0.bias"], model.networks[0]["0.bias"])
+        assert not np.array_equal(net["2.weight"], model.networks[0]["2.weight"][:, :net["2.weight"].shape[1]])
+    stages = chain_stages(model)
+    assert [st.off for st in stages] == [0, 0, 0] and sum(st.b.size for st in stages) == hidden[0]
+    _assert_chain_equal(model.predict_cube(cube, all_iterations=True), _reference_chain(model, cube))
+    loaded = CellModel.load(model.save(survey[4].parent / f"shared{len(hidden)}.model"))
+    assert sum(st.b.size for st in chain_stages(loaded)) == hidden[0]
+    c1, p1 = model.predict_cube(cube)
+    c2, p2 = loaded.predict_cube(cube)
+    assert np.array_equal(c1, c2) and np.array_equal(p1, p2, equal_nan=True)
+
+
+def test_shared_first_layer_strips_equal_the_cube_path(survey):
+    """The production strip path (one projection per cell for the whole chain) equals the cube path."""
+    from aerialmap.pipeline import classify_cloud
+
+    s, fc, cube, truth, _, names = survey
+    mlp = MLPConfig(hidden=(6,), steps=200, batch_per_class=16, share_first_layer=True, class_balance=0.2)
+    model = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    g = cube.grid
+    whole_c, whole_p, _ = classify_cloud(s.cloud, model, grid=g)
+    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=g.cols * 25)
+    ok = ~np.isnan(whole_p)
+    assert np.array_equal(ok, ~np.isnan(res.probs)) and ok.any()
+    assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
+    assert (res.classes == whole_c).mean() > 0.999

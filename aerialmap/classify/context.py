@@ -251,14 +251,20 @@ class _Stage:
 
     ``head`` is ``(activation code, w_out (h, k), b_out)`` when the rest is one activation and the output
     layer (every preset), applied by a compiled kernel; otherwise the torch network is rebuilt from ``state``.
+    The projections ``x @ w_in + b`` of the chain's networks sit side by side, this one's at columns
+    ``off .. off + h``; a network that shares the first network's feature weights and biases
+    (``MLPConfig.share_first_layer``) reads that one's (``w_in`` and ``b`` are then empty: nothing of its own
+    to project).
     """
 
-    w_in: np.ndarray  # (n_features, hidden) float32
-    b: np.ndarray  # (hidden,) float32
+    w_in: np.ndarray  # (n_features, hidden) float32, (n_features, 0) when shared
+    b: np.ndarray  # (hidden,) float32, (0,) when shared
     w_ctx: np.ndarray | None  # (n_classes, hidden) float32, None for the first network
     head: tuple | None
     state: dict
     n_in: int
+    off: int = 0  # first column of this network's projections
+    h: int = 0  # hidden units of the first layer
 
 
 _ACT_CODE = {"sigmoid": 0, "tanh": 1, "relu": 2}
@@ -267,16 +273,28 @@ _ACT_CODE = {"sigmoid": 0, "tanh": 1, "relu": 2}
 def chain_stages(model: CellModel) -> list[_Stage]:
     """The model's networks split at their first linear layer (the only place the features enter)."""
     nf, k = len(model.feature_names), model.n_classes
-    stages = []
+    stages: list[_Stage] = []
     simple = len(model.mlp.hidden) == 1
+    width = 0
+    first = None
     for it, state in enumerate(model.networks):
         w = np.asarray(state["0.weight"], dtype=np.float32)  # (hidden, inputs)
         head = None
         if simple:
             w_out = np.ascontiguousarray(np.asarray(state["2.weight"]).T, dtype=np.float64)
             head = (_ACT_CODE[model.mlp.activation], w_out, np.asarray(state["2.bias"], dtype=np.float64))
-        stages.append(_Stage(np.ascontiguousarray(w[:, :nf].T), np.asarray(state["0.bias"], dtype=np.float32),
-                             np.ascontiguousarray(w[:, nf:].T) if it else None, head, state, nf + (k if it else 0)))
+        w_in = np.ascontiguousarray(w[:, :nf].T)
+        b = np.asarray(state["0.bias"], dtype=np.float32)
+        h = b.size
+        if first is not None and np.array_equal(w_in, first[0]) and np.array_equal(b, first[1]):
+            off, w_in, b = first[2], w_in[:, :0], b[:0]  # the first network's projections serve
+        else:
+            off = width
+            width += h
+            if first is None:
+                first = (w_in, b, off)
+        stages.append(_Stage(w_in, b, np.ascontiguousarray(w[:, nf:].T) if it else None, head, state,
+                             nf + (k if it else 0), off, h))
     return stages
 
 
@@ -354,7 +372,6 @@ def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid,
     no_ctx = np.zeros((0, 0, k), dtype=np.float32)
     no_w = np.zeros((k, 1), dtype=np.float64)
     results = []
-    offset = 0
     for it, st in enumerate(stages):
         act, w_out, b_out = st.head
         if it > 0:
@@ -363,9 +380,8 @@ def _chain_compiled(model: CellModel, stages: list[_Stage], pieces: list, valid,
         # the heads read the context (computed above), not the previous probabilities: overwrite them
         for lo, piece in pieces:
             hi = lo + piece.shape[0]
-            mlp_head(piece, offset, valid[lo:hi], ctx[lo:hi] if it > 0 else no_ctx, w_ctx, w_out, b_out, act,
+            mlp_head(piece, st.off, valid[lo:hi], ctx[lo:hi] if it > 0 else no_ctx, w_ctx, w_out, b_out, act,
                      probs[lo:hi])
-        offset += st.b.size
         if all_iterations or it == len(stages) - 1:
             cls = np.empty((rows, cols), dtype=np.int16)
             out = np.empty_like(probs) if all_iterations and it < len(stages) - 1 else probs
@@ -387,9 +403,8 @@ def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all
     flat = proj.reshape(-1, proj.shape[-1])
     results = []
     probs = None
-    offset = 0
     for it, st in enumerate(stages):
-        h = st.b.size
+        h, offset = st.h, st.off
         ctx = None
         if it > 0:
             ctx = _context_features(probs, voter, model.context_window).reshape(-1, k)
@@ -401,7 +416,6 @@ def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all
                 if ctx is not None:
                     pre = pre + ctx[idx] @ st.w_ctx
                 p[s:s + idx.size] = torch.softmax(tails[it](torch.from_numpy(np.ascontiguousarray(pre))), dim=1).numpy()
-        offset += h
         probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
         probs[sel] = p
         probs = probs.reshape(rows, cols, k)
@@ -490,7 +504,12 @@ def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_n
                 _context_features(p, c.valid & c.has_points, config.context_window).reshape(-1, k)[s]
                 for p, c, s in zip(probs_per_cube, cubes, sels)])
             X = np.concatenate([X0, ctx], axis=1)
-        net = train_network(X, y, k, mlp.model_copy(update={"seed": mlp.seed + it}), class_names=class_names)
+        fixed = None
+        if it > 0 and mlp.share_first_layer:
+            first = model.networks[0]
+            fixed = (np.asarray(first["0.weight"]), np.asarray(first["0.bias"]))
+        net = train_network(X, y, k, mlp.model_copy(update={"seed": mlp.seed + it}), class_names=class_names,
+                            fixed_first=fixed)
         model.networks.append(network_state(net))
         if it < config.context_iterations:
             probs_per_cube = []

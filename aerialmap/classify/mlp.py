@@ -61,6 +61,11 @@ class MLPConfig(StrictModel):
         each per step, in turn), 0 draws cells as they come (class frequencies of the training data), and in
         between a class of ``n`` cells is drawn in proportion to ``n ** (1 - class_balance)``. Full balance
         makes a rare class win every ambiguous cell (high recall, low precision).
+    share_first_layer : bool
+        The context networks keep the first network's weights and biases of the features (only their
+        context weights and output layer are trained), so applying a model needs one first-layer projection
+        per cell instead of one per network: a third of the memory and the work for two context
+        iterations (one-hidden-layer networks).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -72,6 +77,7 @@ class MLPConfig(StrictModel):
     batch_per_class: int = Field(default=64, ge=1)
     seed: int = 0
     class_balance: float = Field(default=1.0, ge=0, le=1)
+    share_first_layer: bool = False
 
 
 _PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
@@ -140,12 +146,14 @@ def build_network(n_in: int, n_out: int, config: MLPConfig) -> nn.Sequential:
 
 
 def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfig, *,
-                  class_names: list[str] | None = None) -> nn.Sequential:
+                  class_names: list[str] | None = None,
+                  fixed_first: tuple[np.ndarray, np.ndarray] | None = None) -> nn.Sequential:
     """Train an MLP on features ``X`` (n, d, scaled to [-1, 1]) and labels ``y`` (0..n_classes-1).
 
     Every optimisation step draws ``batch_per_class`` examples of each class (with replacement), so rare
     classes weigh as much as common ones, as in the paper's alternating presentation. Deterministic for a
-    given seed.
+    given seed. ``fixed_first``: ``(w (hidden, m), b (hidden,))``, the first layer's weights of the first ``m``
+    inputs and its biases, kept fixed (only the other weights are trained).
     """
     import torch
     from torch import nn  # noqa: F811
@@ -167,6 +175,20 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
                 bound = 1.0 / np.sqrt(m.in_features)
                 m.weight.copy_(torch.empty_like(m.weight).uniform_(-bound, bound, generator=gen))
                 m.bias.copy_(torch.empty_like(m.bias).uniform_(-bound, bound, generator=gen))
+    keep = None
+    if fixed_first is not None:
+        fw = torch.as_tensor(np.asarray(fixed_first[0], dtype=np.float32))
+        fb = torch.as_tensor(np.asarray(fixed_first[1], dtype=np.float32))
+        if fw.shape[0] != net[0].out_features or fw.shape[1] > X.shape[1] or fb.shape != (net[0].out_features,):
+            raise ValueError(f"fixed first layer {tuple(fw.shape)} does not fit a network of {X.shape[1]} inputs "
+                             f"and {net[0].out_features} first units")
+        keep = (fw, fb)
+
+        def restore():
+            with torch.no_grad():
+                net[0].weight[:, :fw.shape[1]] = fw
+                net[0].bias.copy_(fb)
+        restore()
     if config.optimizer == "sgd":
         opt = torch.optim.SGD(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     else:
@@ -195,6 +217,8 @@ def train_network(X: np.ndarray, y: np.ndarray, n_classes: int, config: MLPConfi
             loss.backward()
             opt.step()
             sched.step()
+            if keep is not None:
+                restore()
     net.eval()
     return net
 
