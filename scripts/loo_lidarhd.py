@@ -60,7 +60,7 @@ def make_config(overrides: dict):
 
     merged = merge(PipelineConfig().model_dump(mode="json"), overrides)
     mlp = overrides.get("model", {}).get("mlp")
-    if isinstance(mlp, dict):  # model.mlp.x=...: the preset's settings with those changed
+    if isinstance(mlp, dict):  # model.mlp.x=...: the preset's settings with those changed (default: paper)
         base = preset(merged["model"].get("preset", "default")).model_dump(mode="json")
         merged["model"]["mlp"] = merge(base, mlp)
     return PipelineConfig.model_validate(merged)
