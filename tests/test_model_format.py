@@ -74,7 +74,7 @@ def _reference_chain(model: CellModel, cube: FeatureCube):
         x = x0 if it == 0 else np.concatenate(
             [x0, _context_features(probs, cube.valid & cube.has_points, model.context_window).reshape(-1, k)[sel]],
             axis=1)
-        p = predict_proba(network_from_state(state, x.shape[1], k, model.mlp), x)
+        p = predict_proba(network_from_state(state, x.shape[1], k, model.mlp.for_network(it)), x)
         probs = np.full((rows * cols, k), np.nan, dtype=np.float32)
         probs[sel] = p
         probs = probs.reshape(rows, cols, k)
@@ -327,7 +327,8 @@ def test_default_preset_depends_on_the_training_size():
     assert preset("default", LARGE_TRAINING_CELLS - 1) == PRESETS["paper"]
     assert preset("default", LARGE_TRAINING_CELLS) == PRESETS["large"]
     assert preset("paper", 10 ** 6) == PRESETS["paper"]  # a named preset is what it says
-    assert PRESETS["large"].hidden == (8,) and PRESETS["large"].class_balance < 1
+    assert PRESETS["large"].hidden == (8,) and PRESETS["large"].context_hidden == (3,)
+    assert PRESETS["large"].class_balance < 1
     assert ModelConfig().mlp_config(10 ** 6) == PRESETS["large"]
     assert ModelConfig(preset="wide").mlp_config(10 ** 6) == PRESETS["wide"]
 
@@ -373,6 +374,43 @@ def test_shared_first_layer_strips_equal_the_cube_path(survey):
 
     s, fc, cube, truth, _, names = survey
     mlp = MLPConfig(hidden=(6,), steps=200, batch_per_class=16, share_first_layer=True, class_balance=0.2)
+    model = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    g = cube.grid
+    whole_c, whole_p, _ = classify_cloud(s.cloud, model, grid=g)
+    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=g.cols * 25)
+    ok = ~np.isnan(whole_p)
+    assert np.array_equal(ok, ~np.isnan(res.probs)) and ok.any()
+    assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
+    assert (res.classes == whole_c).mean() > 0.999
+
+
+@pytest.mark.parametrize("hidden", [(6,), (5, 3)])
+def test_narrower_context_networks_predict_as_their_torch_networks(survey, hidden):
+    """``context_hidden``: the context networks have their own (smaller) hidden layers, compiled or torch."""
+    _, fc, cube, truth, _, names = survey
+    mlp = MLPConfig(hidden=hidden, context_hidden=(2,), steps=150, batch_per_class=8)
+    model = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    assert [net["0.bias"].shape[0] for net in model.networks] == [hidden[0], 2, 2]
+    stages = chain_stages(model)
+    assert all((st.head is not None) == (len(hidden) == 1) for st in stages)
+    assert [st.off for st in stages] == [0, hidden[0], hidden[0] + 2]
+    _assert_chain_equal(model.predict_cube(cube, all_iterations=True), _reference_chain(model, cube))
+    loaded = CellModel.load(model.save(survey[4].parent / f"narrow{len(hidden)}.model"))
+    c1, p1 = model.predict_cube(cube)
+    c2, p2 = loaded.predict_cube(cube)
+    assert np.array_equal(c1, c2) and np.array_equal(p1, p2, equal_nan=True)
+
+
+def test_the_large_preset_strips_equal_the_cube_path(survey):
+    """The default network for large training sets (narrow context networks) through the production strip
+    path equals the cube path."""
+    from aerialmap.classify.mlp import PRESETS
+    from aerialmap.pipeline import classify_cloud
+
+    s, fc, cube, truth, _, names = survey
+    mlp = PRESETS["large"].model_copy(update={"steps": 200})
     model = train_cell_model([cube], [truth], names, feature_config=fc,
                              config=ModelConfig(mlp=mlp, context_iterations=2))
     g = cube.grid

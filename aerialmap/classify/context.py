@@ -35,9 +35,9 @@ class ModelConfig(StrictModel):
     ----------
     preset : {"default", "paper", "large", "wide"}
         Network and training settings by name (``paper``: one hidden layer of 3 sigmoid units, trained by
-        SGD, classes drawn in turn; ``large``: one tanh layer of 8, Adam, classes partly evened out;
-        ``default``: ``paper`` below 50 000 training cells, ``large`` from there on; ``wide``: two tanh
-        layers of 32, Adam).
+        SGD, classes drawn in turn; ``large``: one tanh layer of 8 (3 in the context networks), Adam,
+        classes partly evened out; ``default``: ``paper`` below 50 000 training cells, ``large`` from there
+        on; ``wide``: two tanh layers of 32, Adam).
     mlp : MLPConfig, optional
         Explicit network settings instead of the preset.
     context_iterations : int
@@ -274,7 +274,7 @@ def chain_stages(model: CellModel) -> list[_Stage]:
     """The model's networks split at their first linear layer (the only place the features enter)."""
     nf, k = len(model.feature_names), model.n_classes
     stages: list[_Stage] = []
-    simple = len(model.mlp.hidden) == 1
+    simple = all(len(model.mlp.for_network(i).hidden) == 1 for i in range(len(model.networks)))
     width = 0
     first = None
     for it, state in enumerate(model.networks):
@@ -398,7 +398,7 @@ def _chain_torch(model: CellModel, stages: list[_Stage], proj, valid, voter, all
 
     rows, cols = valid.shape
     k = model.n_classes
-    tails = [network_from_state(st.state, st.n_in, k, model.mlp)[1:] for st in stages]
+    tails = [network_from_state(st.state, st.n_in, k, model.mlp.for_network(i))[1:] for i, st in enumerate(stages)]
     sel = np.nonzero(valid.ravel())[0]
     flat = proj.reshape(-1, proj.shape[-1])
     results = []
@@ -508,8 +508,8 @@ def train_cell_model(cubes: list[FeatureCube], labels: list[np.ndarray], class_n
         if it > 0 and mlp.share_first_layer:
             first = model.networks[0]
             fixed = (np.asarray(first["0.weight"]), np.asarray(first["0.bias"]))
-        net = train_network(X, y, k, mlp.model_copy(update={"seed": mlp.seed + it}), class_names=class_names,
-                            fixed_first=fixed)
+        net = train_network(X, y, k, mlp.for_network(it).model_copy(update={"seed": mlp.seed + it}),
+                            class_names=class_names, fixed_first=fixed)
         model.networks.append(network_state(net))
         if it < config.context_iterations:
             probs_per_cube = []

@@ -8,8 +8,8 @@ Presets:
 
 * ``paper``: one hidden layer of 3 sigmoid units, plain SGD (backprop) with learning rate 0.05, training
   examples alternating between classes (each step sees one example of each class in turn);
-* ``large``: one hidden layer of 8 tanh units, Adam, minibatches that only partly even out the classes
-  (``class_balance`` 0.2), for training sets of :data:`LARGE_TRAINING_CELLS` cells or more;
+* ``large``: one hidden layer of 8 tanh units (3 for the context networks), Adam, minibatches that only
+  partly even out the classes (``class_balance`` 0.2), for training sets of :data:`LARGE_TRAINING_CELLS` cells or more;
 * ``default``: ``paper`` below :data:`LARGE_TRAINING_CELLS` training cells, ``large`` from there on (both
   measured best in their range, see docs/accuracy.md: the paper's network on a tile's 10 % split, the
   wider one when whole tiles are the training data and the model is applied to tiles it never saw);
@@ -66,6 +66,9 @@ class MLPConfig(StrictModel):
         context weights and output layer are trained), so applying a model needs one first-layer projection
         per cell instead of one per network: a third of the memory and the work for two context
         iterations (one-hidden-layer networks).
+    context_hidden : list of int, optional
+        Hidden layers of the context networks (default: ``hidden``); narrower ones keep fewer numbers per
+        cell while a map is classified.
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -78,12 +81,19 @@ class MLPConfig(StrictModel):
     seed: int = 0
     class_balance: float = Field(default=1.0, ge=0, le=1)
     share_first_layer: bool = False
+    context_hidden: tuple[int, ...] | None = None
+
+    def for_network(self, index: int) -> MLPConfig:
+        """The settings of the chain's network ``index`` (the context networks may be narrower)."""
+        if index > 0 and self.context_hidden is not None:
+            return self.model_copy(update={"hidden": self.context_hidden, "context_hidden": None})
+        return self
 
 
 _PAPER = MLPConfig(hidden=(3,), activation="sigmoid", optimizer="sgd", lr=0.05, weight_decay=0.0, steps=6000,
                    batch_per_class=1)
 
-_LARGE = MLPConfig(hidden=(8,), steps=3000, class_balance=0.2)
+_LARGE = MLPConfig(hidden=(8,), context_hidden=(3,), steps=3000, class_balance=0.2)
 
 #: Training cells from which the ``default`` preset is the ``large`` network (below: the paper's)
 LARGE_TRAINING_CELLS = 50_000
