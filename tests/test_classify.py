@@ -135,3 +135,13 @@ def test_corrupt_model_file_is_a_clear_error(tmp_path):
         CellModel.load(p)
     with pytest.raises(ModelError, match="not found"):
         CellModel.load(tmp_path / "missing.pt")
+
+
+def test_a_seed_replaces_the_networks_seed_but_keeps_the_size_dependent_preset():
+    from aerialmap.classify.context import ModelConfig
+    from aerialmap.classify.mlp import preset
+
+    small, large = ModelConfig(seed=3).mlp_config(1_000), ModelConfig(seed=3).mlp_config(200_000)
+    assert small == preset("paper").model_copy(update={"seed": 3})
+    assert large == preset("large").model_copy(update={"seed": 3})
+    assert ModelConfig().mlp_config(200_000) == preset("large")

@@ -47,6 +47,8 @@ class ModelConfig(StrictModel):
         Side in cells of the window of the context features.
     scale_percentiles : (float, float)
         Percentiles of the training cells mapped to -1 and 1 when features are rescaled (then clipped).
+    seed : int, optional
+        Seed of the networks' training, replacing the preset's (or ``mlp``'s) seed.
     """
 
     preset: str = "default"
@@ -54,10 +56,13 @@ class ModelConfig(StrictModel):
     context_iterations: int = Field(default=2, ge=0, le=10)
     context_window: int = Field(default=5, ge=3)
     scale_percentiles: tuple[float, float] = (0.5, 99.5)
+    seed: int | None = Field(default=None, description="seed of the networks' training, replacing the "
+                             "preset's (or mlp's) seed")
 
     def mlp_config(self, n_train: int | None = None) -> MLPConfig:
         """The network settings for ``n_train`` training cells (the ``default`` preset depends on it)."""
-        return self.mlp if self.mlp is not None else preset(self.preset, n_train)
+        mlp = self.mlp if self.mlp is not None else preset(self.preset, n_train)
+        return mlp if self.seed is None else mlp.model_copy(update={"seed": self.seed})
 
 
 @dataclass

@@ -25,7 +25,8 @@ def evaluate(
     classes: str = typer.Option(None, "--classes", help="Class list: 'asprs' (default), 'default' or YAML."),
     config: Path = typer.Option(None, "--config", help="Pipeline YAML (classes, features, model)."),
     features: str = typer.Option(None, "--features", help="Feature groups, e.g. 'height,pca' (ablations)."),
-    preset: str = typer.Option(None, "--preset", help="Network preset: 'default' or 'paper'."),
+    preset: str = typer.Option(None, "--preset", help="Network preset: 'default' (the paper's below 50 000 training "
+                                "cells, 'large' from there on), 'paper', 'large' or 'wide'."),
     context: int = typer.Option(None, "--context", help="Context retraining iterations (default 2)."),
     crs: str = typer.Option(None, "--crs", help="CRS of the files if their headers have none."),
     leave_one_out: bool = typer.Option(
@@ -63,8 +64,8 @@ def evaluate(
     cfg = build_config(config, classes=classes or "asprs", cell=cell, features=features, preset=preset,
                        context=context)
     if cfg.model.mlp is not None or seed:
-        mlp = cfg.model.mlp_config().model_copy(update={"seed": seed})
-        cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"mlp": mlp})})
+        # the seed replaces the network's own, whatever preset the training size picks
+        cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"seed": seed})})
     routes = RouteOptions(pairs=route_pairs, vehicle=vehicle, seed=seed, geometry=geometry)
     with progress_printer(quiet) as show:
         if model is not None:

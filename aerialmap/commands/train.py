@@ -19,7 +19,8 @@ def train(
     config: Path = typer.Option(None, "--config", help="Pipeline YAML (classes, features, model)."),
     cell: float = typer.Option(None, "--cell", help="Cell size in metres (default 0.3)."),
     features: str = typer.Option(None, "--features", help="Feature groups, e.g. 'height,color,intensity,pca'."),
-    preset: str = typer.Option(None, "--preset", help="Network preset: 'default' or 'paper'."),
+    preset: str = typer.Option(None, "--preset", help="Network preset: 'default' (the paper's below 50 000 training "
+                                "cells, 'large' from there on), 'paper', 'large' or 'wide'."),
     context: int = typer.Option(None, "--context", help="Context retraining iterations (default 2)."),
     crs: str = typer.Option(None, "--crs", help="CRS of the files if their headers have none (e.g. EPSG:2154)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing model file."),
