@@ -51,8 +51,10 @@ def main(argv=None) -> int:
         s = json.loads(a.figures.read_text())
         figures = {"mean_iou": s.get("mean_iou"), "mean_class_accuracy": s.get("mean_class_accuracy"),
                    "overall_accuracy": s.get("overall_accuracy")}
-        for k, v in s.get("per_class_iou", {}).items():
-            figures[f"{k}_iou"] = v
+        for key, suffix in (("per_class_iou", "iou"), ("per_class_accuracy", "recall"),
+                            ("per_class_precision", "precision")):
+            for k, v in s.get(key, {}).items():
+                figures[f"{k}_{suffix}"] = v
         routes = s.get("routes") or {}
         for k in ("obstacle_intrusion_percent", "median_regret_percent"):
             if isinstance(routes.get(k), (int, float)):

@@ -30,8 +30,22 @@ def models(
         typer.echo(f"  trained on {len(c.trained_on)} files, {c.cells:,} labelled cells; "
                    f"{c.size_bytes / 1024:.0f} KiB")
         if f:
-            parts = [f"{k.replace('_', ' ')} {v:.1f} %" for k, v in f.items() if isinstance(v, (int, float))]
-            typer.echo(f"  {c.protocol or 'figures'}: {', '.join(parts)}")
+            typer.echo(f"  {c.protocol or 'figures'}:")
+            head = [f"{label} {f[k]:.1f} %" for k, label in (("mean_iou", "mean IoU"),
+                                                              ("mean_class_accuracy", "mean class accuracy"))
+                    if isinstance(f.get(k), (int, float))]
+            if head:
+                typer.echo(f"    {', '.join(head)}")
+            for suffix, label in (("iou", "IoU"), ("recall", "recall"), ("precision", "precision")):
+                vals = [f"{n} {f[f'{n}_{suffix}']:.1f}" for n in c.classes
+                        if isinstance(f.get(f"{n}_{suffix}"), (int, float))]
+                if vals:
+                    typer.echo(f"    {label} (%): {', '.join(vals)}")
+            routes = [f"{label} {f[k]:.1f} %" for k, label in (("routes_obstacle_intrusion", "obstacle intrusions"),
+                                                               ("routes_median_regret", "median regret"))
+                      if isinstance(f.get(k), (int, float))]
+            if routes:
+                typer.echo(f"    routes: {', '.join(routes)}")
         typer.echo(f"  use: aerialmap classify TILE.laz --model {c.name} --out DIR")
 
 
