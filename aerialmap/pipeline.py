@@ -10,7 +10,7 @@ import logging
 import time
 import warnings
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -236,7 +236,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
                           max_cells: int = 262_144, progress: Progress | None = None,
                           timings: Timings | None = None, release: bool = False,
                           geometry: bool = True,
-                          geometry_sink: Callable[[TerrainLayer], None] | None = None) -> ClassifiedGrid:
+                          geometry_sink: Callable[[TerrainLayer], Future | None] | None = None) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -249,7 +249,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     geometry layer (:func:`aerialmap.features.terrain.terrain_layer`) is computed from the same sorted
     heights once the coordinates are dropped; with ``geometry_sink`` it is handed to that callable as soon
     as computed (e.g. to write it in a thread while the features are computed) and not kept in the result,
-    so the peak memory of the classification does not hold it.
+    so the peak memory of the classification does not hold it; when the sink returns a future (that
+    write), it is awaited before the context chain allocates its arrays, so the two never coexist.
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features._cell_kernels import window_project
@@ -300,7 +301,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     if timings:
         t0 = timings.add("ground (rest)", t0)
     sp.x = sp.y = sp.z = None  # done with the coordinates (PCA computed): the cell channels read attributes
-    layer = None
+    layer = sunk = None
     if geometry:
         from .features.terrain import terrain_layer
 
@@ -314,7 +315,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         if timings:
             t0 = timings.add("geometry", t0)
         if geometry_sink is not None:
-            geometry_sink(layer)
+            sunk = geometry_sink(layer)
             layer = None
     stages = chain_stages(model)
     width = sum(st.b.size for st in stages)
@@ -353,6 +354,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     del sp, pca
     if timings:
         t0 = timings.add("features", t0)
+    if isinstance(sunk, Future):
+        sunk.result()  # the layer's memory is released before the chain's arrays are allocated
     classes, probs = run_chain_projected(model, pieces, valid, valid & has_points, stages=stages)
     if timings:
         timings.add("classify", t0)
@@ -443,9 +446,10 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         # the geometry layer is written in a thread while the features are computed, then dropped: the
         # peak memory of the classification never holds it
         with ThreadPoolExecutor(max_workers=1) as early:
-            def sink(layer: TerrainLayer) -> None:
+            def sink(layer: TerrainLayer) -> Future:
                 geometry_done.append(early.submit(write_geometry_raster, out / "geometry.tif", layer,
                                                   tags={"source": str(las_path)}))
+                return geometry_done[-1]
 
             res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
                                         geometry=geometry, geometry_sink=sink if geometry else None)

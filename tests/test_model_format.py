@@ -368,21 +368,25 @@ def test_shared_first_layer_needs_one_projection_and_predicts_as_the_full_networ
     assert np.array_equal(c1, c2) and np.array_equal(p1, p2, equal_nan=True)
 
 
-def test_shared_first_layer_strips_equal_the_cube_path(survey):
-    """The production strip path (one projection per cell for the whole chain) equals the cube path."""
+def _assert_strips_equal_cube_path(cloud, model, g):
+    """``classify_cloud_strips`` (in strips of 25 rows) gives the probabilities and classes of the cube path."""
     from aerialmap.pipeline import classify_cloud
 
-    s, fc, cube, truth, _, names = survey
-    mlp = MLPConfig(hidden=(6,), steps=200, batch_per_class=16, share_first_layer=True, class_balance=0.2)
-    model = train_cell_model([cube], [truth], names, feature_config=fc,
-                             config=ModelConfig(mlp=mlp, context_iterations=2))
-    g = cube.grid
-    whole_c, whole_p, _ = classify_cloud(s.cloud, model, grid=g)
-    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=g.cols * 25)
+    whole_c, whole_p, _ = classify_cloud(cloud, model, grid=g)
+    res = classify_cloud_strips(cloud, model, grid=g, max_cells=g.cols * 25)
     ok = ~np.isnan(whole_p)
     assert np.array_equal(ok, ~np.isnan(res.probs)) and ok.any()
     assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
     assert (res.classes == whole_c).mean() > 0.999
+
+
+def test_shared_first_layer_strips_equal_the_cube_path(survey):
+    """The production strip path (one projection per cell for the whole chain) equals the cube path."""
+    s, fc, cube, truth, _, names = survey
+    mlp = MLPConfig(hidden=(6,), steps=200, batch_per_class=16, share_first_layer=True, class_balance=0.2)
+    model = train_cell_model([cube], [truth], names, feature_config=fc,
+                             config=ModelConfig(mlp=mlp, context_iterations=2))
+    _assert_strips_equal_cube_path(s.cloud, model, cube.grid)
 
 
 @pytest.mark.parametrize("hidden", [(6,), (5, 3)])
@@ -407,16 +411,9 @@ def test_the_large_preset_strips_equal_the_cube_path(survey):
     """The default network for large training sets (narrow context networks) through the production strip
     path equals the cube path."""
     from aerialmap.classify.mlp import PRESETS
-    from aerialmap.pipeline import classify_cloud
 
     s, fc, cube, truth, _, names = survey
     mlp = PRESETS["large"].model_copy(update={"steps": 200})
     model = train_cell_model([cube], [truth], names, feature_config=fc,
                              config=ModelConfig(mlp=mlp, context_iterations=2))
-    g = cube.grid
-    whole_c, whole_p, _ = classify_cloud(s.cloud, model, grid=g)
-    res = classify_cloud_strips(s.cloud, model, grid=g, max_cells=g.cols * 25)
-    ok = ~np.isnan(whole_p)
-    assert np.array_equal(ok, ~np.isnan(res.probs)) and ok.any()
-    assert np.abs(res.probs[ok] - whole_p[ok]).max() < 1e-4
-    assert (res.classes == whole_c).mean() > 0.999
+    _assert_strips_equal_cube_path(s.cloud, model, cube.grid)
