@@ -180,6 +180,14 @@ class Grid:
         """The grid grown by ``n`` cells on every side."""
         return Grid(self.col0 - n, self.row0 + n, self.rows + 2 * n, self.cols + 2 * n, self.cell_size, self.crs)
 
+    def clip(self, outer: Grid) -> Grid:
+        """The part of this grid inside ``outer`` (same lattice); an empty grid when they do not overlap."""
+        c0 = max(self.col0, outer.col0)
+        c1 = min(self.col0 + self.cols, outer.col0 + outer.cols)
+        r_top = min(self.row0, outer.row0)
+        r_bottom = max(self.row0 - self.rows, outer.row0 - outer.rows)
+        return Grid(c0, r_top, max(r_top - r_bottom, 0), max(c1 - c0, 0), self.cell_size, self.crs)
+
     def window_in(self, outer: Grid) -> tuple[slice, slice]:
         """Slices of ``outer`` covering this grid (both on the same lattice; this grid inside ``outer``)."""
         if abs(outer.cell_size - self.cell_size) > 1e-12:

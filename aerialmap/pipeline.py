@@ -195,30 +195,6 @@ def model_halo_m(model: CellModel, *, include_ground: bool = True) -> float:
     return base + (ctx_cells + 1) * fc.cell_size
 
 
-def tile_grid(bounds: tuple[float, float, float, float], cell_size: float, crs: str | None) -> Grid:
-    """Grid of a tile from its header bounds (on the global lattice; neighbouring tiles share edges)."""
-    return Grid.from_bounds(*bounds, cell_size, crs)
-
-
-def classify_tile(cloud: PointCloud, tile: Grid, model: CellModel, *, halo_m: float | None = None,
-                  timings: Timings | None = None) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
-    """Classify one tile from its points plus a halo of its neighbours' points, cropped to ``tile``.
-
-    ``cloud`` holds the tile's points and every neighbour point within ``halo_m`` (default
-    :func:`model_halo_m`) of the tile; the work grid is ``tile`` padded by the halo, so the result for each
-    cell equals that of classifying the whole survey at once.
-    """
-    halo = model_halo_m(model) if halo_m is None else halo_m
-    pad = int(np.ceil(halo / tile.cell_size))
-    work = tile.pad(pad)
-    inside = work.contains_point(cloud.x, cloud.y)
-    if not inside.all():
-        cloud = cloud.subset(inside)
-    classes, probs, cube = classify_cloud(cloud, model, grid=work, timings=timings)
-    rs, cs = tile.window_in(work)
-    return classes[rs, cs], probs[rs, cs], cube.crop(tile)
-
-
 @dataclass
 class ClassifiedGrid:
     """Result of classifying a whole cloud strip by strip: classes, probabilities, DTM and the geometry

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from aerialmap.batch.config import JobConfig, OutputSpec, RouteSpec, TrainSpec, find_tiles, load_job
 from aerialmap.batch.mosaic import build_vrt, mosaic
 from aerialmap.batch.report import BatchError, RunReport, TileRecord
-from aerialmap.batch.tiles import build_index, clip_grid, footprint_grid, infer_lattice, lattice_footprint
+from aerialmap.batch.tiles import build_index, footprint_grid, infer_lattice, lattice_footprint
 from aerialmap.config import PACKAGE_CONFIGS
 from aerialmap.errors import ConfigError
 from aerialmap.grid import Grid
@@ -136,7 +136,7 @@ def test_footprint_grids_cover_the_survey_grid():
     assert (cover >= 1).all()
     # 50 m is not a multiple of 0.3 m: only the boundary column between tiles is shared
     assert set(np.nonzero((cover > 1).any(axis=0))[0]) == {int(50 / 0.3), int(100 / 0.3)}
-    assert clip_grid(Grid(0, 0, 2, 2, 1.0), Grid(10, 10, 2, 2, 1.0)).size == 0
+    assert Grid(0, 0, 2, 2, 1.0).clip(Grid(10, 10, 2, 2, 1.0)).size == 0
 
 
 # ---------------------------------------------------------------------------------------------- index

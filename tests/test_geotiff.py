@@ -222,3 +222,33 @@ def test_rio_info_shows_georeferenced_styled_raster(class_tif):
     assert info["nodata"] == CLASS_NODATA and info["dtype"] == "uint8"
     assert info["colorinterp"] == ["palette"]
     assert info["res"] == [0.3, 0.3] and info["tiled"] is True and info["compress"] == "deflate"
+
+
+def test_windowed_cost_read_is_the_same_cells_and_honours_the_impassable_tag(tmp_path):
+    g = Grid(1000, 5000, 40, 50, 0.5, CRS)
+    rng = np.random.default_rng(4)
+    cost = rng.uniform(1, 100, g.shape)
+    cost[5:9, 10:30] = np.inf
+    cost[20, 20] = np.nan
+    path = write_cost_raster(tmp_path / "c.tif", cost, g)
+    whole, wg, _ = read_cost_raster(path)
+    # a window of whole cells: rows 3..24, cols 8..31 of the raster
+    x0, y1 = g.cell_to_world(np.array([3]), np.array([8]))
+    x1, y0 = g.cell_to_world(np.array([24]), np.array([31]))
+    part, pg, meta = read_cost_raster(path, bounds=(float(x0[0]), float(y0[0]), float(x1[0]), float(y1[0])))
+    rs, cs = pg.window_in(wg)
+    assert (rs.start, cs.start, pg.shape) == (3, 8, (22, 24))
+    assert np.array_equal(part, whole[rs, cs], equal_nan=True)
+    assert np.isposinf(part[2:6, 2:22]).all() and np.isnan(part[17, 12])
+    assert meta["raster_grid"] == wg
+    # bounds that miss the raster give an empty window, not an error
+    empty, eg, _ = read_cost_raster(path, bounds=(0.0, 0.0, 1.0, 1.0))
+    assert eg.size == 0 and empty.size == 0
+    # a raster whose impassable value is another number (tag) is read by its tag
+    with rasterio.open(path, "r+", IGNORE_COG_LAYOUT_BREAK="YES") as dst:
+        data = dst.read(1)
+        data[data == -1] = -2
+        dst.write(data, 1)
+        dst.update_tags(impassable_value="-2")
+    again, _, _ = read_cost_raster(path, bounds=(float(x0[0]), float(y0[0]), float(x1[0]), float(y1[0])))
+    assert np.isposinf(again[2:6, 2:22]).all()

@@ -405,28 +405,13 @@ def obtain_model(cfg: JobConfig, index: TileIndex, out_dir: Path, *, force: bool
 # ---------------------------------------------------------------------------------------------- routes
 def read_cost_window(cost_tif: Path, bbox: tuple[float, float, float, float]) -> tuple[np.ndarray, Grid]:
     """The part of a cost mosaic inside ``bbox`` (whole cells), as in-memory cost (+inf, NaN) and its grid."""
-    import rasterio
-    from rasterio.windows import Window
+    from ..io.raster import read_cost_raster
 
-    from ..io.raster import COST_IMPASSABLE_ON_DISK
-
-    with rasterio.open(cost_tif) as src:
-        crs = src.crs.to_wkt() if src.crs else None
-        full = Grid.from_transform(src.transform, (src.height, src.width), crs)
-        want = Grid.from_bounds(*bbox, full.cell_size, full.crs)
-        from .tiles import clip_grid
-
-        g = clip_grid(want, full)
-        if g.size == 0:
-            raise AerialmapError(f"the route's window {_extent_text(bbox)} (waypoints and margin) does not "
-                                 f"overlap the cost mosaic ({_extent_text(full.bounds)}); fix the waypoints")
-        rs, cs = g.window_in(full)
-        data = src.read(1, window=Window(cs.start, rs.start, g.cols, g.rows)).astype(np.float64)
-        nd = src.nodata
-    cost = data.copy()
-    if nd is not None:
-        cost[data == nd] = np.nan
-    cost[data == COST_IMPASSABLE_ON_DISK] = np.inf
+    cost, g, meta = read_cost_raster(cost_tif, bounds=bbox)
+    if g.size == 0:
+        raise AerialmapError(f"the route's window {_extent_text(bbox)} (waypoints and margin) does not "
+                             f"overlap the cost mosaic ({_extent_text(meta['raster_grid'].bounds)}); fix the "
+                             f"waypoints")
     return cost, g
 
 

@@ -296,27 +296,18 @@ def _majority_crs(crss: list[str | None]) -> str | None:
 
 
 # ---------------------------------------------------------------------------------------------- grids
-def clip_grid(grid: Grid, outer: Grid) -> Grid:
-    """The part of ``grid`` inside ``outer`` (same lattice); an empty grid when they do not overlap."""
-    c0 = max(grid.col0, outer.col0)
-    c1 = min(grid.col0 + grid.cols, outer.col0 + outer.cols)
-    r_top = min(grid.row0, outer.row0)
-    r_bottom = max(grid.row0 - grid.rows, outer.row0 - outer.rows)
-    return Grid(c0, r_top, max(r_top - r_bottom, 0), max(c1 - c0, 0), grid.cell_size, grid.crs)
-
-
 def footprint_grid(tile: Tile, survey: Grid) -> Grid:
     """The cells a tile owns: its footprint (half-open) on the survey lattice, clipped to the survey grid."""
     s = survey.cell_size
     xmin, ymin, xmax, ymax = tile.footprint
     # half-open footprint: the cell starting exactly at xmax / ymax belongs to the next tile
     g = Grid.from_bounds(xmin, ymin, max(xmin, xmax - 1e-7 * s), max(ymin, ymax - 1e-7 * s), s, survey.crs)
-    return clip_grid(g, survey)
+    return g.clip(survey)
 
 
 def work_grid(tile_grid: Grid, survey: Grid, pad_cells: int) -> Grid:
     """The grid a tile is computed on: its own grid padded by ``pad_cells``, clipped to the survey grid."""
-    return clip_grid(tile_grid.pad(pad_cells), survey)
+    return tile_grid.pad(pad_cells).clip(survey)
 
 
 def halo_bbox(grid: Grid) -> Bounds:

@@ -33,7 +33,7 @@ from ..io.pointcloud import PointCloud
 from ..pipeline import Timings, classify_cloud_strips
 from ..util import write_json_atomic
 from .report import TileRecord
-from .tiles import Tile, TileIndex, clip_grid, read_halo
+from .tiles import Tile, TileIndex, read_halo
 
 log = logging.getLogger(__name__)
 
@@ -170,9 +170,9 @@ def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellM
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, TerrainLayer | None]:
     """Classify on ``work`` (the tile padded by the halo, clipped to the survey) and crop to ``out_grid``.
 
-    Like :func:`aerialmap.pipeline.classify_tile`, except that the work grid is given: clipping it to the
-    survey extent makes edge tiles see the raster edges a whole-survey run sees (the ground filter fills the
-    empty cells of its raster, so a grid padded past the data changes the ground near the survey edge).
+    The work grid is the tile padded by the halo and clipped to the survey extent, so edge tiles see the
+    raster edges a whole-survey run sees (the ground filter fills the empty cells of its raster, so a grid
+    padded past the data would change the ground near the survey edge).
     Returns ``(classes, probabilities, dtm, geometry layer or None)`` on ``out_grid``; the cloud's arrays
     are released on the way.
     """
@@ -238,7 +238,7 @@ def _run(task: TileTask, rec: TileRecord) -> None:
                      for n, e in problems.items()]
     rec.halo_points = len(cloud)
     t0 = timings.add("read", t0)
-    cost_grid = clip_grid(tile_grid.pad(task.cost_pad), survey)
+    cost_grid = tile_grid.pad(task.cost_pad).clip(survey)
     if task.classes_from_file is not None:
         classes, probs, dtm, layer, names, colors = _classes_from_file_on_grid(cloud, cost_grid, work,
                                                                                task.classes_from_file, timings)

@@ -141,21 +141,37 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
     return p
 
 
-def read_raster(path) -> tuple[np.ndarray, Grid, dict]:
-    """Read band 1 of a raster: ``(array, grid, meta)`` with meta keys nodata, tags, colormap, dtype."""
+def read_raster(path, *, bounds: tuple[float, float, float, float] | None = None
+                ) -> tuple[np.ndarray, Grid, dict]:
+    """Read band 1 of a raster: ``(array, grid, meta)`` with meta keys nodata, tags, colormap, dtype and
+    raster_grid (the whole raster's grid).
+
+    With ``bounds`` (xmin, ymin, xmax, ymax in the raster's CRS) only the whole cells inside them are read
+    and ``grid`` is that window (empty when the bounds miss the raster).
+    """
+    from rasterio.windows import Window
+
     p = Path(path)
     if not p.exists():
         raise MissingPathError(f"raster not found: {p} (check the path)")
     try:
         with rasterio.open(p) as src:
-            data = src.read(1)
             crs = src.crs.to_wkt() if src.crs else None
-            grid = Grid.from_transform(src.transform, (src.height, src.width), crs)
+            full = Grid.from_transform(src.transform, (src.height, src.width), crs)
+            grid = full if bounds is None else Grid.from_bounds(*bounds, full.cell_size, full.crs).clip(full)
+            if bounds is None:
+                data = src.read(1)
+            elif grid.size == 0:
+                data = np.empty((0, 0), dtype=src.dtypes[0])
+            else:
+                rs, cs = grid.window_in(full)
+                data = src.read(1, window=Window(cs.start, rs.start, grid.cols, grid.rows))
             try:
                 cmap = src.colormap(1)
             except ValueError:
                 cmap = None
-            meta = {"nodata": src.nodata, "tags": src.tags(), "colormap": cmap, "dtype": src.dtypes[0]}
+            meta = {"nodata": src.nodata, "tags": src.tags(), "colormap": cmap, "dtype": src.dtypes[0],
+                    "raster_grid": full}
     except RasterioIOError as err:
         raise InputError(f"cannot read raster {p}: {err}; is it a GeoTIFF?") from None
     return data, grid, meta
@@ -216,9 +232,16 @@ def is_cost_raster(tags: dict, description: str | None = None) -> bool:
     return any(k in tags for k in COST_TAGS) or tags.get("units") == "cost per metre" or description == "cost"
 
 
-def read_cost_raster(path) -> tuple[np.ndarray, Grid, dict]:
-    """Read a cost map: ``(cost float64 with +inf impassable and NaN no data, grid, meta)``."""
-    data, grid, meta = read_raster(path)
+def read_cost_raster(path, *, bounds: tuple[float, float, float, float] | None = None
+                     ) -> tuple[np.ndarray, Grid, dict]:
+    """Read a cost map: ``(cost float64 with +inf impassable and NaN no data, grid, meta)``.
+
+    The impassable value is the file's ``impassable_value`` tag (default ``COST_IMPASSABLE_ON_DISK``).
+    With ``bounds`` (xmin, ymin, xmax, ymax, map CRS) only the raster's whole cells inside them are read:
+    ``grid`` is that window (empty, ``size == 0``, when the bounds miss the raster) and ``meta["raster_grid"]``
+    the whole raster's grid.
+    """
+    data, grid, meta = read_raster(path, bounds=bounds)
     c = data.astype(np.float64)
     imp = float(meta["tags"].get("impassable_value", COST_IMPASSABLE_ON_DISK))
     nd = meta["nodata"]
