@@ -485,7 +485,7 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
     classes_tif : path
         Class raster written by aerialmap (uint8, class names in its metadata).
     out_tif : path
-        Cost GeoTIFF to write (float32, see :func:`aerialmap.io.raster.write_cost_raster`).
+        Cost GeoTIFF to write (float32, see :func:`aerialmap.io.raster.write_cost_map`).
     vehicle : str, path or VehicleProfile
         Profile name (``configs/vehicles``), a YAML file, or a profile.
     probabilities_tif : path, optional
@@ -510,7 +510,7 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
     OutputExistsError
         An output exists and ``overwrite`` is false.
     """
-    from .io.raster import read_class_raster, read_probability_raster, read_raster, write_cost_raster
+    from .io.raster import read_class_raster, read_probability_raster, read_raster, write_cost_map
 
     profile = vehicle if isinstance(vehicle, VehicleProfile) else load_vehicle(vehicle)
     out = Path(out_tif)
@@ -557,10 +557,8 @@ def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
         inputs.pop("dtm", None)  # not used: the geometry layer's slope band serves the slope limit
     cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, probabilities=probabilities,
                              dtm=dtm, geometry=layer)
-    tags = {"vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
-            "classes": ",".join(names), "classes_file": Path(classes_tif).name,
-            **{f"{k}_file": v.name for k, v in inputs.items()}}
-    write_cost_raster(out, cost, grid, tags=tags)
+    write_cost_map(out, cost, grid, vehicle=profile, class_names=names, classes_file=classes_tif,
+                   tags={f"{k}_file": v.name for k, v in inputs.items()})
     if png is not None:
         from .io.preview import cost_preview
 

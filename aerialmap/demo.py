@@ -50,7 +50,7 @@ def demo_tool(out_dir, *, seed: int = 0, size_m: float = 120.0, vehicle: str = "
     """Run the demo into ``out_dir``; returns the metrics."""
     from .cost import cost_from_classes, load_vehicle
     from .io.preview import class_preview, confusion_preview, cost_preview
-    from .io.raster import write_class_raster, write_cost_raster
+    from .io.raster import write_class_raster, write_cost_map
     from .io.vector import write_route_geojson
     from .plan.route import plan_route
     from .synth.aerial import SurveyConfig, make_survey, write_survey
@@ -98,7 +98,8 @@ def demo_tool(out_dir, *, seed: int = 0, size_m: float = 120.0, vehicle: str = "
     # and are not calibrated; expected cost lengthened its route by 0.3 m and raised its cost on the true
     # classes by 0.6 % (measured at issue 16)
     cost = cost_from_classes(classes, names, profile, cell_size=grid.cell_size, dtm=cube.dtm, geometry=geometry)
-    write_cost_raster(out / "cost.tif", cost, grid, tags={"vehicle": profile.name})
+    write_cost_map(out / "cost.tif", cost, grid, vehicle=profile, class_names=names, classes_file="classes.tif",
+                   tags={"source": "aerialmap demo"})
     wps = pick_waypoints(classes, cost, grid, road=names.index("road"))
     route = plan_route(cost, grid, wps, planner=planner)
     write_route_geojson(out / "path.geojson", route, grid.crs)

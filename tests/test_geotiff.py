@@ -252,3 +252,19 @@ def test_windowed_cost_read_is_the_same_cells_and_honours_the_impassable_tag(tmp
         dst.update_tags(impassable_value="-2")
     again, _, _ = read_cost_raster(path, bounds=(float(x0[0]), float(y0[0]), float(x1[0]), float(y1[0])))
     assert np.isposinf(again[2:6, 2:22]).all()
+
+
+def test_every_cost_map_carries_the_product_tags(tmp_path):
+    from aerialmap.cost import load_vehicle
+    from aerialmap.io.raster import write_cost_map
+
+    g = Grid(1000, 5000, 10, 12, 0.5, CRS)
+    ugv = load_vehicle("ugv")
+    path = write_cost_map(tmp_path / "c.tif", np.full(g.shape, 40.0), g, vehicle=ugv,
+                          class_names=["ground", "building"], classes_file=tmp_path / "classes.tif",
+                          tags={"source": "x.laz", "vehicle": "not this"})
+    _, _, meta = read_cost_raster(path)
+    t = meta["tags"]
+    assert t["vehicle"] == "ugv" and json.loads(t["vehicle_profile"])["radius_m"] == ugv.radius_m
+    assert t["classes"] == "ground,building" and t["classes_file"] == "classes.tif" and t["source"] == "x.laz"
+    assert float(t["impassable_value"]) == -1 and raster_module.is_cost_raster(t)

@@ -246,7 +246,9 @@ def test_demo_cli(tmp_path, capsys):
     route = summary["texture"]["route"]
     from aerialmap.io.raster import read_cost_raster
 
-    cost, _, _ = read_cost_raster(out / "texture_cost.tif")
+    cost, _, meta = read_cost_raster(out / "texture_cost.tif")
+    # the tags every aerialmap cost map carries (one writer, io.raster.write_cost_map), so serve pairs them
+    assert meta["tags"]["classes_file"] == "texture_classes.tif" and "vehicle_profile" in meta["tags"]
     assert "path" in route and all(np.isfinite(cost[r, c]) for r, c in route["path"])
     assert route["path"][0] == route["start"] and route["path"][-1] == route["goal"]
     fus = json.loads((out / "fusion_metrics.json").read_text())

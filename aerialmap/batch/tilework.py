@@ -223,7 +223,7 @@ def process_tile(task: TileTask) -> dict:
 
 
 def _run(task: TileTask, rec: TileRecord) -> None:
-    from ..io.raster import write_class_raster, write_cost_raster, write_probability_raster, write_raster
+    from ..io.raster import write_class_raster, write_cost_map, write_probability_raster, write_raster
 
     timings = Timings()
     t0 = time.perf_counter()
@@ -262,9 +262,8 @@ def _run(task: TileTask, rec: TileRecord) -> None:
                                  dtm=dtm if profile.max_slope_deg is not None else None, geometry=layer)
         t0 = timings.add("cost", t0)
         # the tags of aerialmap costmap's cost rasters (docs/formats.md); the class raster is the sibling
-        write_cost_raster(out["cost"], cost[rs, cs], tile_grid,
-                          tags={**tags, "vehicle": profile.name, "vehicle_profile": profile.model_dump(mode="json"),
-                                "classes": ",".join(names), "classes_file": out["classes"].name})
+        write_cost_map(out["cost"], cost[rs, cs], tile_grid, vehicle=profile, class_names=names,
+                       classes_file=out["classes"], tags=tags)
     if task.probabilities and probs is not None:
         write_probability_raster(out["probabilities"], probs[rs, cs], tile_grid, names, tags=tags)
     if task.geometry:

@@ -223,6 +223,23 @@ def write_cost_raster(path, cost: np.ndarray, grid: Grid, tags: dict | None = No
     return write_raster(path, out, grid, nodata=COST_NODATA, tags=t, resampling="nearest", description="cost")
 
 
+def write_cost_map(path, cost: np.ndarray, grid: Grid, *, vehicle, class_names: list[str],
+                   classes_file: str | Path | None = None, tags: dict | None = None) -> Path:
+    """The cost product of every path (costmap, classify's batch tiles, the demos, the rover): a cost raster
+    (:func:`write_cost_raster`) with the tags all aerialmap cost maps carry (docs/formats.md).
+
+    ``vehicle`` (a :class:`aerialmap.cost.VehicleProfile`) gives ``vehicle`` (its name) and
+    ``vehicle_profile`` (the whole profile as JSON); ``class_names`` the ``classes`` tag; ``classes_file``
+    the sibling class raster's file name (``classes_file``), by which ``aerialmap serve`` pairs the two.
+    ``tags`` are added (the product's own tags win over them).
+    """
+    t = {"vehicle": vehicle.name, "vehicle_profile": vehicle.model_dump(mode="json"),
+         "classes": ",".join(class_names)}
+    if classes_file is not None:
+        t["classes_file"] = Path(classes_file).name
+    return write_cost_raster(path, cost, grid, tags={**(tags or {}), **t})
+
+
 COST_TAGS = ("impassable_value", "vehicle_profile", "vehicle")  # tags only aerialmap's cost rasters carry
 
 

@@ -145,7 +145,7 @@ def fusion_benchmark(*, seed: int = 0, n_train: int = 3, n_test: int = 3, out: s
 def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
     """Texture path on the embedded texture scenes; writes metrics, PNGs and the route (see module doc)."""
     from ..cost import cost_from_classes, load_vehicle
-    from ..io.raster import write_class_raster, write_cost_raster
+    from ..io.raster import write_class_raster, write_cost_map
 
     ls = load_label_set("texture_scene")
     fc = FeatureConfig(features="fs1+fs2+fs3", window=window)
@@ -189,7 +189,8 @@ def texture_demo(out: Path, *, seed: int = 0, window: int = 32) -> dict:
             profile = load_vehicle(str(DEFAULT_VEHICLE))
             cost = cost_from_classes(cls, tgt.names, profile, cell_size=grid.cell_size)
             write_class_raster(out / "texture_classes.tif", cls, grid, tgt.names, tgt.colors)
-            write_cost_raster(out / "texture_cost.tif", cost, grid, tags={"vehicle": profile.name})
+            write_cost_map(out / "texture_cost.tif", cost, grid, vehicle=profile, class_names=tgt.names,
+                           classes_file="texture_classes.tif")
             route = plan_on_grid(cost, cell_size=grid.cell_size, planner="wavefront")
             path = np.asarray(route["path"]) if route.get("path") else None
             overlay_preview(

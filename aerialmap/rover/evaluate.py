@@ -408,13 +408,12 @@ def classify_tool(
         None skips planning.
     """
     from ..cost import cost_from_classes, load_vehicle
-    from ..io.raster import write_class_raster, write_cost_raster
+    from ..io.raster import write_class_raster, write_cost_map
 
     if gsd is not None and not (np.isfinite(gsd) and gsd > 0):
         raise ConfigError(f"--gsd must be a positive number of metres per pixel, got {gsd:g}")
     rm = load_model(model)
     profile = load_vehicle(str(vehicle) if vehicle is not None else str(DEFAULT_VEHICLE))
-    profile_tag = profile.model_dump(mode="json")
     outp = Path(out)
     stems = [Path(p).stem for p in images]
     _check_inputs(images, stems, rm.features.window)
@@ -446,17 +445,8 @@ def classify_tool(
             rm.colors,
             tags={"source_image": Path(p).name, "window": rm.features.window},
         )
-        write_cost_raster(
-            outp / f"{stem}_cost.tif",
-            cost,
-            grid,
-            tags={
-                "vehicle": profile.name,
-                "vehicle_profile": profile_tag,
-                "classes": ",".join(rm.class_names),
-                "classes_file": f"{stem}_classes.tif",
-            },
-        )
+        write_cost_map(outp / f"{stem}_cost.tif", cost, grid, vehicle=profile, class_names=rm.class_names,
+                       classes_file=f"{stem}_classes.tif")
         route = plan_on_grid(cost, cell_size=grid.cell_size, planner=planner) if planner else {}
         path_rc = np.asarray(route["path"]) if route.get("path") else None
         overlay_preview(
