@@ -28,6 +28,7 @@ FLOOR_OF = {
     "aerialmap.features": "stages", "aerialmap.classify": "stages", "aerialmap.cost": "stages",
     "aerialmap.plan": "stages", "aerialmap.rover": "stages", "aerialmap.synth": "stages",
     "aerialmap.binning": "stages",
+    "aerialmap.jobs": "jobs",
     "aerialmap.pipeline": "jobs", "aerialmap.evaluate": "jobs", "aerialmap.demo": "jobs",
     "aerialmap.rover.evaluate": "jobs", "aerialmap.rover.demo": "jobs",
     "aerialmap.configdoc": "edges",  # the configuration reference of every edge's files
@@ -46,7 +47,6 @@ DEBT = {
 # still read or write files today, with what they do (known debts of issue 18; the list only shrinks).
 FILE_LIBRARIES = ("aerialmap.io", "rasterio", "laspy", "lazrs", "imageio", "PIL", "json", "joblib")
 FILE_DEBT = {
-    "aerialmap.cost": "costmap_tool, a job, reads class rasters and writes cost rasters",
     "aerialmap.classify.context": "CellModel.save / load write and read model files",
     "aerialmap.classify.labels": "labels_from_polygons / labels_from_raster read the label files",
     "aerialmap.plan.route": "read_cost_map reads the cost GeoTIFF",

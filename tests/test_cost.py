@@ -15,10 +15,8 @@ from aerialmap.config import PACKAGE_CONFIGS
 from aerialmap.cost import (
     VehicleProfile,
     cost_from_classes,
-    costmap_tool,
     inflate_impassable,
     load_vehicle,
-    preview_path,
     slope_degrees,
 )
 from aerialmap.errors import ConfigError, InputError, OutputExistsError
@@ -29,6 +27,7 @@ from aerialmap.io.raster import (
     write_probability_raster,
     write_raster,
 )
+from aerialmap.jobs.costmap import costmap_tool, preview_path
 
 DEFAULT = ["road", "grass", "tree", "building"]
 ASPRS = ["ground", "low_vegetation", "tree", "building", "water"]

@@ -1,6 +1,6 @@
 """``aerialmap costmap``: price a class raster for a vehicle.
 
-A thin wrapper over :func:`aerialmap.cost.costmap_tool`.
+A thin wrapper over :func:`aerialmap.jobs.costmap.costmap_tool`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def costmap(
     The geometry, probability and ground rasters 'aerialmap classify' writes beside the class raster are
     used when found (the output line names them).
     """
-    from ..cost import costmap_tool
+    from ..jobs.costmap import costmap_tool
 
     res = costmap_tool(classes, out, vehicle=vehicle, probabilities_tif=probabilities, dtm_tif=dtm,
                        geometry_tif=geometry, use_geometry=not no_geometry,
