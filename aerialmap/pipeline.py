@@ -19,12 +19,13 @@ from pydantic import Field
 
 from .classes import ClassList, load_class_list
 from .classify.context import CellModel, ModelConfig, train_cell_model
-from .classify.labels import labels_from_asprs, labels_from_polygons, labels_from_raster
+from .classify.labels import labels_from_asprs
 from .config import StrictModel
 from .errors import ConfigError, CRSError, LabelError, ModelError
 from .features.stack import FeatureConfig, FeatureCube, compute_features
 from .features.terrain import TerrainLayer
 from .grid import Grid
+from .io.labels import labels_from_polygons, labels_from_raster
 from .io.pointcloud import PointCloud, read_points
 
 log = logging.getLogger(__name__)

@@ -118,8 +118,8 @@ def test_bad_inputs_fail_with_one_line(survey_files, trained, tmp_path, capsys):
 
 
 def test_polygon_labels_train_a_model(survey_files, tmp_path):
-    from aerialmap.classify.labels import labels_from_polygons
     from aerialmap.grid import Grid
+    from aerialmap.io.labels import labels_from_polygons
 
     g = Grid.from_bounds(0, 0, 2.99, 2.99, 1.0)
     p = tmp_path / "l.geojson"
