@@ -48,7 +48,6 @@ DEBT = {
 FILE_LIBRARIES = ("aerialmap.io", "rasterio", "laspy", "lazrs", "imageio", "PIL", "json", "joblib")
 FILE_DEBT = {
     "aerialmap.classify.context": "CellModel.save / load write and read model files",
-    "aerialmap.plan.route": "read_cost_map reads the cost GeoTIFF",
     "aerialmap.rover.model": "rover model files (joblib)",
     "aerialmap.rover.plots": "writes its PNG plots",
     "aerialmap.rover.labels": "reads the image masks",

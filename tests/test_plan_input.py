@@ -10,8 +10,14 @@ from aerialmap.cli import main
 from aerialmap.commands.plan import plan_file
 from aerialmap.errors import AerialmapError, InputError
 from aerialmap.grid import Grid
-from aerialmap.io.raster import write_class_raster, write_cost_raster, write_probability_raster
-from aerialmap.plan.route import not_a_cost_map, plan_route, read_cost_map
+from aerialmap.io.raster import (
+    not_a_cost_map,
+    read_cost_map,
+    write_class_raster,
+    write_cost_raster,
+    write_probability_raster,
+)
+from aerialmap.plan.route import plan_route
 
 CRS = "EPSG:32633"
 NAMES = ["road", "grass", "tree", "building"]

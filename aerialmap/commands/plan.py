@@ -71,8 +71,9 @@ def plan_file(cost_path, waypoints, *, out, waypoint_crs: str | None = None, pla
     -------
     aerialmap.plan.route.Route
     """
+    from ..io.raster import read_cost_map
     from ..io.vector import write_route_geojson
-    from ..plan.route import plan_route, read_cost_map, transform_waypoints
+    from ..plan.route import plan_route, transform_waypoints
 
     out = Path(out)
     png = out.with_suffix(".png")

@@ -13,6 +13,8 @@ On-disk conventions (documented in docs/formats.md):
 from __future__ import annotations
 
 import json
+import re
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -266,6 +268,82 @@ def read_cost_raster(path, *, bounds: tuple[float, float, float, float] | None =
         c[data == nd] = np.nan
     c[data == imp] = np.inf
     return c, grid, meta
+
+
+_CLASS_CODE_TAG = re.compile(r"class_\d+")
+
+
+def not_a_cost_map(meta: Mapping) -> str | None:
+    """What a raster is instead of a cost map, judged from its header; ``None`` if it may be a cost map.
+
+    A raster marked as a cost raster (:func:`is_cost_raster`) is a cost map. Otherwise
+    it is a class raster if it has per-code class tags (``class_<code>``), or if it is an integer raster with
+    a ``classes`` tag or a colour table (class codes, not costs); a probability raster if its ``units`` tag
+    says so. Any other raster, e.g. a float cost GeoTIFF made by another tool, is taken as costs per metre.
+
+    Parameters
+    ----------
+    meta : mapping
+        The raster's header with keys ``tags``, ``dtype``, ``colormap`` (as in the ``meta`` of
+        :func:`read_raster`) and, optionally, ``description`` (of band 1).
+
+    Returns
+    -------
+    str or None
+        ``"class raster (...)"`` or ``"probability raster"``, for the error message.
+    """
+    tags = dict(meta.get("tags") or {})
+    if is_cost_raster(tags, meta.get("description")):
+        return None
+    if tags.get("units") == "probability":
+        return "probability raster"
+    integer = np.dtype(meta.get("dtype") or "float64").kind in "biu"
+    names = tags.get("classes")
+    if any(_CLASS_CODE_TAG.fullmatch(k) for k in tags) or (integer and names):
+        if not names:
+            return "class raster (class_<code> tags)"
+        shown = names if len(names) <= 60 else names[:57].rsplit(",", 1)[0] + ",..."
+        return f"class raster (class codes of {shown})"
+    if integer and meta.get("colormap"):
+        return "class raster (integer codes with a colour table)"
+    return None
+
+
+def _header(path) -> dict:
+    """Tags, dtype and colour table of band 1, without reading the cells (``{}`` if unreadable)."""
+    try:
+        with rasterio.open(path) as src:
+            try:
+                cmap = src.colormap(1)
+            except ValueError:
+                cmap = None
+            return {"tags": src.tags(), "dtype": src.dtypes[0], "colormap": cmap,
+                    "description": src.descriptions[0]}
+    except RasterioIOError:
+        return {}  # read_cost_raster names the problem
+
+
+def read_cost_map(path) -> tuple[np.ndarray, Grid, dict]:
+    """Read a cost GeoTIFF for planning: ``(cost float64, +inf impassable, NaN no data; grid; meta)``.
+
+    Like :func:`read_cost_raster`, but a class or probability raster given by mistake
+    is refused (see :func:`not_a_cost_map`) rather than planned over as if its codes were costs. The check
+    reads only the header, so a large class mosaic fails at once instead of being read as float64 first.
+
+    Raises
+    ------
+    InputError
+        If ``path`` is a class or probability raster, naming it and the command that makes a cost map (or,
+        from :func:`read_cost_raster`, if it is not a readable raster).
+    MissingPathError
+        If ``path`` does not exist.
+    """
+    what = not_a_cost_map(_header(path)) if Path(path).is_file() else None
+    if what is not None:
+        make = f"CLASSES.tif --probabilities {path}" if what.startswith("probability") else str(path)
+        raise InputError(f"{path} is a {what}, not a cost map; run 'aerialmap costmap {make} --vehicle ugv "
+                         "--out cost.tif' first (or your vehicle profile) and plan over cost.tif")
+    return read_cost_raster(path)
 
 
 def write_probability_raster(path, probabilities: np.ndarray, grid: Grid, class_names: list[str],

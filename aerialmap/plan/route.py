@@ -2,27 +2,24 @@
 
 :func:`plan_route` checks every waypoint (inside the map, on a passable cell), plans each leg with a planner
 from the registry and joins the legs into one :class:`Route` with the path in cells and in map coordinates
-(cell centres), its total cost and length. :func:`read_cost_map` reads a cost GeoTIFF for planning and
-refuses a class (or probability) raster handed over by mistake.
+(cell centres), its total cost and length. The cost GeoTIFF is read by
+:func:`aerialmap.io.raster.read_cost_map`, which refuses a class (or probability) raster handed over by
+mistake.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import CRSError, InputError, NoPathFound, WaypointError
 from ..grid import Grid
-from ..io.raster import is_cost_raster
 from .graph import path_length, prepare_cost
 from .registry import get_planner
 
-__all__ = ["Leg", "Route", "plan_route", "waypoints_to_cells", "transform_waypoints", "read_cost_map",
-           "not_a_cost_map"]
+__all__ = ["Leg", "Route", "plan_route", "waypoints_to_cells", "transform_waypoints"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,87 +61,6 @@ class Route:
     planner: str
     legs: list[Leg] = field(default_factory=list)
     waypoints_rc: np.ndarray = field(default_factory=lambda: np.empty((0, 2), dtype=np.int64))
-
-
-_CLASS_CODE_TAG = re.compile(r"class_\d+")
-
-
-def not_a_cost_map(meta: Mapping) -> str | None:
-    """What a raster is instead of a cost map, judged from its header; ``None`` if it may be a cost map.
-
-    A raster marked as a cost raster (:func:`aerialmap.io.raster.is_cost_raster`) is a cost map. Otherwise
-    it is a class raster if it has per-code class tags (``class_<code>``), or if it is an integer raster with
-    a ``classes`` tag or a colour table (class codes, not costs); a probability raster if its ``units`` tag
-    says so. Any other raster, e.g. a float cost GeoTIFF made by another tool, is taken as costs per metre.
-
-    Parameters
-    ----------
-    meta : mapping
-        The raster's header with keys ``tags``, ``dtype``, ``colormap`` (as in the ``meta`` of
-        :func:`aerialmap.io.raster.read_raster`) and, optionally, ``description`` (of band 1).
-
-    Returns
-    -------
-    str or None
-        ``"class raster (...)"`` or ``"probability raster"``, for the error message.
-    """
-    tags = dict(meta.get("tags") or {})
-    if is_cost_raster(tags, meta.get("description")):
-        return None
-    if tags.get("units") == "probability":
-        return "probability raster"
-    integer = np.dtype(meta.get("dtype") or "float64").kind in "biu"
-    names = tags.get("classes")
-    if any(_CLASS_CODE_TAG.fullmatch(k) for k in tags) or (integer and names):
-        if not names:
-            return "class raster (class_<code> tags)"
-        shown = names if len(names) <= 60 else names[:57].rsplit(",", 1)[0] + ",..."
-        return f"class raster (class codes of {shown})"
-    if integer and meta.get("colormap"):
-        return "class raster (integer codes with a colour table)"
-    return None
-
-
-def _header(path) -> dict:
-    """Tags, dtype and colour table of band 1, without reading the cells (``{}`` if unreadable)."""
-    import rasterio
-    from rasterio.errors import RasterioIOError
-
-    try:
-        with rasterio.open(path) as src:
-            try:
-                cmap = src.colormap(1)
-            except ValueError:
-                cmap = None
-            return {"tags": src.tags(), "dtype": src.dtypes[0], "colormap": cmap,
-                    "description": src.descriptions[0]}
-    except RasterioIOError:
-        return {}  # read_cost_raster names the problem
-
-
-def read_cost_map(path) -> tuple[np.ndarray, Grid, dict]:
-    """Read a cost GeoTIFF for planning: ``(cost float64, +inf impassable, NaN no data; grid; meta)``.
-
-    Like :func:`aerialmap.io.raster.read_cost_raster`, but a class or probability raster given by mistake
-    is refused (see :func:`not_a_cost_map`) rather than planned over as if its codes were costs. The check
-    reads only the header, so a large class mosaic fails at once instead of being read as float64 first.
-
-    Raises
-    ------
-    InputError
-        If ``path`` is a class or probability raster, naming it and the command that makes a cost map (or,
-        from :func:`~aerialmap.io.raster.read_cost_raster`, if it is not a readable raster).
-    MissingPathError
-        If ``path`` does not exist.
-    """
-    from ..io.raster import read_cost_raster
-
-    what = not_a_cost_map(_header(path)) if Path(path).is_file() else None
-    if what is not None:
-        make = f"CLASSES.tif --probabilities {path}" if what.startswith("probability") else str(path)
-        raise InputError(f"{path} is a {what}, not a cost map; run 'aerialmap costmap {make} --vehicle ugv "
-                         "--out cost.tif' first (or your vehicle profile) and plan over cost.tif")
-    return read_cost_raster(path)
 
 
 def _as_waypoints(waypoints_xy) -> np.ndarray:
