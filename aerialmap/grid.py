@@ -150,7 +150,7 @@ class Grid:
     def flat_index(self, x, y) -> np.ndarray:
         """Flat (row-major) cell index of each point, ``-1`` for points outside the grid."""
         if np.size(x) >= 65536:  # large clouds: one compiled pass instead of ten point-sized temporaries
-            from .features._cell_kernels import flat_cell_index
+            from ._grid_kernels import flat_cell_index
 
             out = np.empty(np.size(x), dtype=np.int64)  # numpy's allocation: huge pages (see _sort_kernels)
             flat_cell_index(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),

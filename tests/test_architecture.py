@@ -23,7 +23,7 @@ FLOORS = ["base", "io", "stages", "jobs", "edges"]  # bottom to top
 FLOOR_OF = {
     "aerialmap": "base",  # __init__
     "aerialmap.grid": "base", "aerialmap.errors": "base", "aerialmap.config": "base",
-    "aerialmap.classes": "base", "aerialmap.util": "base",
+    "aerialmap.classes": "base", "aerialmap.util": "base", "aerialmap._grid_kernels": "base",
     "aerialmap.io": "io", "aerialmap.models": "io",
     "aerialmap.features": "stages", "aerialmap.classify": "stages", "aerialmap.cost": "stages",
     "aerialmap.plan": "stages", "aerialmap.rover": "stages", "aerialmap.synth": "stages",
@@ -38,7 +38,6 @@ FLOOR_OF = {
 
 # (importer, imported) -> what it is. Upward imports that exist; each is a known debt of issue 18.
 DEBT = {
-    ("aerialmap.grid", "aerialmap.features._cell_kernels"): "Grid.flat_index runs a feature kernel",
     ("aerialmap.rover", "aerialmap.rover.evaluate"): "the rover package re-exports its jobs",
 }
 

@@ -13,7 +13,6 @@ from aerialmap.features._fill_kernels import _cholesky_band, thin_plate_blocks
 from aerialmap.features._ground_kernels import (
     bilinear,
     cell_blocks,
-    cell_index,
     cell_minimum_of,
     cell_runs,
     flag_below_minimum,
@@ -149,6 +148,16 @@ def test_fill_cache_rebuild_equals_the_fills_with_windowed_gaps(monkeypatch, fac
 
 
 # ---------------------------------------------------------------------------------------------- points
+def cell_index(x, y, cell, col0, row0, rows, cols):
+    """The ground filter's 32-bit flat cell index (the lattice kernel beside Grid)."""
+    from aerialmap._grid_kernels import flat_cell_index
+
+    out = np.empty(len(x), dtype=np.int32)
+    flat_cell_index(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64), float(cell), row0, col0,
+                    rows, cols, out)
+    return out
+
+
 def _points(n: int, shape, seed: int, cell: float):
     """Points on a lattice grid, some exactly on cell edges and centres, in random or cell order."""
     rng = np.random.default_rng(seed)

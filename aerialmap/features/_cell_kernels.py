@@ -606,14 +606,3 @@ def _scaled(x, scale, shift, out):
     for c in range(x.shape[0]):
         v = x[c] * scale + shift
         out[c] = min(max(v, -1.0), 1.0)
-
-
-@nb.njit(parallel=True, cache=True, nogil=True)
-def flat_cell_index(x, y, cell, row0, col0, rows, cols, out):
-    """:meth:`aerialmap.grid.Grid.flat_index` in one pass into ``out``: ``floor(y / cell)`` and
-    ``floor(x / cell)`` on the global lattice, -1 outside the grid (no temporaries of the points' size)."""
-    n = x.shape[0]
-    for i in nb.prange(n):
-        r = row0 - np.int64(math.floor(y[i] / cell))
-        c = np.int64(math.floor(x[i] / cell)) - col0
-        out[i] = r * cols + c if (r >= 0 and r < rows and c >= 0 and c < cols) else -1

@@ -328,9 +328,9 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
         Bound on the rounding of the bilinear values (metres, e.g. ``1e-9`` of the largest magnitude of
         z, surface and ``(1 + below)`` tolerance): within it of a bound, a point is tested exactly.
     idx_exact : bool
-        ``idx`` is :func:`cell_index` of these ``x, y`` on the raster's lattice and the lattice's cell
-        numbers are far below 2**40, so each point lies within one cell of its cell's centre: its
-        square is then one of its cell's four without checking.
+        ``idx`` is the flat cell index (:meth:`Grid.flat_index`) of these ``x, y`` on the raster's
+        lattice and the lattice's cell numbers are far below 2**40, so each point lies within one cell of
+        its cell's centre: its square is then one of its cell's four without checking.
     ground : (n,) bool or (0,) bool
         Receives the accepted points (all others left as they are); an empty array skips this.
     blocks : (m + 1,) int64
@@ -505,19 +505,6 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
             bands[j, 2] = up
             bands[j, 3] = dn
             i = stop
-
-
-@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
-def cell_index(x: np.ndarray, y: np.ndarray, cell: float, col0: int, row0: int, rows: int,
-               cols: int) -> np.ndarray:
-    """Flat row-major cell index of each point in a lattice grid (as :meth:`Grid.flat_index`, -1 outside)."""
-    n = x.shape[0]
-    out = np.empty(n, dtype=np.int32)  # rasters stay below 2**31 cells (MAX_RASTER_CELLS)
-    for i in numba.prange(n):
-        c = int(np.floor(x[i] / cell)) - col0
-        r = row0 - int(np.floor(y[i] / cell))
-        out[i] = r * cols + c if (0 <= r < rows and 0 <= c < cols) else -1
-    return out
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)

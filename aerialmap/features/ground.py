@@ -59,7 +59,6 @@ from ._ground_kernels import (
     MIN_BLOCK_POINTS,
     bilinear,
     cell_blocks,
-    cell_index,
     cell_minimum_of,
     cell_runs,
     flag_below_minimum,
@@ -249,9 +248,14 @@ def _resample_to(raster: np.ndarray, src: Grid, dst: Grid) -> np.ndarray:
 
 
 def _flat_index(grid: Grid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """:meth:`Grid.flat_index` in one pass (``-1`` outside the grid)."""
-    return cell_index(x, y, float(grid.cell_size), int(grid.col0), int(grid.row0), int(grid.rows),
-                      int(grid.cols))
+    """:meth:`Grid.flat_index` in one pass, as int32 (``-1`` outside the grid; rasters stay below 2**31
+    cells, ``MAX_RASTER_CELLS``)."""
+    from .._grid_kernels import flat_cell_index
+
+    out = np.empty(np.size(x), dtype=np.int32)
+    flat_cell_index(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+                    float(grid.cell_size), int(grid.row0), int(grid.col0), int(grid.rows), int(grid.cols), out)
+    return out
 
 
 MAX_RASTER_CELLS = 400_000_000
@@ -340,7 +344,7 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     """
     origins = _origins(grid)
     z_scale = max(abs(float(z.min())), abs(float(z.max())))
-    # idx is cell_index of x, y (see _smrf): with cell numbers this small a point lies within 0.5 cell
+    # idx is the flat cell index of x, y (see _smrf): with cell numbers this small a point lies within 0.5 cell
     # (plus rounding) of its cell's centre, so the kernel may take its square from idx
     idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
     fills = _FillCache()
