@@ -40,10 +40,10 @@ from .models import resolve_model
 from .pipeline import (
     PipelineConfig,
     Progress,
-    classify_cloud,
     drop_absent_classes,
     features_for,
     grid_for,
+    model_features,
     require_two_classes,
     truth_labels,
 )
@@ -608,7 +608,7 @@ def apply_tool(las_paths: list, model_path, out_dir, *, config: PipelineConfig |
         t0 = time.perf_counter()
         cloud = read_points(p, crs=crs)
         grid = grid_for(cloud, model.feature_config.cell_size)
-        _, _, cube = classify_cloud(cloud, model, grid=grid)
+        cube = model_features(cloud, model, grid=grid)  # predicted below, every iteration kept
         labels = truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path)
         chain = model.predict_cube(cube, all_iterations=True)
         t_cls = time.perf_counter() - t0

@@ -159,17 +159,29 @@ def _common_names(cubes: list[FeatureCube]) -> list[str]:
     return names
 
 
+def model_features(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
+                   dtm: np.ndarray | None = None) -> FeatureCube:
+    """The feature cube of a cloud as ``model`` was trained (its cell size, groups and settings).
+
+    Raises
+    ------
+    ModelError
+        The data lacks features the model needs (e.g. colour).
+    """
+    cube = features_for(cloud, model.feature_config, grid=grid, groups=model.groups, dtm=dtm)
+    missing = [n for n in model.feature_names if n not in cube.names]
+    if missing:
+        raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
+                         f"trained with colour needs coloured points: retrain without those feature groups")
+    return cube
+
+
 def classify_cloud(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,
                    timings: Timings | None = None, dtm: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, FeatureCube]:
     """Classes ``(rows, cols)`` (-1 unknown), probabilities and the feature cube of a cloud."""
     t0 = time.perf_counter()
-    groups = model.groups
-    cube = features_for(cloud, model.feature_config, grid=grid, groups=groups, dtm=dtm)
-    missing = [n for n in model.feature_names if n not in cube.names]
-    if missing:
-        raise ModelError(f"the data lacks features the model needs ({', '.join(missing[:4])}...); e.g. a model "
-                         f"trained with colour needs coloured points: retrain without those feature groups")
+    cube = model_features(cloud, model, grid=grid, dtm=dtm)
     if timings:
         t0 = timings.add("features", t0)
     classes, probs = model.predict_cube(cube)
