@@ -40,11 +40,11 @@ from .models import resolve_model
 from .pipeline import (
     PipelineConfig,
     Progress,
-    drop_absent_classes,
     features_for,
     grid_for,
     model_features,
     require_two_classes,
+    training_data,
     truth_labels,
 )
 from .util import write_json_atomic
@@ -239,33 +239,6 @@ def geometry_of(cloud, cube: FeatureCube):
 
     return terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, cube.grid,
                                return_number=cloud.return_number, number_of_returns=cloud.number_of_returns)
-
-
-def training_data(cubes: list[FeatureCube], labels: list[np.ndarray], classes: ClassList, *,
-                  drop_absent: bool = True) -> tuple[list[FeatureCube], list[np.ndarray], list[str], list[str]]:
-    """What training on several files needs: cubes on their common feature names and, with ``drop_absent``
-    (truth from a generic ASPRS mapping), the labels renumbered to the classes that have cells.
-
-    Returns ``(cubes, labels, class names, class colours)``. This is the shared part of
-    :func:`aerialmap.pipeline.train_tool` (which has the same steps inline).
-
-    Raises
-    ------
-    LabelError
-        The files share no feature, or fewer than two classes have labelled cells.
-    """
-    common = [n for n in cubes[0].names if all(n in c.names for c in cubes[1:])]
-    if not common:
-        raise LabelError("the training files share no feature; check them")
-    cubes = [c.select(common) for c in cubes]
-    names, colors = list(classes.names), list(classes.colors)
-    if drop_absent:
-        labels, keep = drop_absent_classes(labels, cubes, len(names))
-        require_two_classes([names[i] for i in keep],
-                            f"train on files that hold other classes too (check that their ASPRS codes match "
-                            f"the class list '{classes.name}'), or give labels with --labels")
-        names, colors = [names[i] for i in keep], [colors[i] for i in keep]
-    return cubes, labels, names, colors
 
 
 def match_classes(model_names: list[str], truth_names: list[str], present: list[str]) -> tuple[list[str], dict]:

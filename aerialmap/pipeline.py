@@ -110,20 +110,12 @@ def train_tool(las_paths: list, out_model, *, config: PipelineConfig | None = No
         cube = features_for(cloud, config.features)
         cubes.append(cube)
         labels.append(truth_labels(cloud, cube.grid, classes, truth=truth, labels_path=labels_path))
-    common = _common_names(cubes)
-    cubes = [c.select(common) for c in cubes]
-    names, colors = classes.names, classes.colors
-    if labels_path is None:
-        # a generic ASPRS mapping lists classes a survey may not have (water...): train on those present
-        labels, keep = drop_absent_classes(labels, cubes, len(names))
-        require_two_classes([names[i] for i in keep],
-                            f"train on tiles that hold other classes too (check that their ASPRS codes match "
-                            f"the class list '{classes.name}'), or give labels with --labels")
-        if len(keep) < len(names):
-            absent = [n for i, n in enumerate(names) if i not in keep]
-            warnings.warn(f"class(es) {', '.join(absent)} have no cells in the training data and are left out "
-                          f"of the model", stacklevel=2)
-            names, colors = [names[i] for i in keep], [colors[i] for i in keep]
+    # a generic ASPRS mapping lists classes a survey may not have (water...): train on those present
+    cubes, labels, names, colors = training_data(cubes, labels, classes, drop_absent=labels_path is None)
+    absent = [n for n in classes.names if n not in names]
+    if absent:
+        warnings.warn(f"class(es) {', '.join(absent)} have no cells in the training data and are left out "
+                      f"of the model", stacklevel=2)
     model = train_cell_model(cubes, labels, names, class_colors=colors, config=config.model,
                              feature_config=config.features, progress=progress)
     model.info["trained_on"] = [str(p) for p in las_paths]
@@ -152,11 +144,31 @@ def drop_absent_classes(labels: list[np.ndarray], cubes: list[FeatureCube], n_cl
     return out, keep
 
 
-def _common_names(cubes: list[FeatureCube]) -> list[str]:
-    names = [n for n in cubes[0].names if all(n in c.names for c in cubes[1:])]
-    if not names:
+def training_data(cubes: list[FeatureCube], labels: list[np.ndarray], classes: ClassList, *,
+                  drop_absent: bool = True) -> tuple[list[FeatureCube], list[np.ndarray], list[str], list[str]]:
+    """What training on several files needs: cubes on their common feature names and, with ``drop_absent``
+    (truth from a generic ASPRS mapping), the labels renumbered to the classes that have cells.
+
+    Returns ``(cubes, labels, class names, class colours)``; :func:`train_tool` and the leave-one-out
+    evaluation both train through it.
+
+    Raises
+    ------
+    LabelError
+        The files share no feature, or fewer than two classes have labelled cells.
+    """
+    common = [n for n in cubes[0].names if all(n in c.names for c in cubes[1:])]
+    if not common:
         raise LabelError("the training files share no feature; check them")
-    return names
+    cubes = [c.select(common) for c in cubes]
+    names, colors = list(classes.names), list(classes.colors)
+    if drop_absent:
+        labels, keep = drop_absent_classes(labels, cubes, len(names))
+        require_two_classes([names[i] for i in keep],
+                            f"train on tiles that hold other classes too (check that their ASPRS codes match "
+                            f"the class list '{classes.name}'), or give labels with --labels")
+        names, colors = [names[i] for i in keep], [colors[i] for i in keep]
+    return cubes, labels, names, colors
 
 
 def model_features(cloud: PointCloud, model: CellModel, *, grid: Grid | None = None,

@@ -35,10 +35,9 @@ from aerialmap.evaluate import (
     RouteOptions,
     load_labelled,
     predicted_cost,
-    training_data,
     true_cost_maps,
 )
-from aerialmap.pipeline import PipelineConfig
+from aerialmap.pipeline import PipelineConfig, training_data
 from aerialmap.plan.score import route_scores
 
 VARIANTS = ["classes", "classes+geometry", "geometry", "file classes", "file classes+geometry"]
