@@ -216,7 +216,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
                           timings: Timings | None = None, release: bool = False,
                           geometry: bool = True,
                           geometry_sink: Callable[[TerrainLayer], Future | None] | None = None,
-                          dtm: np.ndarray | None = None, fields_only: bool = False) -> ClassifiedGrid:
+                          dtm: np.ndarray | None = None, fields_only: bool = False,
+                          dtm_sink: Callable[[np.ndarray, Grid], object] | None = None) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -234,7 +235,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     ``dtm``: the ground elevation at the cell centres of ``grid`` when computed beforehand (the batch's
     ground pass over the survey); the ground model is then not run. ``fields_only``: the intensity and
     return groups the model reads are computed whenever their fields exist (a batch tile, whose survey has
-    them; :func:`~aerialmap.features.stack.available_groups`).
+    them; :func:`~aerialmap.features.stack.available_groups`). ``dtm_sink``: called with the DTM and the
+    grid as soon as they are known (after the geometry layer's sink), e.g. to write it while the features
+    are computed; the result still holds it.
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features.stack import (
@@ -308,6 +311,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         if geometry_sink is not None:
             sunk = geometry_sink(layer)
             layer = None
+    if dtm_sink is not None:
+        dtm_sink(dtm, g)
     stages = chain_stages(model)
     width = sum(st.b.size for st in stages)
     # projections in row-strip blocks: small blocks fit the memory the sorted coordinates leave behind
@@ -347,6 +352,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         t0 = timings.add("features", t0)
     if isinstance(sunk, Future):
         sunk.result()  # the layer's memory is released before the chain's arrays are allocated
+        if timings:
+            t0 = timings.add("geometry (wait)", t0)
     classes, probs = run_chain_projected(model, pieces, valid, valid & has_points, stages=stages)
     if timings:
         timings.add("classify", t0)
