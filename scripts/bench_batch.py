@@ -28,9 +28,12 @@ are only meaningful within one run. The last line is one JSON object of every fi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import resource
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -89,36 +92,131 @@ def cut(merged: Path, size: float, folder: Path) -> list[Path]:
     return paths
 
 
-def job_file(folder: Path, tiles: Path, out: Path, model: Path) -> Path:
+def job_file(folder: Path, tiles: Path, out: Path, model: Path, cost: bool = False) -> Path:
+    """The job: by default the products ``classify`` writes (classes, DTM, geometry layer), no cost;
+    ``cost``: the ``ugv`` cost rasters too (and no DTM), as a survey job would run."""
     import yaml
 
-    doc = {"tiles": str(tiles / "*.laz"), "train": {"model": str(model)}, "vehicle": "ugv",
-           "output": {"dir": str(out)}}
+    doc = {"tiles": str(tiles / "*.laz"), "train": {"model": str(model)}, "output": {"dir": str(out)}}
+    if cost:
+        doc["vehicle"] = "ugv"
+    else:
+        doc["vehicle"] = None
+        doc["output"]["dtm"] = True
     path = folder / "job.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
 
 
-def timed(cmd: list[str]) -> tuple[float, str]:
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def group_cpu(pgids: set[int]) -> float:
+    """CPU seconds of the live processes of the process groups ``pgids`` (and of their reaped children)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for st in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            f = st.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(f[2]) in pgids:  # fields after the name: state ppid pgrp ...; utime stime cutime cstime
+            total += sum(int(v) for v in f[11:15]) / tick
+    return total
+
+
+LAST_CPU: list[float] = [0.0]  # CPU seconds of the last timed command (and of its cluster's processes)
+
+
+def timed(cmd: list[str], env: dict | None = None, cluster=None) -> tuple[float, str]:
     before = load()
+    c0 = children_cpu() + (cluster.cpu() if cluster else 0.0)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
+    LAST_CPU[0] = children_cpu() + (cluster.cpu() if cluster else 0.0) - c0
     if proc.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd[3:])}\n{proc.stderr[-3000:]}")
     return wall, f"{before} -> {load()}"
 
 
+DASK = [sys.executable, "-m"]
+
+
+def pin(cores: str) -> list[str]:
+    """``taskset -c CORES`` (nothing when taskset is missing)."""
+    return ["taskset", "-c", cores] if shutil.which("taskset") else []
+
+
+@contextlib.contextmanager
+def external_cluster(work: Path, n: int):
+    """An external Dask scheduler and ``n`` workers of ONE core each (``dask worker --nthreads 1``,
+    ``NUMBA_NUM_THREADS=1``, worker ``i`` pinned to core ``i``), started (workers registered) before the timed
+    run and stopped after it; yields the scheduler address and the cores of the job (``0`` .. ``n - 1``),
+    which the timed client is pinned to as well, so that one worker has one core for the whole job."""
+    from distributed import Client
+
+    sfile = work / "scheduler.json"
+    sfile.unlink(missing_ok=True)
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    cores = f"0-{n - 1}"
+    logs = open(work / "cluster.log", "w")  # noqa: SIM115 - closed below
+    procs = [subprocess.Popen(pin(cores) + DASK + ["distributed.cli.dask_scheduler", "--scheduler-file",
+                                                   str(sfile), "--no-dashboard", "--host", "127.0.0.1"],
+                              stdout=logs, stderr=logs, env=env, start_new_session=True)]
+    try:
+        for _ in range(600):
+            if sfile.is_file():
+                break
+            time.sleep(0.1)
+        procs += [subprocess.Popen(pin(str(i)) + DASK + ["distributed.cli.dask_worker", "--scheduler-file",
+                                                         str(sfile), "--nthreads", "1", "--nworkers", "1",
+                                                         "--no-dashboard", "--memory-limit", "4GB"],
+                                   stdout=logs, stderr=logs, env=env, start_new_session=True)
+                  for i in range(n)]
+        with Client(scheduler_file=str(sfile), timeout="60s") as c:
+            c.wait_for_workers(n, timeout=120)
+            address = c.scheduler.address
+        pgids = {p.pid for p in procs}
+
+        class Cluster:
+            def cpu(self) -> float:
+                return group_cpu(pgids)
+        yield address, cores, Cluster()
+    finally:
+        for p in reversed(procs):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        logs.close()
+
+
 def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Path, runs: list[str],
-               classify_row: dict, baseline_rss: int) -> list[dict]:
+               classify_row: dict, baseline_rss: int, cost: bool = False) -> list[dict]:
     rows = []
     n = classify_row["points"]
     for r in runs:
         out = work / f"out_{name}_{r}"
         shutil.rmtree(out, ignore_errors=True)  # a first run: every tile, mosaic and catalog made
-        cfg = job_file(work, paths[0].parent, out, model)
-        sched = ["--scheduler", "sync"] if r == "sync" else ["--scheduler", "local", "--workers", r[-1]]
-        wall, ld = timed(CLI + ["run", str(cfg), "--force", "-q"] + sched)
+        cfg = job_file(work, paths[0].parent, out, model, cost=cost)
+        base = CLI + ["run", str(cfg), "--force", "-q"]
+        if r.startswith("ext"):  # an external cluster of one-core workers, started before the timed run
+            with external_cluster(work, int(r[3:])) as (address, cores, cluster):
+                wall, ld = timed(pin(cores) + base + ["--scheduler", address], cluster=cluster)
+        else:
+            sched = {"sync": ["--scheduler", "sync"], "default": []}.get(r)
+            if sched is None:  # localN: a LocalCluster of N workers sharing the cores
+                sched = ["--scheduler", "local", "--workers", r[5:]]
+            env = dict(os.environ)
+            env.pop("AERIALMAP_SCHEDULER", None)
+            wall, ld = timed(base + sched, env=env)
         rep = json.loads((out / "report.json").read_text())
         tiles = rep["tiles"]
         blocks = rep.get("blocks", [])
@@ -126,6 +224,8 @@ def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Pa
         tile_pts = max(t["halo_points"] for t in tiles)
         block_pts = max([b.get("points") or 0 for b in blocks] + [0])
         row = {"tiling": name, "run": r, "tiles": len(tiles), "points": n, "seconds": round(wall, 2),
+               "cpu_seconds": round(LAST_CPU[0], 1),
+               "cpu_ratio_to_classify": round(classify_row["cpu_seconds"] / max(LAST_CPU[0], 1e-9), 2),
                "points_per_s": round(n / wall), "ratio_to_classify": round(classify_row["seconds"] / wall, 2),
                "peak_rss_mb": round(peak / 2**20), "largest_tile_with_halo_points": tile_pts,
                "largest_ground_block_points": block_pts,
@@ -134,29 +234,41 @@ def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Pa
                "blocks": len(blocks), "units": len({t.get("unit") or t["name"] for t in tiles}),
                "stages": {k: round(v, 1) for k, v in rep.get("stages", {}).items()}, "load": ld}
         rows.append(row)
-        print(f"  {name:>10s} run {r:7s} {len(tiles):4d} tiles {wall:7.1f} s {n / wall / 1e6:6.2f} M pts/s "
-              f"x{row['ratio_to_classify']:.2f} of classify; peak {row['peak_rss_mb']} MB "
+        print(f"  {name:>10s} run {r:7s} {len(tiles):4d} tiles {wall:7.1f} s ({LAST_CPU[0]:5.1f} CPU s) "
+              f"{n / wall / 1e6:6.2f} M pts/s "
+              f"x{row['ratio_to_classify']:.2f} of classify (CPU x{row['cpu_ratio_to_classify']:.2f}); "
+              f"peak {row['peak_rss_mb']} MB "
               f"({row['bytes_per_point_tile']} B/pt of {tile_pts:,} tile+halo pts; ground blocks {len(blocks)}, "
               f"largest {block_pts:,} pts; {row['units']} units) stages {row['stages']} load {ld}", flush=True)
-    local = {r["run"]: r for r in rows}
-    if "local1" in local and "local2" in local:
-        local["local2"]["ratio_to_local1"] = round(local["local1"]["seconds"] / local["local2"]["seconds"], 2)
-        print(f"  {name:>10s} two workers: x{local['local2']['ratio_to_local1']:.2f} of one", flush=True)
+    by = {r["run"]: r for r in rows}
+    for one, two in (("local1", "local2"), ("ext1", "ext2")):
+        if one in by and two in by:
+            by[two][f"ratio_to_{one}"] = round(by[one]["seconds"] / by[two]["seconds"], 2)
+            what = "one-core workers (external cluster)" if one == "ext1" else "local workers (all cores each)"
+            print(f"  {name:>10s} {two} / {one}: x{by[two][f'ratio_to_{one}']:.2f} ({what})", flush=True)
     return rows
 
 
-def classify_merged(name: str, merged: Path, model: Path, work: Path, points: int) -> dict:
+def classify_merged(name: str, merged: Path, model: Path, work: Path, points: int, cost: bool = False) -> dict:
+    """``classify`` of the merged file; with ``cost`` also ``costmap`` of its classes (``ugv``), the two
+    processes' seconds added: the same products as a job with a vehicle."""
     out = work / f"classify_{name}"
     wall, ld = timed(CLI + ["classify", str(merged), "--model", str(model), "--out", str(out),
                             "--no-probabilities", "--overwrite", "-q"])
-    row = {"tiling": name, "run": "classify", "points": points, "seconds": round(wall, 2),
-           "points_per_s": round(points / wall), "load": ld}
-    print(f"  {name:>10s} classify merged file {wall:7.1f} s {points / wall / 1e6:6.2f} M pts/s load {ld}",
+    cpu = LAST_CPU[0]
+    what = "classify merged file"
+    if cost:
+        w2, ld2 = timed(CLI + ["costmap", str(out / "classes.tif"), "--out", str(out / "cost.tif"),
+                               "--vehicle", "ugv", "--overwrite", "--no-preview"])
+        wall, ld, what, cpu = wall + w2, f"{ld}; {ld2}", "classify + costmap merged file", cpu + LAST_CPU[0]
+    row = {"tiling": name, "run": "classify" + ("+costmap" if cost else ""), "points": points,
+           "seconds": round(wall, 2), "cpu_seconds": round(cpu, 1), "points_per_s": round(points / wall), "load": ld}
+    print(f"  {name:>10s} {what} {wall:7.1f} s ({cpu:5.1f} CPU s) {points / wall / 1e6:6.2f} M pts/s load {ld}",
           flush=True)
     return row
 
 
-def warm_baseline(paths: list[Path], model: Path, work: Path) -> int:
+def warm_baseline(paths: list[Path], model: Path, work: Path, cost: bool = False) -> int:
     """Peak memory of a worker that ran the job on the smallest tile alone (imports, numba, model)."""
     small = min(paths, key=lambda p: p.stat().st_size)
     folder = work / "warm_tiles"
@@ -164,7 +276,7 @@ def warm_baseline(paths: list[Path], model: Path, work: Path) -> int:
     folder.mkdir(parents=True)
     shutil.copy(small, folder / small.name)
     out = work / "warm_out"
-    timed(CLI + ["run", str(job_file(work, folder, out, model)), "--force", "-q", "--scheduler", "sync"])
+    timed(CLI + ["run", str(job_file(work, folder, out, model, cost)), "--force", "-q", "--scheduler", "sync"])
     rep = json.loads((out / "report.json").read_text())
     return max([t.get("peak_rss", 0) for t in rep["tiles"]] + [b.get("peak_rss") or 0 for b in rep["blocks"]])
 
@@ -173,7 +285,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--points", type=int, default=5_000_000)
     p.add_argument("--sizes", default="50,200,1000")
-    p.add_argument("--runs", default="sync,local1,local2")
+    p.add_argument("--runs", default="sync,default,local1,local2,ext1,ext2")
+    p.add_argument("--cost", action="store_true", help="the jobs also write ugv cost rasters (classify does not)")
     p.add_argument("--work", default="/tmp/bench_batch")
     p.add_argument("--real", default=str(REAL_TILES))
     p.add_argument("--no-real", action="store_true")
@@ -205,10 +318,10 @@ def main() -> None:
         for size in sizes:
             name = f"{label}_{int(size)}m"
             paths = cut(merged, size, work / f"tiles_{label}_{int(size)}")
-            base = warm_baseline(paths, model, work)
-            cl = classify_merged(name, merged, model, work, n)
+            base = warm_baseline(paths, model, work, args.cost)
+            cl = classify_merged(name, merged, model, work, n, args.cost)
             result["rows"].append(cl)
-            result["rows"] += run_tiling(name, merged, paths, model, work, runs, cl, base)
+            result["rows"] += run_tiling(name, merged, paths, model, work, runs, cl, base, args.cost)
     result["load_end"] = load()
     print(json.dumps(result))
 

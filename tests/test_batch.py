@@ -12,7 +12,8 @@ import rasterio
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerialmap.batch.config import JobConfig, OutputSpec, RouteSpec, TrainSpec, find_tiles, load_job
+from aerialmap.batch.config import JobConfig, OutputSpec, RouteSpec, RunSpec, TrainSpec, find_tiles, load_job
+from aerialmap.batch.execute import SCHEDULER_ENV, default_scheduler, resolve_scheduler
 from aerialmap.batch.mosaic import build_vrt, mosaic
 from aerialmap.batch.report import BatchError, RunReport, TileRecord
 from aerialmap.batch.tiles import build_index, footprint_grid, infer_lattice, lattice_footprint
@@ -41,8 +42,35 @@ def test_example_yaml_equals_python_form():
         output=OutputSpec(dir=base / "out"),
         routes=[RouteSpec(name="north_south", waypoints=[(770520.0, 6277590.0), (770630.0, 6277510.0)],
                           margin_m=50)],
+        run=RunSpec(scheduler="local"),
     )
     assert cfg == expected
+
+
+def test_auto_scheduler_runs_in_process_on_two_cores_or_fewer(tmp_path, monkeypatch):
+    monkeypatch.delenv(SCHEDULER_ENV, raising=False)
+    p = tmp_path / "job.yaml"
+    p.write_text("tiles: x\ntrain: {truth: asprs}\noutput: {dir: out}\n")
+    cfg = load_job(p)
+    assert cfg.run.scheduler == "auto" and default_scheduler(cfg.run.scheduler) == "auto"
+    assert default_scheduler() == "auto"
+    assert [resolve_scheduler("auto", None, cores=c) for c in (1, 2, 3, 8)] == ["sync", "sync", "local", "local"]
+    assert resolve_scheduler("auto", 2, cores=2) == "local"  # workers asked for: a LocalCluster
+    for s in ("sync", "local", "tcp://127.0.0.1:8786"):
+        assert resolve_scheduler(s, None, cores=2) == s
+    monkeypatch.setenv(SCHEDULER_ENV, "tcp://10.0.0.1:8786")
+    assert default_scheduler("auto") == "tcp://10.0.0.1:8786"
+
+
+def test_vehicle_null_means_no_cost_and_no_routes(tmp_path):
+    p = tmp_path / "job.yaml"
+    p.write_text("tiles: x\ntrain: {truth: asprs}\nvehicle: null\noutput: {dir: out}\n")
+    assert load_job(p).vehicle is None
+    p.write_text("tiles: x\ntrain: {truth: asprs}\nvehicle: null\noutput: {dir: out}\n"
+                 "routes:\n  - {name: a, waypoints: [[0, 0], [1, 1]]}\n")
+    with pytest.raises(ConfigError, match="give a vehicle") as err:
+        load_job(p)
+    assert "\n" not in str(err.value)
 
 
 def test_config_errors_name_the_key(tmp_path):

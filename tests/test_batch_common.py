@@ -53,9 +53,9 @@ def merged_cloud(paths: list[Path]) -> PointCloud:
     return PointCloud.concat([read_points(p) for p in paths])
 
 
-def job_yaml(path: Path, *, tiles, out: Path, model: Path | None = None, vehicle: Path | str = "ugv",
+def job_yaml(path: Path, *, tiles, out: Path, model: Path | None = None, vehicle: Path | str | None = "ugv",
              extra: dict | None = None) -> Path:
-    doc: dict = {"tiles": str(tiles), "vehicle": str(vehicle), "output": {"dir": str(out)},
+    doc: dict = {"tiles": str(tiles), "vehicle": None if vehicle is None else str(vehicle), "output": {"dir": str(out)},
                  "pipeline": PIPELINE.model_dump(mode="json"), "run": {"scheduler": "sync"}}
     doc["train"] = {"model": str(model)} if model is not None else {"truth": "asprs", "tiles": ["tile_0*"]}
     for k, v in (extra or {}).items():

@@ -24,7 +24,7 @@ from test_batch_common import (
 )
 
 from aerialmap.batch.config import load_job
-from aerialmap.batch.mosaic import PER_TILE_TAGS
+from aerialmap.batch.mosaic import PER_TILE_TAGS, EarlyMosaic, vrt_to_tiff
 from aerialmap.batch.runner import make_tasks, run_job
 from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
 from aerialmap.cli import main
@@ -149,6 +149,48 @@ def test_rerun_skips_touched_tile_recomputes_it_and_its_neighbours(data, referen
     assert tree_bytes(d / "out") == before  # same points: same outputs
     forced = run_job(load_job(cfg), force=True)
     assert [t.status for t in forced.tiles] == ["ok"] * 4
+
+
+def test_a_job_without_vehicle_writes_the_products_of_classify_and_no_cost(data, reference_run, tmp_path):
+    d, paths, model, vehicle = data
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=tmp_path / "out", model=model, vehicle=None,
+                   extra={"output": {"dtm": True}})
+    report = run_job(load_job(cfg))
+    assert report.ok and report.scheduler in ("sync", "local")
+    out, ref = tmp_path / "out", Path(reference_run[1].outputs["classes_mosaic"]).parent
+    assert not list(out.rglob("cost.*")) and "cost_mosaic" not in report.outputs
+    for kind in ("classes", "dtm"):  # the same cells as the job with cost rasters (a smaller halo)
+        a, b = read_raster(out / f"{kind}.tif"), read_raster(ref / f"{kind}.tif")
+        np.testing.assert_array_equal(a[0], b[0])
+
+
+def test_early_geometry_mosaic_is_the_mosaic_made_after_the_tiles(data, reference_run, tmp_path):
+    d, paths, model, vehicle = data
+    out = d / "out"
+    late = vrt_to_tiff(out / "geometry.vrt", tmp_path / "late.tif")
+    assert (out / "geometry.tif").read_bytes() == late.read_bytes()
+    tasks = make_tasks(build_index(paths), model, out, tile_dir=lambda n: out / "tiles" / n,
+                       vehicle=load_vehicle(vehicle), geometry=True)
+    names = [t.tile.name for t in tasks]
+    early = EarlyMosaic("geometry", tasks, tmp_path)
+    for n in reversed(names):  # tiles done in another order: the same file, byte for byte
+        early.tile_done(n, True)
+    got = early.result(names)
+    assert got is not None and got.read_bytes() == late.read_bytes()
+    # a tile failed: nothing is taken, nothing is left
+    (tmp_path / "x").mkdir()
+    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
+    early.tile_done(names[0], True)
+    early.tile_done(names[-1], False)
+    assert early.result(names) is None and list((tmp_path / "x").iterdir()) == []
+    # the run ended before every tile was done, or the mosaic holds other tiles: nothing taken
+    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
+    early.tile_done(names[0], True)
+    assert early.result(names) is None and list((tmp_path / "x").iterdir()) == []
+    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
+    for n in names:
+        early.tile_done(n, True)
+    assert early.result(names[:-1]) is None and list((tmp_path / "x").iterdir()) == []
 
 
 def _tile_folder(tmp_path, paths) -> Path:

@@ -143,10 +143,11 @@ class TilingSpec(StrictModel):
 
 
 class RunSpec(StrictModel):
-    """Where tiles are processed: ``local`` (a Dask LocalCluster on this machine), ``sync`` (in this
-    process, one tile at a time) or the address of a Dask scheduler (``tcp://host:8786``)."""
+    """Where tiles are processed: ``auto`` (default: ``sync`` on a machine of 2 cores or fewer, else
+    ``local``), ``local`` (a Dask LocalCluster on this machine), ``sync`` (in this process, its kernels on
+    every core) or the address of a Dask scheduler (``tcp://host:8786``)."""
 
-    scheduler: str = "local"
+    scheduler: str = "auto"
     workers: int | None = Field(default=None, ge=1, description="local workers (default: all cores)")
     memory_limit: str | None = Field(default=None, description="per local worker, e.g. '4GB' (default auto)")
     unit_points: int = Field(default=1_000_000, ge=0,
@@ -167,8 +168,9 @@ class JobConfig(StrictModel):
         Classes, features and model settings (inline, or a YAML file) used when training.
     train : TrainSpec
         The model source.
-    vehicle : str
-        Vehicle profile name (``configs/vehicles``) or YAML file for the cost rasters.
+    vehicle : str or None
+        Vehicle profile name (``configs/vehicles``) or YAML file for the cost rasters; ``null``: no cost
+        rasters (the products of ``aerialmap classify`` only; a job with routes needs a vehicle).
     output : OutputSpec
         Output folder and options.
     routes : list of RouteSpec
@@ -183,7 +185,7 @@ class JobConfig(StrictModel):
     crs: str | None = None
     pipeline: PipelineConfig | Path = Field(default_factory=PipelineConfig)
     train: TrainSpec
-    vehicle: str = "ugv"
+    vehicle: str | None = "ugv"
     output: OutputSpec
     routes: list[RouteSpec] = Field(default_factory=list)
     tiling: TilingSpec = Field(default_factory=TilingSpec)
@@ -196,6 +198,13 @@ class JobConfig(StrictModel):
         if len(set(names)) != len(names):
             raise ValueError(f"route names must be unique, got {names}")
         return v
+
+    @model_validator(mode="after")
+    def _routes_need_cost(self) -> JobConfig:
+        if self.routes and self.vehicle is None:
+            raise ValueError("routes are planned over the cost mosaic: give a vehicle (e.g. 'vehicle: ugv') "
+                             "or remove the routes")
+        return self
 
     def pipeline_config(self) -> PipelineConfig:
         """The pipeline settings (read from their file when ``pipeline`` is a path)."""

@@ -27,12 +27,28 @@ TileFunction = Callable[[TileTask], dict]
 SCHEDULER_ENV = "AERIALMAP_SCHEDULER"
 
 
+# ``auto`` runs in this process up to this many cores: on 2 cores a LocalCluster of two workers cost 6.5 CPU s
+# more than the in-process run for a 5 M point survey (three processes' start, imports and kernel loads), and
+# was 1.3-1.5x slower (docs/batch.md, 2026-12-22, third round)
+AUTO_IN_PROCESS_CORES = 2
+
+
 def default_scheduler(configured: str | None = None) -> str:
     """The scheduler when none is given on the command line.
 
-    ``$AERIALMAP_SCHEDULER`` (e.g. a cluster address), else ``configured`` (the job config's), else ``local``.
+    ``$AERIALMAP_SCHEDULER`` (e.g. a cluster address), else ``configured`` (the job config's), else ``auto``.
     """
-    return os.environ.get(SCHEDULER_ENV) or configured or "local"
+    return os.environ.get(SCHEDULER_ENV) or configured or "auto"
+
+
+def resolve_scheduler(scheduler: str, workers: int | None = None, cores: int | None = None) -> str:
+    """``auto``: ``sync`` (this process, its kernels on every core) on a machine of at most
+    :data:`AUTO_IN_PROCESS_CORES` cores when no worker count is asked for, else ``local`` (a LocalCluster);
+    any other scheduler is returned as it is."""
+    if scheduler != "auto":
+        return scheduler
+    cores = cores or os.cpu_count() or 1
+    return "sync" if workers is None and cores <= AUTO_IN_PROCESS_CORES else "local"
 
 
 def _error_record(task: TileTask, message: str) -> dict:

@@ -131,35 +131,58 @@ def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
     return write_text_atomic(out, "\n".join(lines) + "\n")
 
 
-STRIP_ROWS = 1024  # rows of the VRT read at a time into the staged GeoTIFF (memory: one strip of all bands)
+CHUNK = 1024  # rows and columns of the mosaic composed at a time (memory: one chunk of every band)
 
 
-def _copy_strips(src, dst) -> None:
-    """The VRT's mosaic into ``dst`` strip by strip, read from its sources directly (all bands of a source
-    window at once; the VRT would read every source once per band), drawn in the VRT's order: later
-    sources over earlier ones where they have data, as its ``ComplexSource`` entries."""
+def _chunks(height: int, width: int):
+    """``(row, col, rows, cols)`` of the mosaic's chunks in the order they are written (row-major, on the
+    256-cell blocks, so each write fills whole blocks)."""
+    for r in range(0, height, CHUNK):
+        for c in range(0, width, CHUNK):
+            yield r, c, min(CHUNK, height - r), min(CHUNK, width - c)
+
+
+def _overlaps(place, r: int, c: int, h: int, w: int) -> bool:
+    xoff, yoff, xs, ys = place
+    return max(r, yoff) < min(r + h, yoff + ys) and max(c, xoff) < min(c + w, xoff + xs)
+
+
+def _compose(dst, sources, r: int, c: int, h: int, w: int, nodata, dtype, count: int) -> None:
+    """One chunk of the mosaic from its sources, drawn in their order (later sources over earlier ones
+    where they have data, as the VRT's ``ComplexSource`` entries); all bands of a source window read at
+    once (the VRT would read every source once per band)."""
     import numpy as np
     from rasterio.windows import Window
 
+    buf = np.full((count, h, w), nodata if nodata is not None else 0, dtype=dtype)
+    isnan = isinstance(nodata, float) and math.isnan(nodata)
+    for path, (xoff, yoff, xs, ys) in sources:
+        r0, r1 = max(r, yoff), min(r + h, yoff + ys)
+        c0, c1 = max(c, xoff), min(c + w, xoff + xs)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        with rasterio.open(path) as t:
+            if (t.height, t.width) != (ys, xs):
+                raise InputError(f"{path} has {t.height} x {t.width} cells, its mosaic entry {ys} x {xs}")
+            part = t.read(window=Window(c0 - xoff, r0 - yoff, c1 - c0, r1 - r0))
+        view = buf[:, r0 - r:r1 - r, c0 - c:c1 - c]
+        if nodata is None:
+            view[...] = part
+        else:
+            has = ~np.isnan(part) if isnan else part != nodata
+            view[has] = part[has]
+    dst.write(buf, window=Window(c, r, w, h))
+
+
+def _copy_strips(src, dst) -> None:
+    """The VRT's mosaic into ``dst`` chunk by chunk (:func:`_chunks`), read from its sources directly."""
+    import numpy as np
+
     sources = _vrt_sources(src)
-    nodata = src.nodata
     dtype = np.dtype(src.dtypes[0])
-    for r in range(0, src.height, STRIP_ROWS):
-        h = min(STRIP_ROWS, src.height - r)
-        buf = np.full((src.count, h, src.width), nodata if nodata is not None else 0, dtype=dtype)
-        for path, (xoff, yoff, xs, ys) in sources:
-            lo, hi = max(r, yoff), min(r + h, yoff + ys)
-            if lo >= hi:
-                continue
-            with rasterio.open(path) as t:
-                part = t.read(window=Window(0, lo - yoff, xs, hi - lo))
-            view = buf[:, lo - r:hi - r, xoff:xoff + xs]
-            if nodata is None:
-                view[...] = part
-            else:
-                has = ~np.isnan(part) if (isinstance(nodata, float) and np.isnan(nodata)) else part != nodata
-                view[has] = part[has]
-        dst.write(buf, window=Window(0, r, src.width, h))
+    for r, c, h, w in _chunks(src.height, src.width):
+        _compose(dst, [s for s in sources if _overlaps(s[1], r, c, h, w)], r, c, h, w, src.nodata, dtype,
+                 src.count)
 
 
 def _vrt_sources(src) -> list[tuple[str, tuple[int, int, int, int]]]:
@@ -202,7 +225,7 @@ def vrt_to_cog(vrt: str | Path, out_tif: str | Path, *, resampling: str = "neare
     compresses it into the cloud-optimised layout. The COG driver reading the VRT itself compresses its
     overviews into a temporary file and decompresses them again, and reads every source once per band:
     several times slower (measured: 65 s against 4 s for the 17-band geometry mosaic of 1 M points).
-    Memory: one strip of ``STRIP_ROWS`` rows and GDAL's block cache.
+    Memory: one chunk of ``CHUNK`` x ``CHUNK`` cells of every band and GDAL's block cache.
     """
     import tempfile
 
@@ -232,14 +255,18 @@ def vrt_to_cog(vrt: str | Path, out_tif: str | Path, *, resampling: str = "neare
     return out
 
 
-def vrt_to_tiff(vrt: str | Path, out_tif: str | Path) -> Path:
-    """A tiled, compressed GeoTIFF without overviews from a VRT mosaic, strip by strip, atomically: the
-    format ``aerialmap classify`` writes the geometry layer in (an analysis layer, not a picture)."""
-    out = Path(out_tif)
+def _tiff_options() -> dict:
     opts = {k: v for k, v in cog_options("float32").items() if k not in ("BLOCKSIZE", "PREDICTOR", "LEVEL")}
     opts["ZLEVEL"] = cog_options("float32")["LEVEL"]
+    return opts
+
+
+def vrt_to_tiff(vrt: str | Path, out_tif: str | Path) -> Path:
+    """A tiled, compressed GeoTIFF without overviews from a VRT mosaic, chunk by chunk, atomically: the
+    format ``aerialmap classify`` writes the geometry layer in (an analysis layer, not a picture)."""
+    out = Path(out_tif)
     with rasterio.open(vrt) as src, atomic_path(out) as tmp:
-        with rasterio.open(tmp, "w", driver="GTiff", interleave="band", **_profile(src, **opts)) as dst:
+        with rasterio.open(tmp, "w", driver="GTiff", interleave="band", **_profile(src, **_tiff_options())) as dst:
             _copy_strips(src, dst)
             _copy_style(src, dst)
     return out
@@ -257,6 +284,151 @@ def mosaic(sources: list[str | Path], out_dir: str | Path, name: str, *, resampl
         tif = vrt_to_tiff(vrt, out / f"{name}.tif")
     log.info("mosaic %s of %d tiles", tif, len(sources))
     return vrt, tif
+
+
+class _Abort(Exception):
+    """An early mosaic that cannot be finished (a tile failed, or the run ended first)."""
+
+
+class EarlyMosaic:
+    """A mosaic without overviews (the geometry layer, the largest) composed while the tiles are computed.
+
+    A thread writes the mosaic's chunks (:func:`_chunks`, in the same order and from the same sources as
+    :func:`vrt_to_tiff`, so the file is byte for byte the one made after the tiles) into a temporary file
+    beside it, each chunk as soon as every tile raster it covers is written (:meth:`tile_done`), so most of
+    the mosaic is made while later tiles still run. :meth:`result` after the tiles gives the file when every
+    tile of the mosaic was done (the tiles in ``tasks`` order), else removes it: the mosaic is then made the
+    usual way from the tiles that were.
+    """
+
+    def __init__(self, kind: str, tasks: list[TileTask], out_dir: Path) -> None:
+        import threading
+
+        self.kind, self.out_dir = kind, Path(out_dir)
+        tasks = [t for t in tasks if kind in t.outputs()]
+        self.names = [t.tile.name for t in tasks]
+        self.paths = [str(t.outputs()[kind]) for t in tasks]
+        grids = [Grid.from_dict(t.tile_grid) for t in tasks]
+        union = grids[0]
+        for g in grids[1:]:
+            union = union.union(g)
+        self.union = union
+        self.places = []
+        for g in grids:
+            rs, cs = g.window_in(union)
+            self.places.append((cs.start, rs.start, g.cols, g.rows))
+        self.status: dict[str, bool] = {}
+        self.closed = False
+        self.tmp: Path | None = None
+        self.error: BaseException | None = None
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name=f"early-{kind}-mosaic", daemon=True)
+        self._thread.start()
+
+    def tile_done(self, name: str, ok: bool) -> None:
+        """A tile's rasters are written (``ok``) or it failed."""
+        with self._cond:
+            self.status[name] = ok
+            self._cond.notify_all()
+
+    def _wait(self, idx: list[int]) -> None:
+        names = [self.names[i] for i in idx]
+        with self._cond:
+            self._cond.wait_for(lambda: self.closed or all(n in self.status for n in names))
+            if not all(self.status.get(n) for n in names):
+                raise _Abort
+
+    def _run(self) -> None:
+        import tempfile
+
+        import numpy as np
+
+        fd = None
+        try:
+            self._wait([0])
+            with rasterio.open(self.paths[0]) as first:
+                dtype, count, nodata, crs = first.dtypes[0], first.count, first.nodata, first.crs
+                tags = {k: v for k, v in first.tags().items() if k not in PER_TILE_TAGS}
+                descriptions = first.descriptions
+            fd, name = tempfile.mkstemp(prefix=f".{self.kind}.tif.", suffix=".part.tif", dir=self.out_dir)
+            os.close(fd)
+            self.tmp = Path(name)
+            u = self.union
+            profile = dict(width=u.cols, height=u.rows, count=count, dtype=dtype, crs=crs, transform=u.transform,
+                           nodata=nodata, tiled=True, blockxsize=256, blockysize=256, **_tiff_options())
+            sources = list(zip(self.paths, self.places, strict=True))
+            with rasterio.open(self.tmp, "w", driver="GTiff", interleave="band", **profile) as dst:
+                for r, c, h, w in _chunks(u.rows, u.cols):
+                    idx = [i for i, p in enumerate(self.places) if _overlaps(p, r, c, h, w)]
+                    self._wait(idx)
+                    _compose(dst, [sources[i] for i in idx], r, c, h, w, nodata, np.dtype(dtype), count)
+                if tags:
+                    dst.update_tags(**tags)
+                for i, d in enumerate(descriptions):
+                    if d:
+                        dst.set_band_description(i + 1, d)
+        except _Abort:
+            self._drop()
+        except Exception as err:  # noqa: BLE001 - the mosaic is then made after the tiles, as before
+            log.warning("early %s mosaic given up (%s); made after the tiles", self.kind, err)
+            self.error = err
+            self._drop()
+
+    def _drop(self) -> None:
+        if self.tmp is not None:
+            self.tmp.unlink(missing_ok=True)
+            self.tmp = None
+
+    def close(self) -> None:
+        """Stop waiting for tiles and end the thread (a chunk being written is finished first)."""
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+        self._thread.join()
+
+    def result(self, done: list[str]) -> Path | None:
+        """The composed file if ``done`` (the tiles of the mosaic now, in order) are the tiles it was made
+        of, else None (the file is removed)."""
+        self.close()
+        if self.tmp is not None and list(done) == self.names and self._placed():
+            return self.tmp
+        self._drop()
+        return None
+
+    def _placed(self) -> bool:
+        """Every tile raster is where the mosaic drew it (its tile grid)."""
+        u = self.union
+        for path, (xoff, yoff, xs, ys) in zip(self.paths, self.places, strict=True):
+            try:
+                with rasterio.open(path) as t:
+                    g = Grid.from_transform(t.transform, (t.height, t.width))
+                rs, cs = g.window_in(u)
+            except (InputError, OSError, rasterio.errors.RasterioError):
+                return False
+            if (cs.start, rs.start, g.cols, g.rows) != (xoff, yoff, xs, ys):
+                return False
+        return True
+
+
+def start_early_mosaics(tasks: list[TileTask], out_dir: Path, kinds: dict[str, str], *,
+                        force: bool = False) -> dict[str, EarlyMosaic]:
+    """An :class:`EarlyMosaic` of the geometry layer when the run will make it again (``force``, a tile
+    changed, or a file is missing: as :func:`build_mosaics` decides when every tile succeeds)."""
+    if "geometry" not in kinds:
+        return {}
+    with_kind = [t for t in tasks if "geometry" in t.outputs()]
+    if not with_kind:
+        return {}
+    try:
+        previous = json.loads((out_dir / ".mosaic.json").read_text()).get("geometry")
+    except (OSError, ValueError, AttributeError):
+        previous = None
+    key = {"format": MOSAIC_FORMAT, "tiles": [[t.tile.name, t.key] for t in tasks]}
+    if (not force and previous == key and (out_dir / "geometry.vrt").is_file()
+            and (out_dir / "geometry.tif").is_file()):
+        return {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return {"geometry": EarlyMosaic("geometry", tasks, out_dir)}
 
 
 def mosaic_preview(classes_tif: str | Path, out_png: str | Path, class_names: list[str],
@@ -310,13 +482,24 @@ def _tiles_lost(previous: dict | None, done: list[TileTask], failed: set[str]) -
 
 
 def build_mosaics(tasks: list[TileTask], records: list[TileRecord], out_dir: Path, kinds: dict[str, str],
-                  kept: list[str] | None = None, *, force: bool = False) -> dict[str, str]:
+                  kept: list[str] | None = None, *, force: bool = False,
+                  early: dict[str, EarlyMosaic] | None = None) -> dict[str, str]:
     """VRT + COG per output kind over the finished tiles; skipped when its sidecar shows nothing changed
     (``force``: made again all the same, as ``--force`` recomputes everything).
 
     A mosaic that holds a tile which failed in this run is kept as it is (a rebuilt one would have a hole
-    there): one line per such mosaic is appended to ``kept``.
+    there): one line per such mosaic is appended to ``kept``. ``early``: mosaics composed while the tiles
+    ran (:func:`start_early_mosaics`), taken when they hold exactly the finished tiles.
     """
+    early = dict(early or {})
+    try:
+        return _build_mosaics(tasks, records, out_dir, kinds, kept, force, early)
+    finally:
+        for e in early.values():
+            e.result([])  # not taken: removed
+
+
+def _build_mosaics(tasks, records, out_dir, kinds, kept, force, early) -> dict[str, str]:
     kept = [] if kept is None else kept
     failed = {r.name for r in records if r.status in ("error", "bad")}
     good = {r.name for r in records if r.status in ("ok", "skipped")}
@@ -349,9 +532,22 @@ def build_mosaics(tasks: list[TileTask], records: list[TileRecord], out_dir: Pat
     # the kinds are made side by side (GDAL compresses without the GIL); each is recorded when done
     from concurrent.futures import ThreadPoolExecutor
 
+    def make(kind: str, srcs: list[Path], resampling: str) -> None:
+        e = early.pop(kind, None)
+        names = [t.tile.name for t in done if kind in t.outputs() and t.outputs()[kind].is_file()]
+        tmp = e.result(names) if e is not None else None
+        if tmp is None:
+            mosaic(srcs, out_dir, kind, resampling=resampling, cog=kind != "geometry")
+            return
+        build_vrt(srcs, out_dir / f"{kind}.vrt")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out_dir / f"{kind}.tif")
+        e.tmp = None
+
+    # the early ones first: what is left of them is the last chunks
+    todo.sort(key=lambda item: item[0] not in early)
     with ThreadPoolExecutor(max_workers=max(1, min(len(todo), os.cpu_count() or 1))) as pool:
-        futures = [(kind, key, pool.submit(mosaic, srcs, out_dir, kind, resampling=resampling,
-                                           cog=kind != "geometry")) for kind, srcs, resampling, key in todo]
+        futures = [(kind, key, pool.submit(make, kind, srcs, resampling)) for kind, srcs, resampling, key in todo]
         for kind, key, fut in futures:
             fut.result()
             state[kind] = key

@@ -20,12 +20,13 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 from ..errors import AerialmapError, ConfigError
 from .config import JobConfig, find_tiles
-from .execute import SCHEDULER_ENV, TileFunction, default_scheduler, execute
+from .execute import SCHEDULER_ENV, TileFunction, default_scheduler, execute, resolve_scheduler
 from .housekeeping import (
     check_crs,
     check_model_classes,
@@ -35,7 +36,7 @@ from .housekeeping import (
     run_lock,
     wait_removals,
 )
-from .mosaic import MOSAIC_FORMAT, build_mosaics, mosaic_kinds, mosaic_preview
+from .mosaic import MOSAIC_FORMAT, EarlyMosaic, build_mosaics, mosaic_kinds, mosaic_preview, start_early_mosaics
 from .report import JobProgress, RunReport, TileRecord, as_progress
 from .routes import check_routes, plan_routes
 from .tiles import CRS_FIX_CLI, TileIndex, build_index
@@ -62,9 +63,11 @@ __all__ = ["GROUND_BLOCK_POINTS", "MIN_UNITS", "MOSAIC_FORMAT", "SCHEDULER_ENV",
 
 def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progress: JobProgress, *,
               force: bool, scheduler: str, workers: int | None, memory_limit: str | None,
-              tile_function: TileFunction | None, unit_points: int = 0) -> list[TileRecord]:
+              tile_function: TileFunction | None, unit_points: int = 0,
+              on_record: Callable[[TileRecord], None] | None = None) -> list[TileRecord]:
     """Skip complete tiles, run the others (in units of up to ``unit_points`` points of neighbouring small
-    tiles, :func:`make_units`), fill the report; returns the records in tile order."""
+    tiles, :func:`make_units`), fill the report; returns the records in tile order. ``on_record`` is
+    called with each tile's record as it is known (skipped, done or failed)."""
     records: dict[str, TileRecord] = {}
     for b in index.bad:
         records[b.name] = TileRecord(name=b.name, path=str(b.path), status="bad", points=b.count,
@@ -79,6 +82,8 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
             rec = replace(done, status="skipped", seconds=0.0)
             records[t.tile.name] = rec
             progress.tile_done(rec)
+            if on_record is not None:
+                on_record(rec)
         else:
             todo.append(t)
 
@@ -86,6 +91,8 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
         rec = TileRecord.from_dict(res)
         records[task.tile.name] = rec
         progress.tile_done(rec)
+        if on_record is not None:
+            on_record(rec)
 
     t0 = time.perf_counter()
     if todo:
@@ -121,6 +128,17 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
     return report.tiles
 
 
+def _feed(early: dict[str, EarlyMosaic]) -> Callable[[TileRecord], None] | None:
+    """The tile records into the mosaics composed while the tiles run."""
+    if not early:
+        return None
+
+    def on_record(rec: TileRecord) -> None:
+        for e in early.values():
+            e.tile_done(rec.name, rec.status in ("ok", "skipped"))
+    return on_record
+
+
 def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None = None, force: bool = False,
             write_las: bool | None = None, progress=None, tile_function: TileFunction | None = None
             ) -> RunReport:
@@ -131,8 +149,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     cfg : JobConfig
         The validated job.
     scheduler : str, optional
-        ``local``, ``sync`` or a Dask scheduler address (default: ``$AERIALMAP_SCHEDULER``, else
-        ``cfg.run.scheduler``).
+        ``auto``, ``local``, ``sync`` or a Dask scheduler address (default: ``$AERIALMAP_SCHEDULER``, else
+        ``cfg.run.scheduler``, ``auto`` unless set: ``sync`` on 2 cores or fewer, else ``local``).
     workers : int, optional
         Local workers (default: ``cfg.run.workers``, else all cores).
     force : bool
@@ -155,8 +173,8 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     prog = as_progress(progress)
     t_start = time.perf_counter()
     out_dir = Path(cfg.output.dir)
-    scheduler = scheduler or default_scheduler(cfg.run.scheduler)
     workers = workers or cfg.run.workers
+    scheduler = resolve_scheduler(scheduler or default_scheduler(cfg.run.scheduler), workers)
     write_las = cfg.output.write_las if write_las is None else write_las
     report = RunReport(scheduler=scheduler)
     with run_lock(out_dir):
@@ -183,7 +201,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
         if model_path is not None and cfg.train.model is not None:
             check_model_classes(model_path, cfg)
         report.stages["train"] = time.perf_counter() - t0
-        vehicle = load_vehicle(cfg.vehicle)
+        vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle is not None else None
         las = None
         if write_las:
             from ..classes import load_class_list
@@ -201,19 +219,25 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
                            vehicle=vehicle, probabilities=cfg.output.probabilities, dtm=cfg.output.dtm,
                            geometry=cfg.output.geometry, las=las, classes_from_file=from_file)
         prog.stage(f"classifying {len(tasks)} tile(s)")
-        records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
-                            memory_limit=cfg.run.memory_limit, tile_function=tile_function,
-                            unit_points=cfg.run.unit_points)
-        prog.stage("mosaics")
-        t0 = time.perf_counter()
         kinds = mosaic_kinds(cost=vehicle is not None, probabilities=cfg.output.probabilities,
                              dtm=cfg.output.dtm, geometry=cfg.output.geometry)
+        early = start_early_mosaics(tasks, out_dir, kinds, force=force)
         try:
-            kept: list[str] = []
-            report.outputs.update(build_mosaics(tasks, records, out_dir, kinds, kept, force=force))
-            report.warnings += kept
-        except AerialmapError as err:
-            report.errors.append(f"mosaic: {err}")
+            records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
+                                memory_limit=cfg.run.memory_limit, tile_function=tile_function,
+                                unit_points=cfg.run.unit_points, on_record=_feed(early))
+            prog.stage("mosaics")
+            t0 = time.perf_counter()
+            try:
+                kept: list[str] = []
+                report.outputs.update(build_mosaics(tasks, records, out_dir, kinds, kept, force=force,
+                                                    early=early))
+                report.warnings += kept
+            except AerialmapError as err:
+                report.errors.append(f"mosaic: {err}")
+        finally:
+            for e in early.values():
+                e.result([])  # a run that stopped early: the composed file is removed
         if model_path is not None:
             report.outputs["model"] = str(model_path)
         if any(k.endswith("_mosaic") for k in report.outputs):
@@ -271,7 +295,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     progress : callable(str) or JobProgress, optional
         Progress messages.
     scheduler, workers : optional
-        As for :func:`run_job` (default: ``$AERIALMAP_SCHEDULER``, else ``local``).
+        As for :func:`run_job` (default: ``$AERIALMAP_SCHEDULER``, else ``auto``).
     force : bool
         Recompute tiles whose outputs are up to date.
     raise_on_failure : bool
@@ -292,7 +316,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     if not classes_from_file and model_path is None:
         raise ConfigError("give a model (--model FILE, from aerialmap train) or --classes-from-file")
     prog = as_progress(progress)
-    scheduler = scheduler or default_scheduler()
+    scheduler = resolve_scheduler(scheduler or default_scheduler(), workers)
     out = Path(out_dir)
     t_start = time.perf_counter()
     report = RunReport(scheduler=scheduler)
@@ -318,13 +342,19 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
         tasks = make_tasks(index, model_path, out, tile_dir=lambda n: out / n, probabilities=probabilities,
                            dtm=True, geometry=geometry, classes_from_file=from_file)
         prog.stage(f"classifying {len(tasks)} tile(s)")
-        records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
-                            memory_limit=None, tile_function=None, unit_points=UNIT_POINTS)
-        prog.stage("mosaics")
-        t0 = time.perf_counter()
-        kept: list[str] = []
-        outputs = build_mosaics(tasks, records, out, mosaic_kinds(cost=False, probabilities=probabilities,
-                                                                  dtm=True, geometry=geometry), kept, force=force)
+        kinds = mosaic_kinds(cost=False, probabilities=probabilities, dtm=True, geometry=geometry)
+        early = start_early_mosaics(tasks, out, kinds, force=force)
+        try:
+            records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
+                                memory_limit=None, tile_function=None, unit_points=UNIT_POINTS,
+                                on_record=_feed(early))
+            prog.stage("mosaics")
+            t0 = time.perf_counter()
+            kept: list[str] = []
+            outputs = build_mosaics(tasks, records, out, kinds, kept, force=force, early=early)
+        finally:
+            for e in early.values():
+                e.result([])
         report.warnings += kept
         report.outputs.update(outputs)
         if preview and "classes_mosaic" in outputs:

@@ -76,7 +76,9 @@ def job_progress(quiet: bool) -> Iterator[RichJobProgress | None]:
 def run(
     config: Path = typer.Argument(..., help="Job YAML (see docs/batch.md and configs/batch/example.yaml)."),
     scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786), "
-                                                            "'local' (default: all cores) or 'sync'."),
+                                                            "'local' (a Dask cluster on all cores), 'sync' "
+                                                            "(this process) or 'auto' (default: sync on 2 "
+                                                            "cores or fewer, else local)."),
     workers: int = typer.Option(None, "--workers", "-w", min=1, help="Local worker processes (default: all "
                                                                      "cores)."),
     force: bool = typer.Option(False, "--force", help="Recompute every tile and retrain, even if up to "
