@@ -9,7 +9,9 @@ Each size is then measured in a fresh process: first the
 baseline, decoding the file with laspy alone (the floor any reader pays), then the whole ``aerialmap
 classify`` job (read -> ground -> features -> 2 context iterations -> classes.tif + dtm.tif) with the
 seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
-included) of every stage. Ratios are against the decode-only baseline of the same process. A second
+included) of every stage. Ratios are against the decode-only baseline of the same process (the job's read
+is started as the CLI starts it, :func:`aerialmap.io.pointcloud.start_read`: a helper process decodes a
+large LAZ file, and its CPU seconds are counted in the stages). A second
 table compares the PCA methods (exact radius kernel, cell moments, open3d on the smallest size).
 Then, when --real names a folder of real tiles (by default the LiDAR HD samples in
 ../shared/data/lidar/ign_tiles, skipped when absent), the same job runs on a mosaic of copies of those tiles
@@ -19,6 +21,9 @@ On the real mosaic the whole process is also timed as users run it (``aerialmap 
 through the CLI's entry point in a fresh process: start-up, imports, numba's cache loads and the model
 included), with its CPU seconds and the load average, and the start-up alone (a fresh process importing
 what ``classify`` imports).
+``--against DIR --file F --model M`` only times ``aerialmap classify F --model M --no-probabilities`` as a whole
+process, alternately with this checkout and the one in DIR (e.g. a git worktree of an earlier commit with a
+symlink to the venv), ``--reps`` runs of each: wall, CPU seconds (helper processes included), the load.
 The last line printed is one JSON object: ``points_per_second``, ``peak_rss_bytes`` and ``bytes_per_point``
 of classify on the largest synthetic size, and the same for the real mosaic under ``real_mosaic`` (with
 ``whole_process`` there).
@@ -110,8 +115,11 @@ def train(path: str, model_path: str) -> dict:
 
 def measure_classify(path: str, model_path: str, out: str) -> dict:
     """Decode-only baseline, then the whole ``aerialmap classify`` job, in this (fresh) process."""
+    import resource
+
     import laspy
 
+    from aerialmap.io.pointcloud import start_read
     from aerialmap.jobs.classify import classify_tool
     from aerialmap.pipeline import Timings
     from aerialmap.util import keep_freed_memory
@@ -124,17 +132,24 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     base = time.perf_counter() - t0
     sampler.window()
     rows: list[tuple[str, float, float, int]] = []
-    cpu = [time.process_time()]
+
+    def cpu_now() -> float:  # this process's threads and the helper process that decodes the file
+        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.process_time() + ch.ru_utime + ch.ru_stime
+
+    cpu = [cpu_now()]
 
     def hook(name: str) -> None:
-        c = time.process_time()
+        c = cpu_now()
         rows.append((name, 0.0, c - cpu[0], sampler.window()))
         cpu[0] = c
 
     timings = Timings(hook=hook)
     t0 = time.perf_counter()
-    cpu[0] = time.process_time()
-    r = classify_tool(path, model_path, out, timings=timings)  # as the CLI: with its PNG preview
+    cpu[0] = cpu_now()
+    # as the CLI: the read started first (a helper process decodes a large LAZ file), with its PNG preview
+    reading = start_read(Path(path), classification=False)
+    r = classify_tool(Path(path), model_path, out, timings=timings, reading=reading)
     dt = time.perf_counter() - t0
     peak = max(p for *_, p in rows)
     sampler.stop()
@@ -211,6 +226,38 @@ def whole_process(path: str, model: str, out: str, reps: int = 2) -> dict:
     wall, cpu, load = min(runs)
     return {"seconds": wall, "cpu_seconds": cpu, "load": load, "startup_seconds": min(starts)[0],
             "startup_cpu_seconds": min(starts)[1]}
+
+
+def paired(path: str, model: str, against: str, work: Path, reps: int = 3) -> dict:
+    """``aerialmap classify FILE --model M --no-probabilities`` in fresh processes, alternately with this
+    checkout and with the one in ``against`` (its aerialmap first on PYTHONPATH, e.g. a git worktree of the
+    commit before a change): wall and CPU seconds (the helper processes included) and the load average of
+    each run, and the medians."""
+    import resource
+    import shutil
+    import statistics
+
+    env_new = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env_old = dict(os.environ, PYTHONPATH=str(Path(against).resolve()))
+    out: dict[str, list] = {"new": [], "old": []}
+    for i in range(reps):
+        for name, env in (("old", env_old), ("new", env_new)) if i % 2 == 0 else (("new", env_new), ("old", env_old)):
+            dest = work / f"paired_{name}"
+            shutil.rmtree(dest, ignore_errors=True)
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            load = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            res = subprocess.run([sys.executable, "-c", CLI, "classify", path, "--model", model, "--no-probabilities",
+                                  "-o", str(dest), "-q"], env=env, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if res.returncode != 0:
+                raise SystemExit(f"error: classify with {name} failed: {res.stderr[-400:]}")
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+            out[name].append((wall, cpu, load))
+            print(f"{name}: wall {wall:6.2f} s, CPU {cpu:6.2f} s, load {load:4.1f}", flush=True)
+    return {k: {"wall_median": statistics.median(w for w, _, _ in v),
+                "cpu_median": statistics.median(c for _, c, _ in v), "runs": v} for k, v in out.items()}
 
 
 def _child(args: list[str]) -> dict:
@@ -311,7 +358,28 @@ def main(argv=None) -> int:
                     help="folder of real LAS/LAZ tiles: a mosaic of their copies, as large as the largest size, "
                          "is measured too (skipped when the folder is absent or the value is empty)")
     ap.add_argument("--child", nargs="*")
+    ap.add_argument("--against", help="a checkout of another commit (e.g. a git worktree): only time 'aerialmap "
+                    "classify' of --file with --model, whole process, alternately with this checkout and that one")
+    ap.add_argument("--file", help="with --against: the LAS/LAZ file")
+    ap.add_argument("--model", help="with --against: the model file")
+    ap.add_argument("--reps", type=int, default=3, help="with --against: runs of each")
     a = ap.parse_args(argv)
+    if a.against:
+        if not (a.file and a.model):
+            raise SystemExit("error: --against needs --file and --model")
+        work = Path(a.work)
+        work.mkdir(parents=True, exist_ok=True)
+        import laspy
+
+        with laspy.open(a.file) as r:
+            n = int(r.header.point_count)
+        res = paired(a.file, a.model, a.against, work, a.reps)
+        for k in ("old", "new"):
+            v = res[k]
+            print(f"{k}: median wall {v['wall_median']:.2f} s, CPU {v['cpu_median']:.2f} s, "
+                  f"{n / v['wall_median'] / 1e6:.2f} M points/s ({n:,} points)")
+        print(json.dumps({"points": n, **res}))
+        return 0
     if a.child:
         kind, *rest = a.child
         fn = {"train": train, "classify": measure_classify,
