@@ -495,11 +495,9 @@ def _fill_from_records(rec: np.ndarray, header, cloud: PointCloud, sl: slice,
                  *args)
 
 
-def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True,
-                helper: _DecodeHelper | None = None) -> PointCloud:
+def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> PointCloud:
     """All points of a file into arrays allocated once from the header's count (no concatenation copy),
-    filled straight from the decoded records (coordinates scaled in place); ``helper``: the records are
-    those a helper process decodes (:func:`start_read`)."""
+    filled straight from the decoded records (coordinates scaled in place)."""
     override = normalise_crs(crs)
     reader = _open(p, classification)
     with reader:
@@ -512,8 +510,7 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True,
         cloud = _empty_cloud(total, dims, file_crs)
         n = 0
         try:
-            records = _chunks_reusing(reader, chunk_size, p) if helper is None else helper.records(h)
-            for pts in records:
+            for pts in _chunks_reusing(reader, chunk_size, p):
                 m = len(pts)
                 if n + m > total:
                     raise PointCloudError(f"cannot read {p}: more points than its header's count {total}; the "
@@ -600,7 +597,7 @@ class _DecodeHelper:
         if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
             raise _HelperFailed("no shared memory or parallel lazrs here")
         with laspy.open(p) as reader:  # the header only (the point reader is created lazily)
-            h = reader.header
+            h = self.header = reader.header
             if not h.are_points_compressed or int(h.point_count) < HELPER_MIN_POINTS:
                 raise _HelperFailed("not a large LAZ file")
             vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
@@ -683,49 +680,95 @@ class _DecodeHelper:
 
 class PendingRead:
     """A whole-file read started by :func:`start_read`; :meth:`result` returns what :func:`read_points`
-    would."""
+    would.
+
+    With a helper process, a thread of this process fills the cloud's arrays from each decoded chunk as it
+    arrives (the fill kernel runs without the GIL), so the helper never waits for free slots while this
+    process imports; the header's checks and warnings are made again by :meth:`result`, as
+    :func:`read_points` makes them."""
 
     def __init__(self, path, crs, classification: bool, chunk_size: int):
         self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
         self._helper: _DecodeHelper | None = None
+        self._thread = None
+        self._error: BaseException | None = None
         if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
             return
         try:
-            self._helper = _DecodeHelper(_check_path(path), classification, chunk_size)
+            p = _check_path(path)
+            with warnings.catch_warnings():  # result() warns, as read_points, once the points are read
+                warnings.simplefilter("ignore")
+                with laspy.open(p) as reader:
+                    own = _file_crs(reader.header, p, normalise_crs(crs), warn_replaced=False)
+            if own is not None and _units(own)[0] != "metre":
+                raise _HelperFailed("coordinates not in metres")  # converted (and warned about) by read_points
+            self._helper = _DecodeHelper(p, classification, chunk_size)
         except Exception as err:  # noqa: BLE001 - only a head start: result() reads (and reports) as usual
             log.debug("no helper process for %s: %s", path, err)
+            return
+        import threading
+
+        h = self._helper.header
+        dims = set(h.point_format.dimension_names)
+        if not classification:
+            dims.discard("classification")
+        self._cloud = _empty_cloud(int(h.point_count), dims, None)
+        self._thread = threading.Thread(target=self._fill, name="aerialmap-read", daemon=True)
+        self._thread.start()
+
+    def _fill(self) -> None:
+        """The thread's work: the cloud's arrays from every decoded chunk."""
+        try:
+            h, n = self._helper.header, 0
+            for pts in self._helper.records(h):
+                m = len(pts)
+                _fill_from_records(pts.array, h, self._cloud, slice(n, n + m))
+                n += m
+                del pts
+            if n != len(self._cloud):
+                raise _HelperFailed(f"{n} points decoded of {len(self._cloud)}")
+        except BaseException as err:  # noqa: BLE001 - reported by result(), which then reads here
+            self._error = err
 
     @property
     def helped(self) -> bool:
         """True when a helper process decodes the file."""
         return self._helper is not None
 
+    def _stop(self) -> None:
+        if self._helper is not None:
+            if self._thread is not None and self._thread.is_alive() and self._error is None:
+                self._helper.close()  # ends the thread's wait for the next chunk
+            if self._thread is not None:
+                self._thread.join()
+            self._helper.close()
+            self._helper = self._thread = None
+
     def result(self, *, allow_empty: bool = False, warn_missing_crs: bool = True) -> PointCloud:
         """The points (as :func:`read_points` with the arguments of :func:`start_read`)."""
-        helper, self._helper = self._helper, None
-        if helper is None:
-            return read_points(self.path, crs=self.crs, chunk_size=self.chunk_size, allow_empty=allow_empty,
-                               warn_missing_crs=warn_missing_crs, classification=self.classification)
-        p = Path(self.path)
-        try:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                cloud = _read_whole(p, self.crs, self.chunk_size, self.classification, helper=helper)
-        except _HelperFailed as err:
-            log.debug("helper process failed on %s (%s): reading it here", p, err)
-            return read_points(self.path, crs=self.crs, chunk_size=self.chunk_size, allow_empty=allow_empty,
-                               warn_missing_crs=warn_missing_crs, classification=self.classification)
-        finally:
-            helper.close()
-        for w in caught:  # the header's warnings (e.g. --crs replacing its CRS), once the read succeeded
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        return finish_read(cloud, p, allow_empty=allow_empty, warn_missing_crs=warn_missing_crs)
+        if self._helper is not None:
+            self._thread.join()
+            self._stop()
+            cloud, self._cloud = self._cloud, None
+            if self._error is None:
+                # the header's checks and warnings, as read_points makes them (the CRS given replacing the
+                # header's, the coordinate frame)
+                p = Path(self.path)
+                with _open(p, self.classification) as reader:
+                    file_crs, f = coordinate_frame(_file_crs(reader.header, p, normalise_crs(self.crs),
+                                                             warn_replaced=True), p)
+                if f == (1.0, 1.0, 1.0):
+                    cloud.crs = file_crs
+                    return finish_read(cloud, p, allow_empty=allow_empty, warn_missing_crs=warn_missing_crs)
+            log.debug("helper process failed on %s (%s): reading it here", self.path, self._error)
+            del cloud
+        return read_points(self.path, crs=self.crs, chunk_size=self.chunk_size, allow_empty=allow_empty,
+                           warn_missing_crs=warn_missing_crs, classification=self.classification)
 
     def close(self) -> None:
-        """Stop the helper process (a read not wanted after all)."""
-        if self._helper is not None:
-            self._helper.close()
-            self._helper = None
+        """Stop the helper process and its thread (a read not wanted after all)."""
+        self._stop()
+        self._cloud = None
 
 
 def start_read(path, *, crs=None, classification: bool = True, chunk_size: int = DEFAULT_CHUNK) -> PendingRead:
