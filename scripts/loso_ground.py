@@ -3,8 +3,8 @@
 The filter's defaults were picked on the seven ISPRS samples, so scoring them on those samples is an
 **in-sample** figure. This script repeats that tuning with one site left out, for every site:
 
-1. every candidate configuration (the defaults and a one-at-a-time step of each tuned parameter up and
-   down, :data:`GRID`; the way the defaults were chosen, docs/ground.md) is run on every file, and each
+1. every candidate configuration (the centre and a one-at-a-time step of each tuned parameter up and
+   down, :data:`STEPS`; the way the defaults were chosen, docs/ground.md) is run on every file, and each
    file scored as ``aerialmap evaluate-ground`` does (class 2 versus every other class: type I, type II,
    total error, Cohen's kappa; :func:`aerialmap.features.ground.filter_scores`);
 2. the *tuning sites* are the seven ISPRS samples (one site each) and the six adjacent LiDAR HD tiles
@@ -45,19 +45,22 @@ from aerialmap.io.pointcloud import read_points
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "lidar"
 ISPRS = [f"samp{s}1" for s in range(1, 8)]
-# the tuned parameters and the steps tried around the defaults (docs/ground.md's sensitivity list)
-GRID = {
-    "slope": (0.13, 0.17),
-    "elevation_threshold_m": (0.27, 0.33),
-    "elevation_scaler": (0.9, 1.1),
-    "opening_offset_m": (0.03, 0.1),
-    "cell_size_m": (1.4, 1.6),
-    "max_window_m": (16.0, 20.0),
-    "refine_passes": (6, 10),
-    "below_factor": (1.5, 3.0),
-    "noise_band_k": (1.5, 2.5),
-    "noise_band_min_m": (0.05, 0.1),
-    "noise_window_m": (16.0, 36.0),
+# the tuned parameters and the steps tried around the centre of the grid, down and up (docs/ground.md's
+# sensitivity list; around the defaults: slope 0.13 / 0.17, threshold 0.27 / 0.33 m, ...). The steps are
+# offsets from the centre, so a grid re-centred with --set keeps the same steps around its new centre.
+STEPS = {
+    "slope": (-0.02, 0.02),
+    "elevation_threshold_m": (-0.03, 0.03),
+    "elevation_scaler": (-0.1, 0.1),
+    "opening_offset_m": (-0.02, 0.05),
+    "cell_size_m": (-0.1, 0.1),
+    "max_window_m": (-2.0, 2.0),
+    "refine_passes": (-2, 2),
+    "below_factor": (-0.5, 1.0),
+    "noise_band_k": (-0.5, 0.5),
+    "noise_band_min_m": (-0.03, 0.02),
+    "noise_window_m": (-8.0, 12.0),
+    "final_passes": (-1, 1),
 }
 KEYS = ("type1_percent", "type2_percent", "total_error_percent", "kappa")
 
@@ -73,13 +76,16 @@ def datasets(root: Path) -> list[tuple[str, str, Path]]:
 
 
 def candidates(centre: dict, mode: str) -> list[dict]:
-    """The centre configuration and one-at-a-time steps of each parameter of :data:`GRID`."""
+    """The centre configuration and one-at-a-time steps of each parameter of :data:`STEPS` around it."""
     out = [dict(centre)]
     if mode == "defaults":
         return out
-    for key, values in GRID.items():
-        for v in values:
-            if v != centre.get(key, GroundConfig().model_dump()[key]):
+    default = GroundConfig().model_dump()
+    for key, steps in STEPS.items():
+        c = centre.get(key, default[key])
+        for d in steps:
+            v = c + d if isinstance(c, int) else round(c + d, 6)
+            if v != c and (v > 0 or (v == 0 and key != "cell_size_m")):
                 out.append({**centre, key: v})
     return out
 

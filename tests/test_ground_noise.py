@@ -46,6 +46,11 @@ def test_below_surface_sums_equal_numpy(n_blocks):
     assert sel.sum() > 1000 and (keep & (d < -t)).any()  # both sides of the tolerance occur
     np.testing.assert_allclose(cnt, np.bincount(idx[sel], minlength=rows * cols))
     np.testing.assert_allclose(s2, np.bincount(idx[sel], d[sel] ** 2, minlength=rows * cols), rtol=1e-9, atol=1e-12)
+    # the bounds shortcut (points surely outside the band are not interpolated) sums the same points in the
+    # same order: the same bits
+    fast = below_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, 10.5, 50.5, 1.0, blocks,
+                              1e-9 * 10.0, True)
+    assert np.array_equal(fast[0], s2) and np.array_equal(fast[1], cnt)
 
 
 def test_box_sums_do_not_depend_on_where_the_raster_starts():
@@ -83,16 +88,17 @@ def test_noise_band_is_k_times_the_measured_noise_within_its_bounds(sigma, expec
 
     monkeypatch.setattr(ground, "noise_band", spy)
     ground_model(x, y, z)
-    assert len(seen) == 1
-    inner = seen[0][10:-10, 10:-10]  # away from the raster's edge (one-sided gradients there)
-    assert np.median(inner) == pytest.approx(expect, rel=0.08)
-    assert inner.min() >= 0.08 - 1e-12 and inner.max() <= 0.3 + 1e-12
+    assert len(seen) == GroundConfig().final_passes  # measured again in each final pass
+    for band in seen:  # on a plane with noise alone the band stays where it is (no drift from pass to pass)
+        inner = band[10:-10, 10:-10]  # away from the raster's edge (one-sided gradients there)
+        assert np.median(inner) == pytest.approx(expect, rel=0.08)
+        assert inner.min() >= 0.08 - 1e-12 and inner.max() <= 0.3 + 1e-12
 
 
-def smooth_grass_and_rough_ground(seed=0):
-    """80 x 60 m at 8 points/m2: the west half smooth precise ground (noise 0.02 m) where 12 % of the
-    returns come from grass 0.12 to 0.3 m above it (not ground, as a producer's class 3); the east half
-    rough ground (noise 0.09 m, a scree or ploughed field), all ground."""
+def smooth_grass_and_rough_ground(seed=0, grass_share=0.12):
+    """80 x 60 m at 8 points/m2: the west half smooth precise ground (noise 0.02 m) where ``grass_share``
+    of the returns come from grass 0.12 to 0.3 m above it (not ground, as a producer's class 3); the east
+    half rough ground (noise 0.09 m, a scree or ploughed field), all ground."""
     rng = np.random.default_rng(seed)
     n = 38_400
     x = X0 + rng.uniform(0, 80.0, n)
@@ -102,7 +108,7 @@ def smooth_grass_and_rough_ground(seed=0):
     zg = 100.0 + 0.02 * u + 0.3 * np.sin((y - Y0) / 15.0)
     z = zg + rng.normal(0.0, 1.0, n) * np.where(rough, 0.09, 0.02)
     truth = np.ones(n, dtype=bool)
-    grass = ~rough & (rng.random(n) < 0.12)
+    grass = ~rough & (rng.random(n) < grass_share)
     z[grass] = zg[grass] + rng.uniform(0.12, 0.3, int(grass.sum()))
     truth[grass] = False
     return x, y, z, truth, rough
@@ -110,7 +116,7 @@ def smooth_grass_and_rough_ground(seed=0):
 
 def test_noise_band_rejects_low_vegetation_on_smooth_ground_and_keeps_rough_ground():
     x, y, z, truth, rough = smooth_grass_and_rough_ground()
-    band = ground_model(x, y, z).ground
+    band = ground_model(x, y, z, GroundConfig(final_passes=1)).ground
     fixed = ground_model(x, y, z, GroundConfig(noise_band_k=0.0)).ground
     tight = ground_model(x, y, z, GroundConfig(noise_band_k=0.0, elevation_threshold_m=0.08)).ground
     smooth = ~rough
@@ -128,9 +134,35 @@ def test_noise_band_rejects_low_vegetation_on_smooth_ground_and_keeps_rough_grou
     assert s_band["total_error_percent"] < filter_scores(truth, tight)["total_error_percent"]
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_iterated_noise_band_rejects_dense_grass_that_one_measure_takes_for_ground(seed):
+    # 30 % of the smooth half's returns are grass 0.12 to 0.3 m up: the growth passes' 0.3 m band takes
+    # it into the cell means, the surface rides on it and the noise measured under that surface is the
+    # grass's spread, not the ground's. Each further final pass measures under the surface rebuilt from
+    # the last band's ground (lower, tighter) until the band settles. Measured total error (seeds 0, 1):
+    # 3 final passes (default) 2.06 / 2.02 %, 2 passes 4.52 / 4.47 %, one pass 9.73 / 9.94 %, a fixed
+    # 0.3 m band 14.82 / 15.09 %, fixed 0.12 m 5.99 / 5.95 % (cuts 6 % of the rough ground), fixed 0.08 m
+    # 7.56 / 7.64 % (cuts 15 %)
+    x, y, z, truth, rough = smooth_grass_and_rough_ground(seed, grass_share=0.3)
+    grass = ~rough & ~truth
+    iterated = ground_model(x, y, z).ground
+    s = filter_scores(truth, iterated)
+    assert s["total_error_percent"] < 2.5
+    assert iterated[grass].mean() < 0.12  # measured 0.07
+    assert 1.0 - iterated[rough].mean() < 0.025  # the rough ground stays ground (measured 1.7 %)
+    once = filter_scores(truth, ground_model(x, y, z, GroundConfig(final_passes=1)).ground)
+    assert once["total_error_percent"] > 2 * s["total_error_percent"]
+    for fixed in (0.3, 0.12, 0.08):
+        g = ground_model(x, y, z, GroundConfig(noise_band_k=0.0, elevation_threshold_m=fixed, final_passes=1)).ground
+        assert filter_scores(truth, g)["total_error_percent"] > 2 * s["total_error_percent"]
+
+
 def test_noise_band_widens_the_halo_by_its_window():
     # the band pools over a window: a tile needs that much more halo (tests/test_ground.py checks that a
     # tile with the halo equals the whole run, with the defaults, so with this band)
     cfg = GroundConfig()
     off = GroundConfig(noise_band_k=0.0)
-    assert required_halo_m(cfg) - required_halo_m(off) >= cfg.noise_window_m / 2 + cfg.cell_size_m
+    assert required_halo_m(cfg) - required_halo_m(off) >= cfg.final_passes * (cfg.noise_window_m / 2 + cfg.cell_size_m)
+    # each further final pass measures the noise again around the surface the pass before rebuilt
+    one, two = GroundConfig(final_passes=1), GroundConfig(final_passes=2)
+    assert required_halo_m(two) - required_halo_m(one) >= one.noise_window_m / 2 + 4 * one.cell_size_m

@@ -725,31 +725,77 @@ def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     return gr, gc, gr1, gc1
 
 
-@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+@numba.njit(cache=True, nogil=True)
 def below_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                        keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
-                       inv_cell: float, blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       inv_cell: float, blocks: np.ndarray, margin: float = -1.0,
+                       idx_exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per cell, the sum of squares and the count of ``d = z - surface`` (both bilinear at the point) over
     the kept points that lie under the surface and within its tolerance (``-tol <= d < 0``): the ground's
     own noise, measured where no vegetation reaches (nothing but noise lies under the ground).
 
     ``surface_tol`` is ``(rows, cols, 2)`` as in :func:`near_surface_sums`; the runs of ``blocks``
     (:func:`cell_blocks`) in parallel, each cell's sums in point order (the same bits for any thread count).
+    With ``margin >= 0`` (a bound on the rounding of a bilinear value) and ``idx_exact`` (a point lies
+    within half a cell of its cell ``idx``'s centre), a point whose ``z`` lies above the highest surface
+    corner of the 3 x 3 cells around its cell, or below their lowest surface minus their largest
+    tolerance, by more than ``margin``, is surely outside and not interpolated: the same sums.
     """
+    if margin >= 0.0 and idx_exact:
+        lo, hi = _cell_bounds3(surface_tol)
+    else:
+        lo = np.empty(0)
+        hi = np.empty(0)
+    return _below_surface_runs(surface_tol, x, y, z, keep, idx, col_origin, row_origin, inv_cell, blocks,
+                               lo, hi, max(margin, 0.0))
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _cell_bounds3(surface_tol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, over the 3 x 3 cells around it (clamped): min(surface) - max(tol) and max(surface)."""
+    rows, cols = surface_tol.shape[0], surface_tol.shape[1]
+    lo = np.empty(rows * cols)
+    hi = np.empty(rows * cols)
+    for r in numba.prange(rows):
+        for c in range(cols):
+            smin = np.inf
+            smax = -np.inf
+            tmax = -np.inf
+            for rr in range(max(r - 1, 0), min(r + 2, rows)):
+                for cc in range(max(c - 1, 0), min(c + 2, cols)):
+                    v = surface_tol[rr, cc, 0]
+                    smin = min(smin, v)
+                    smax = max(smax, v)
+                    tmax = max(tmax, surface_tol[rr, cc, 1])
+            lo[r * cols + c] = smin - tmax
+            hi[r * cols + c] = smax
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _below_surface_runs(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
+                        keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
+                        inv_cell: float, blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                        margin: float) -> tuple[np.ndarray, np.ndarray]:
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
     size = rows * cols
     s2 = np.zeros(size)
     cnt = np.zeros(size)
+    bounded = lo.shape[0] == size
     for b in numba.prange(blocks.shape[0] - 1):
         for i in range(blocks[b], blocks[b + 1]):
             if not keep[i]:
                 continue
+            j = idx[i]
+            if bounded:
+                zi = z[i]
+                if zi > hi[j] + margin or zi < lo[j] - margin:
+                    continue
             fr = row_origin - y[i] * inv_cell
             fc = x[i] * inv_cell - col_origin
             s, t = _surface_tol_at(surface_tol, rows, cols, fr, fc)
             d = z[i] - s
             if -t <= d < 0.0:
-                j = idx[i]
                 s2[j] += d * d
                 cnt[j] += 1.0
     return s2, cnt

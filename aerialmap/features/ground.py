@@ -30,7 +30,9 @@ Two methods, selected by :class:`GroundConfig` ``method``:
        openings cut off (hill tops, embankment crowns) but not up walls; the final classification
        accepts points from ``below_factor`` times the tolerance below the surface, and its tolerance's
        constant part is measured (:func:`noise_band`: ``noise_band_k`` times the RMS of the points just
-       under the surface around each cell, within ``[noise_band_min_m, elevation_threshold_m]``);
+       under the surface around each cell, within ``[noise_band_min_m, elevation_threshold_m]``); the
+       final band is measured, applied and the surface rebuilt ``final_passes`` times (the band settles
+       as the low vegetation that the growth band took into the cell means leaves them);
     6. the last surface is the DTM, sampled bilinearly at the cell centres of the requested grid.
 
 Raster work uses scipy.ndimage (distance transforms, labels) and compiled kernels (openings, gradients,
@@ -126,6 +128,11 @@ class GroundConfig(StrictModel):
         ``noise_window_m`` square around each cell), within ``[noise_band_min_m, elevation_threshold_m]``:
         tight on smooth, precise ground, where returns a decimetre above it are low vegetation, and up to
         ``elevation_threshold_m`` on rough ground (0: ``elevation_threshold_m`` everywhere, as before).
+    final_passes : int
+        ``smrf``: passes with the final band (each measures the noise again under the surface that the
+        pass before rebuilt from its ground points, then classifies and rebuilds). The first measure is
+        taken under the growth passes' surface, which low vegetation within ``elevation_threshold_m``
+        lifts; the next ones under a surface without it, until the band settles (1: one measure).
 
     The defaults are one set for every site (no per-site tuning), chosen on the ISPRS filter test.
     """
@@ -149,6 +156,7 @@ class GroundConfig(StrictModel):
     noise_band_k: float = Field(2.0, ge=0)
     noise_band_min_m: float = Field(0.08, ge=0)
     noise_window_m: float = Field(24.0, gt=0)
+    final_passes: int = Field(3, ge=1)
 
 
 @dataclass(frozen=True)
@@ -197,7 +205,9 @@ def required_halo_m(config: GroundConfig) -> float:
 
     ``lowest`` depends on points within ``search_radius_m``; ``smrf`` on points within twice the largest
     opening window, half the outlier window per outlier round, three cells per refinement pass
-    (bilinear surface, its gradient, the cell mean) and a margin. Gaps in the data wider than the halo
+    (bilinear surface, its gradient, the cell mean; ``refine_passes + final_passes - 1`` of them), half the
+    noise window and a cell per final pass (each pools the noise around the surface the pass before
+    rebuilt) and a margin. Gaps in the data wider than the halo
     (lakes, missing strips) are interpolated from what the halo holds and may differ slightly.
     """
     if config.method == "lowest":
@@ -205,9 +215,9 @@ def required_halo_m(config: GroundConfig) -> float:
     c = config.cell_size_m
     reach = 2 * _cells(config.max_window_m, c)
     reach += LOW_OUTLIER_ROUNDS * _cells(config.low_outlier_window_m / 2, c)
-    reach += 3 * config.refine_passes + 8
+    reach += 3 * (config.refine_passes + config.final_passes - 1) + 8
     if config.noise_band_k > 0:  # the final band pools the noise over a window (and its bilinear at a point)
-        reach += _cells(config.noise_window_m / 2, c) + 1
+        reach += config.final_passes * (_cells(config.noise_window_m / 2, c) + 1)
     return float(reach * c)
 
 
@@ -377,8 +387,10 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     # the cell sums and z bands of the last pass: cells whose decisions cannot change are not retested
     sums, bands = near_surface_state(grid.size)
     runs = cell_runs(idx, blocks, z.size // 4)  # listed when points sorted by cell share runs
-    for it in range(1 + config.refine_passes):
-        final = it == config.refine_passes
+    n_pass = config.refine_passes + config.final_passes
+    for it in range(n_pass):
+        final = it >= config.refine_passes
+        last = it == n_pass - 1
         # the final classification also accepts points further below the refined surface: nothing but
         # noise lies under the ground, and the low-outlier test has removed that
         below = config.below_factor if final else 1.0
@@ -392,7 +404,7 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
             tol = noise_band(surface, tol, x, y, z, keep, idx, grid, config, blocks) + config.elevation_scaler * slope
         # bound on the rounding of a bilinear value: points this close to a bound are interpolated
         margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + (1.0 + below) * float(tol.max()))
-        ground = np.zeros(z.size if want_ground and final else 0, dtype=bool)
+        ground = np.zeros(z.size if want_ground and last else 0, dtype=bool)
         near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below, margin,
                           idx_exact, ground, blocks, runs, sums, bands)
         cnt = sums[:, 0]
@@ -416,6 +428,12 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
 NOISE_MIN_POINTS = 5  # fewer points under the surface in a window: no measure of noise, the fixed band
 
 
+def _box(a: np.ndarray, grid: Grid, half: int) -> np.ndarray:
+    """Sum over the ``(2 half + 1)^2`` square around each cell (zero outside), in a fixed order."""
+    a = box_sum_rows(np.ascontiguousarray(a.reshape(grid.shape), dtype=np.float64), half)
+    return box_sum_rows(np.ascontiguousarray(a.T), half).T
+
+
 def noise_band(surface: np.ndarray, tol: np.ndarray, x, y, z, keep: np.ndarray, idx: np.ndarray, grid: Grid,
                config: GroundConfig, blocks: np.ndarray) -> np.ndarray:
     """Per cell, the constant part of the final band from the ground's measured noise.
@@ -427,14 +445,15 @@ def noise_band(surface: np.ndarray, tol: np.ndarray, x, y, z, keep: np.ndarray, 
     ``[noise_band_min_m, elevation_threshold_m]``; ``elevation_threshold_m`` where fewer than
     :data:`NOISE_MIN_POINTS` points measure it (water, large roofs).
     """
-    s2, cnt = below_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *_origins(grid), blocks)
+    # points well above the surface (vegetation, roofs) or below its band are not interpolated (bounds
+    # per cell from the 3 x 3 cells around it, widened by a bound on the rounding: the same sums)
+    z_scale = max(abs(float(z.min())), abs(float(z.max())))
+    margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + float(tol.max()))
+    idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
+    s2, cnt = below_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *_origins(grid), blocks,
+                                 margin, idx_exact)
     half = _cells(config.noise_window_m / 2, grid.cell_size)
-
-    def box(a: np.ndarray) -> np.ndarray:
-        a = box_sum_rows(np.ascontiguousarray(a.reshape(grid.shape)), half)
-        return box_sum_rows(np.ascontiguousarray(a.T), half).T
-
-    s2, cnt = box(s2), box(cnt)
+    s2, cnt = _box(s2, grid, half), _box(cnt, grid, half)
     enough = cnt >= NOISE_MIN_POINTS
     sigma = np.sqrt(np.where(enough, s2, 0.0) / np.where(enough, cnt, 1.0))
     band = np.clip(config.noise_band_k * sigma, config.noise_band_min_m, config.elevation_threshold_m)
