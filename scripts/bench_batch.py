@@ -173,7 +173,8 @@ def external_cluster(work: Path, n: int):
             time.sleep(0.1)
         procs += [subprocess.Popen(pin(str(i)) + DASK + ["distributed.cli.dask_worker", "--scheduler-file",
                                                          str(sfile), "--nthreads", "1", "--nworkers", "1",
-                                                         "--no-dashboard", "--memory-limit", "4GB"],
+                                                         "--no-dashboard", "--memory-limit", "4GB",
+                                                         "--preload", "aerialmap.batch.tilework"],
                                    stdout=logs, stderr=logs, env=env, start_new_session=True)
                   for i in range(n)]
         with Client(scheduler_file=str(sfile), timeout="60s") as c:
@@ -291,7 +292,17 @@ def main() -> None:
     p.add_argument("--real", default=str(REAL_TILES))
     p.add_argument("--no-real", action="store_true")
     p.add_argument("--real-sizes", default="200,50")
+    p.add_argument("--snapshot", metavar="DIR",
+                   help="copy the aerialmap package (and its numba caches) to DIR and time that copy: edits of "
+                        "the tree during the run (a shared checkout) then neither change what is timed nor make "
+                        "a process recompile its kernels")
     args = p.parse_args()
+    if args.snapshot:
+        snap = Path(args.snapshot)
+        shutil.rmtree(snap / "aerialmap", ignore_errors=True)
+        shutil.copytree(HERE.parent / "aerialmap", snap / "aerialmap")  # copy2: mtimes kept, caches valid
+        os.environ["PYTHONPATH"] = os.pathsep.join([str(snap)] + [v for v in [os.environ.get("PYTHONPATH")] if v])
+        print(f"timing the copy of the package in {snap}", flush=True)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     runs = args.runs.split(",")

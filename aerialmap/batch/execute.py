@@ -59,6 +59,8 @@ def _error_record(task: TileTask, message: str) -> dict:
 # a local worker given two threads (one worker on two cores or more) runs at most one unit of tiles at a
 # time (this resource) and a point store or a ground block beside it, as the sync scheduler overlaps them
 TILE_RESOURCE = "tile"
+# imported by every local worker as it starts (``dask worker --preload`` the same for a cluster of your own)
+PRELOAD = "aerialmap.batch.tilework"
 
 
 @contextlib.contextmanager
@@ -79,7 +81,8 @@ def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str
         with _quiet_shutdown(), LocalCluster(n_workers=n, threads_per_worker=2 if cores >= 2 else 1,
                                              processes=True, dashboard_address=None,
                                              memory_limit=memory_limit or "auto", silence_logs=logging.CRITICAL,
-                                             env=env, **extra) as cluster, Client(cluster) as client:
+                                             env=env, preload=[PRELOAD], **extra) as cluster, \
+                Client(cluster) as client:
             yield client
         return
     try:
