@@ -120,3 +120,11 @@ def test_crs_override_warns_once(tmp_path, small_threshold):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         _same(got, read_points(p, crs="EPSG:32631"))
+
+
+def test_helper_can_be_turned_off(tmp_path, small_threshold, monkeypatch):
+    p = _write(tmp_path / "f.laz")
+    monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
+    pending = start_read(p)
+    assert not pending.helped
+    _same(pending.result(), read_points(p))

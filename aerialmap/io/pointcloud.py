@@ -529,13 +529,14 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
 
 #: LAZ files from this many points are decoded by a helper process when read through :func:`start_read`
 HELPER_MIN_POINTS = 1_000_000
-_HELPER_SLOTS = 4  # chunks of decoded records in the shared memory (the helper runs this far ahead)
+_HELPER_SLOTS = 3  # chunks of decoded records in the shared memory (the helper runs this far ahead)
 
 # the helper process (``python -c``; imports lazrs only): decodes the file's chunks into the slots of the
 # shared memory ``fd``, writes each chunk's point count (int64) to stdout, and reuses a slot once a byte
 # on stdin says the reader is done with it; an error is -1 and its text
 _HELPER_CODE = r"""
 import mmap, os, struct, sys
+sys.path.insert(0, sys.argv.pop(1))
 import lazrs
 path, offset, count, size, chunk, slots, sel, fd, vlr = sys.argv[1:]
 offset, count, size, chunk, slots, sel, fd = map(int, (offset, count, size, chunk, slots, sel, fd))
@@ -589,21 +590,20 @@ class _DecodeHelper:
     then fills the cloud from each decoded chunk as it arrives.
     """
 
-    def __init__(self, p: Path, classification: bool, chunk_size: int):
+    def __init__(self, p: Path, header, classification: bool, chunk_size: int):
         import os
         import subprocess
         import sys
 
         if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
             raise _HelperFailed("no shared memory or parallel lazrs here")
-        with laspy.open(p) as reader:  # the header only (the point reader is created lazily)
-            h = self.header = reader.header
-            if not h.are_points_compressed or int(h.point_count) < HELPER_MIN_POINTS:
-                raise _HelperFailed("not a large LAZ file")
-            vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
-            self.size = h.point_format.dtype().itemsize
-            self.count = int(h.point_count)
-            offset = int(h.offset_to_point_data)
+        h = self.header = header
+        if not h.are_points_compressed or int(h.point_count) < HELPER_MIN_POINTS:
+            raise _HelperFailed("not a large LAZ file")
+        vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
+        self.size = h.point_format.dtype().itemsize
+        self.count = int(h.point_count)
+        offset = int(h.offset_to_point_data)
         import lazrs
 
         if lazrs.LazVlr(vlr).item_size() != self.size:
@@ -617,8 +617,11 @@ class _DecodeHelper:
             import mmap
 
             self.mem = mmap.mmap(self.fd, nbytes)
+            # -S: no site initialisation (the .pth files cost more than the helper's own start); lazrs is
+            # found where this process found it
+            site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
             self.proc = subprocess.Popen(
-                [sys.executable, "-c", _HELPER_CODE, str(p), str(offset), str(self.count), str(self.size),
+                [sys.executable, "-S", "-c", _HELPER_CODE, site, str(p), str(offset), str(self.count), str(self.size),
                  str(self.chunk), str(_HELPER_SLOTS), str(_lazrs_bits(_selection(classification))),
                  str(self.fd), vlr.hex()],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(self.fd,), bufsize=0)
@@ -692,26 +695,32 @@ class PendingRead:
         self._helper: _DecodeHelper | None = None
         self._thread = None
         self._error: BaseException | None = None
+        import os
+
         if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
+            return
+        if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":  # off (e.g. to measure without it)
             return
         try:
             p = _check_path(path)
             with warnings.catch_warnings():  # result() warns, as read_points, once the points are read
                 warnings.simplefilter("ignore")
-                with laspy.open(p) as reader:
-                    own = _file_crs(reader.header, p, normalise_crs(crs), warn_replaced=False)
+                with laspy.open(p) as reader:  # the header only (the point reader is created lazily)
+                    header = reader.header
+                    own = _file_crs(header, p, normalise_crs(crs), warn_replaced=False)
             if own is not None and _units(own)[0] != "metre":
                 raise _HelperFailed("coordinates not in metres")  # converted (and warned about) by read_points
-            self._helper = _DecodeHelper(p, classification, chunk_size)
+            self._helper = _DecodeHelper(p, header, classification, chunk_size)
         except Exception as err:  # noqa: BLE001 - only a head start: result() reads (and reports) as usual
             log.debug("no helper process for %s: %s", path, err)
             return
         import threading
 
-        h = self._helper.header
+        h = self._header = self._helper.header
         dims = set(h.point_format.dimension_names)
         if not classification:
             dims.discard("classification")
+        self._cloud_dims = dims
         self._cloud = _empty_cloud(int(h.point_count), dims, None)
         self._thread = threading.Thread(target=self._fill, name="aerialmap-read", daemon=True)
         self._thread.start()
@@ -720,6 +729,10 @@ class PendingRead:
         """The thread's work: the cloud's arrays from every decoded chunk."""
         try:
             h, n = self._helper.header, 0
+            # load the fill kernel now (numba's first load takes a while), while the helper decodes the first
+            # chunk: the same kernel signature as on the decoded records, on one blank record
+            blank = np.zeros(1, dtype=h.point_format.dtype())
+            _fill_from_records(blank, h, _empty_cloud(1, set(self._cloud_dims), None), slice(0, 1))
             for pts in self._helper.records(h):
                 m = len(pts)
                 _fill_from_records(pts.array, h, self._cloud, slice(n, n + m))
@@ -754,9 +767,8 @@ class PendingRead:
                 # the header's checks and warnings, as read_points makes them (the CRS given replacing the
                 # header's, the coordinate frame)
                 p = Path(self.path)
-                with _open(p, self.classification) as reader:
-                    file_crs, f = coordinate_frame(_file_crs(reader.header, p, normalise_crs(self.crs),
-                                                             warn_replaced=True), p)
+                file_crs, f = coordinate_frame(_file_crs(self._header, p, normalise_crs(self.crs),
+                                                         warn_replaced=True), p)
                 if f == (1.0, 1.0, 1.0):
                     cloud.crs = file_crs
                     return finish_read(cloud, p, allow_empty=allow_empty, warn_missing_crs=warn_missing_crs)
@@ -775,7 +787,8 @@ def start_read(path, *, crs=None, classification: bool = True, chunk_size: int =
     """Start reading a whole LAS/LAZ file: a large LAZ file is decoded from now on by a helper process
     (:data:`HELPER_MIN_POINTS`), so this process can import and load what it needs meanwhile; take the
     points with :meth:`PendingRead.result` (the same cloud, bit for bit, and the same errors as
-    :func:`read_points`). Other files, or when no helper can start, are read by ``result()`` itself."""
+    :func:`read_points`). Other files, or when no helper can start, are read by ``result()`` itself;
+    ``AERIALMAP_READ_HELPER=0`` in the environment turns the helper off."""
     return PendingRead(path, crs, classification, chunk_size)
 
 
