@@ -21,7 +21,7 @@ from aerialmap.features.ground import GroundConfig, filter_scores, ground_model
 # Pingel et al.'s classic SMRF settings as measured in docs/ground.md (no refinement, no outlier test)
 CLASSIC = GroundConfig(cell_size_m=1.0, max_window_m=18.0, slope=0.15, elevation_threshold_m=0.5,
                        elevation_scaler=1.25, refine_passes=0, below_factor=1.0, opening_offset_m=0.0,
-                       low_outlier_m=1e6, biharmonic_fill_m=0.0)
+                       low_outlier_m=1e6, biharmonic_fill_m=0.0, noise_band_k=0.0, final_passes=1)
 X0, Y0 = 600_000.0, 5_400_000.0  # UTM-like coordinates, as real files have
 
 
@@ -149,12 +149,15 @@ def sparse_rolling_terrain(seed=0):
 
 SCENES = {
     # name: (scene, bound on the total error %, bound on kappa); measured with the defaults in the comment
-    "steep_forested_slope": (steep_forested_slope, 2.0, 0.85),  # 1.41 %, kappa 0.902
-    "embankment_and_quarry": (embankment_and_quarry, 1.0, 0.8),  # 0.47 %, 0.866
-    "bridge_and_ramps": (bridge_and_ramps, 1.5, 0.8),  # 0.88 %, 0.879 (the deck is an object, the ramps ground)
+    # (threshold 0.33 m and 3 final passes since issue 17's third round; before them in brackets)
+    "steep_forested_slope": (steep_forested_slope, 2.0, 0.85),  # 1.09 %, kappa 0.926 (1.10, 0.925)
+    "embankment_and_quarry": (embankment_and_quarry, 1.0, 0.8),  # 0.48 %, 0.864 (0.50, 0.860)
+    # the deck is an object, the ramps ground; each final pass grows the surface a little further onto the
+    # deck's ends, where it meets the ramps without a break: 1.14 %, 0.834, type II 9.8 % (0.94, 0.871)
+    "bridge_and_ramps": (bridge_and_ramps, 1.5, 0.8),
     "buildings_with_low_points": (buildings_with_low_points, 0.3, 0.98),  # 0.003 %, 0.9998 (two rounds of
     # the low-outlier test: 5.27 %, 0.732; below)
-    "sparse_rolling_terrain": (sparse_rolling_terrain, 0.5, 0.95),  # 0.04 %, 0.997
+    "sparse_rolling_terrain": (sparse_rolling_terrain, 0.5, 0.95),  # 0.042 %, 0.997
 }
 
 

@@ -73,10 +73,11 @@ def _plane(sigma, seed=0, n=24_000, size=60.0, slope=0.1):
     return x, y, 100.0 + slope * (x - X0) + rng.normal(0.0, sigma, n)
 
 
-@pytest.mark.parametrize(("sigma", "expect"), [(0.05, 0.10), (0.01, 0.08), (0.2, 0.3)])
+@pytest.mark.parametrize(("sigma", "expect"), [(0.05, 0.10), (0.01, 0.08), (0.2, GroundConfig().elevation_threshold_m)])
 def test_noise_band_is_k_times_the_measured_noise_within_its_bounds(sigma, expect, monkeypatch):
     # a sloping plane with Gaussian noise: the RMS of the points under the surface is sigma (the
-    # surface's own error from ~15 points per cell adds about 3 %); 2 sigma, or the floor / the cap
+    # surface's own error from ~15 points per cell adds about 3 %); 2 sigma, or the floor / the cap (the
+    # threshold, 0.33 m)
     x, y, z = _plane(sigma)
     seen = []
     real = ground.noise_band
@@ -92,7 +93,7 @@ def test_noise_band_is_k_times_the_measured_noise_within_its_bounds(sigma, expec
     for band in seen:  # on a plane with noise alone the band stays where it is (no drift from pass to pass)
         inner = band[10:-10, 10:-10]  # away from the raster's edge (one-sided gradients there)
         assert np.median(inner) == pytest.approx(expect, rel=0.08)
-        assert inner.min() >= 0.08 - 1e-12 and inner.max() <= 0.3 + 1e-12
+        assert inner.min() >= 0.08 - 1e-12 and inner.max() <= GroundConfig().elevation_threshold_m + 1e-12
 
 
 def smooth_grass_and_rough_ground(seed=0, grass_share=0.12):
@@ -120,7 +121,7 @@ def test_noise_band_rejects_low_vegetation_on_smooth_ground_and_keeps_rough_grou
     fixed = ground_model(x, y, z, GroundConfig(noise_band_k=0.0)).ground
     tight = ground_model(x, y, z, GroundConfig(noise_band_k=0.0, elevation_threshold_m=0.08)).ground
     smooth = ~rough
-    # the fixed 0.3 m band takes the grass for ground; the measured band rejects most of it
+    # the fixed band (the threshold, 0.33 m) takes the grass for ground; the measured band rejects most of it
     grass = smooth & ~truth
     assert fixed[grass].mean() > 0.9
     assert band[grass].mean() < 0.25  # measured 0.11 (the slope term of the band takes the rest)
@@ -129,18 +130,18 @@ def test_noise_band_rejects_low_vegetation_on_smooth_ground_and_keeps_rough_grou
     assert 1.0 - band[rough].mean() < 0.03
     assert 1.0 - tight[rough].mean() > 0.1
     s_band, s_fixed = filter_scores(truth, band), filter_scores(truth, fixed)
-    # measured total error: 1.44 % (measured band), 5.87 % (fixed 0.3 m), 7.55 % (fixed 0.08 m)
+    # measured total error: 1.43 % (measured band, one final pass), 5.85 % (fixed 0.33 m), 8.87 % (fixed 0.08 m)
     assert s_band["total_error_percent"] < 0.5 * s_fixed["total_error_percent"]
     assert s_band["total_error_percent"] < filter_scores(truth, tight)["total_error_percent"]
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_iterated_noise_band_rejects_dense_grass_that_one_measure_takes_for_ground(seed):
-    # 30 % of the smooth half's returns are grass 0.12 to 0.3 m up: the growth passes' 0.3 m band takes
+    # 30 % of the smooth half's returns are grass 0.12 to 0.3 m up: the growth passes' 0.33 m band takes
     # it into the cell means, the surface rides on it and the noise measured under that surface is the
     # grass's spread, not the ground's. Each further final pass measures under the surface rebuilt from
     # the last band's ground (lower, tighter) until the band settles. Measured total error (seeds 0, 1):
-    # 3 final passes (default) 2.06 / 2.02 %, 2 passes 4.52 / 4.47 %, one pass 9.73 / 9.94 %, a fixed
+    # 3 final passes (default) 2.00 / 1.87 %, 2 passes 4.36 / 4.44 %, one pass 9.69 / 9.89 %, a fixed
     # 0.3 m band 14.82 / 15.09 %, fixed 0.12 m 5.99 / 5.95 % (cuts 6 % of the rough ground), fixed 0.08 m
     # 7.56 / 7.64 % (cuts 15 %)
     x, y, z, truth, rough = smooth_grass_and_rough_ground(seed, grass_share=0.3)
@@ -148,7 +149,7 @@ def test_iterated_noise_band_rejects_dense_grass_that_one_measure_takes_for_grou
     iterated = ground_model(x, y, z).ground
     s = filter_scores(truth, iterated)
     assert s["total_error_percent"] < 2.5
-    assert iterated[grass].mean() < 0.12  # measured 0.07
+    assert iterated[grass].mean() < 0.12  # measured 0.074 / 0.067
     assert 1.0 - iterated[rough].mean() < 0.025  # the rough ground stays ground (measured 1.7 %)
     once = filter_scores(truth, ground_model(x, y, z, GroundConfig(final_passes=1)).ground)
     assert once["total_error_percent"] > 2 * s["total_error_percent"]

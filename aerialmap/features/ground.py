@@ -143,7 +143,7 @@ class GroundConfig(StrictModel):
     cell_size_m: float = Field(1.5, gt=0)
     max_window_m: float = Field(18.0, gt=0)
     slope: float = Field(0.15, ge=0)
-    elevation_threshold_m: float = Field(0.3, ge=0)
+    elevation_threshold_m: float = Field(0.33, ge=0)
     elevation_scaler: float = Field(1.0, ge=0)
     low_outlier_m: float = Field(2.5, gt=0)
     low_outlier_window_m: float = Field(5.0, gt=0)
