@@ -3,26 +3,39 @@
 Usage::
 
     .venv/bin/python scripts/bench_batch.py [--points 5000000] [--sizes 50,200,1000] [--work /tmp/bench_batch]
-                                            [--runs sync,local1,local2] [--real DIR | --no-real]
+                                            [--runs sync,default,local1,local2,ext1,ext2] [--cost]
+                                            [--snapshot DIR] [--real DIR | --no-real]
 
 A synthetic survey (``synth.aerial``, a 2 km x 120 m strip of about ``--points`` points, so that 1 km tiles
 are more than one) is written once as one LAZ file, then cut on lattices of each ``--sizes`` (metres) into
 LAZ tiles holding the same point records. A model (default features and network, ``asprs`` classes) is
 trained once on a part of it (not timed). Then, in one run of this script, each measurement in a fresh
-process, timed from its start to its exit (imports, numba caches, model load, cluster start included):
+process, timed from its start to its exit (imports, numba caches, model load, cluster start included), with
+its CPU seconds (the process and its children; for ``ext*`` also the cluster's processes during the run):
 
 * ``classify`` of the merged file (``aerialmap classify FILE --model M --no-probabilities``): the baseline;
-* ``aerialmap run`` of the tiles (model given, the ``ugv`` cost rasters too) with ``--scheduler sync``, and
-  on a local Dask cluster of 1 and of 2 workers.
+* ``aerialmap run`` of the tiles with the same products (``vehicle: null``, ``output.dtm: true``: classes,
+  DTM and geometry layer per tile, plus their mosaics, which classify does not make). With ``--cost`` the
+  jobs also write ``ugv`` cost rasters and the baseline is ``classify`` + ``costmap`` of the merged file
+  (the seconds of the two processes added).
+* runs: ``sync`` (this process), ``default`` (no ``--scheduler``: what users get; ``auto`` resolves to
+  ``sync`` on 2 cores or fewer), ``localN`` (a LocalCluster of N workers sharing the cores: one worker on
+  2 cores gets both), ``extN`` (an external ``dask scheduler`` and N ``dask worker --nthreads 1`` processes
+  with ``NUMBA_NUM_THREADS=1``, worker i pinned to core i by ``taskset``, the timed client pinned to the
+  same N cores, the cluster started and its workers registered before the timed run): ``ext2 / ext1`` is
+  the scale-out from one core to two, ``local2 / local1`` is not (both use every core).
 
-Printed per tiling: seconds, points/s, the ratio to ``classify`` and, for ``local2``, to ``local1``; peak
-memory per worker (the largest ``VmHWM`` a tile or ground block of the run reports, and that above a
-warm-up baseline per point of the largest unit of work with its halo, a tile or a unit of small tiles,
-and of the largest ground block with its halo); the run report's job stages and the number of units.
-Then the same for real LiDAR HD tiles (by default ``../shared/data/lidar/ign_tiles``): copies of them
-side by side as ``bench_pipeline.py`` makes them (``--points`` points), cut at 200 m and 50 m. The load
+Printed per tiling: seconds, CPU seconds, points/s, the ratio to ``classify`` (wall and CPU), and
+``local2 / local1``, ``ext2 / ext1``; peak memory per worker (the largest ``VmHWM`` a tile or ground block
+of the run reports, and that above a warm-up baseline (a sync run of the smallest tile) per point of the
+largest unit of work with its halo and of the largest ground block with its halo; for 1 km tiles the
+smallest tile is itself large, so that baseline is too high); the run report's job stages and the number
+of units. Then the same for real LiDAR HD tiles (by default ``../shared/data/lidar/ign_tiles``): copies of
+them side by side as ``bench_pipeline.py`` makes them (``--points`` points), cut at 200 m and 50 m. The load
 average of the machine is printed before and after every measurement: the machine may be shared, ratios
-are only meaningful within one run. The last line is one JSON object of every figure.
+are only meaningful within one run. ``--snapshot DIR`` times a copy of the package, so that edits of the
+checkout during the run (a shared tree) neither change what is timed nor make processes recompile their
+numba kernels. The last line is one JSON object of every figure.
 """
 
 from __future__ import annotations
