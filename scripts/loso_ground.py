@@ -85,8 +85,13 @@ def candidates(centre: dict, mode: str) -> list[dict]:
         c = centre.get(key, default[key])
         for d in steps:
             v = c + d if isinstance(c, int) else round(c + d, 6)
-            if v != c and (v > 0 or (v == 0 and key != "cell_size_m")):
-                out.append({**centre, key: v})
+            if v == c:
+                continue
+            try:  # a step outside a parameter's range (e.g. 0 final passes) is no candidate
+                GroundConfig(**{**centre, key: v})
+            except ValueError:
+                continue
+            out.append({**centre, key: v})
     return out
 
 
