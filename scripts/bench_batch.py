@@ -325,12 +325,12 @@ def main() -> None:
     result: dict = {"cpu_count": os.cpu_count(), "load_start": load(), "rows": []}
     print(f"bench_batch: {os.cpu_count()} cores, load {load()}", flush=True)
     surveys = [("synthetic", make_strip(work / f"strip_{args.points}.laz", args.points),
-                [float(s) for s in args.sizes.split(",")])]
+                [float(s) for s in args.sizes.split(",") if s])]  # --sizes "": the real tiles only
     real = Path(args.real)
     if not args.no_real and real.is_dir() and sorted(real.glob("*.la[sz]")):
         files = [str(f) for f in sorted(real.glob("*.la[sz]"))]
         surveys.append(("lidarhd", mosaic(files, args.points, work / f"real_{args.points}.laz"),
-                        [float(s) for s in args.real_sizes.split(",")]))
+                        [float(s) for s in args.real_sizes.split(",") if s]))
     for label, merged, sizes in surveys:
         n = int(laspy.open(str(merged)).header.point_count)
         model = work / f"model_{label}.pt"
