@@ -41,6 +41,7 @@ def _write(path, fmt=7, n=N, seed=0):
 @pytest.fixture
 def small_threshold(monkeypatch):
     monkeypatch.setattr(pointcloud, "HELPER_MIN_POINTS", 1000)
+    monkeypatch.setattr(pointcloud, "_HELPER_SLOTS", 3)
 
 
 def _same(a, b):
@@ -56,7 +57,7 @@ def _same(a, b):
 @pytest.mark.parametrize("classification", [False, True])
 def test_helper_read_equals_read_points(tmp_path, small_threshold, fmt, classification):
     p = _write(tmp_path / f"f{fmt}.laz", fmt=fmt)
-    # chunks of 7 000 points: 9 chunks through 4 slots, so every slot is reused (the flow control runs)
+    # chunks of 7 000 points: 9 chunks through 3 slots, so every slot is reused (the flow control runs)
     pending = start_read(p, classification=classification, chunk_size=7000)
     assert pending.helped
     got = pending.result()

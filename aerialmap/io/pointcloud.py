@@ -529,7 +529,7 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
 
 #: LAZ files from this many points are decoded by a helper process when read through :func:`start_read`
 HELPER_MIN_POINTS = 1_000_000
-_HELPER_SLOTS = 3  # chunks of decoded records in the shared memory (the helper runs this far ahead)
+_HELPER_SLOTS = 16  # at most this many chunks of decoded records in the shared memory (the helper's lead)
 
 # the helper process (``python -c``; imports lazrs only): decodes the file's chunks into the slots of the
 # shared memory ``fd``, writes each chunk's point count (int64) to stdout, and reuses a slot once a byte
@@ -609,7 +609,8 @@ class _DecodeHelper:
         if lazrs.LazVlr(vlr).item_size() != self.size:
             raise _HelperFailed("record size of the LAZ record differs from the point format's")
         self.chunk = min(chunk_size, self.count)
-        nbytes = _HELPER_SLOTS * self.chunk * self.size
+        self.slots = min(_HELPER_SLOTS, -(-self.count // self.chunk))
+        nbytes = self.slots * self.chunk * self.size
         self.fd = os.memfd_create("aerialmap-decode")
         self.proc = None
         try:
@@ -622,7 +623,7 @@ class _DecodeHelper:
             site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
             self.proc = subprocess.Popen(
                 [sys.executable, "-S", "-c", _HELPER_CODE, site, str(p), str(offset), str(self.count), str(self.size),
-                 str(self.chunk), str(_HELPER_SLOTS), str(_lazrs_bits(_selection(classification))),
+                 str(self.chunk), str(self.slots), str(_lazrs_bits(_selection(classification))),
                  str(self.fd), vlr.hex()],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(self.fd,), bufsize=0)
         except BaseException:
@@ -645,11 +646,11 @@ class _DecodeHelper:
             if m <= 0:
                 rest = self.proc.stdout.read() if len(head) == 8 else b""
                 raise _HelperFailed(rest.decode(errors="replace") or "the helper process ended early")
-            at = (i % _HELPER_SLOTS) * self.chunk * self.size
+            at = (i % self.slots) * self.chunk * self.size
             yield ScaleAwarePointRecord(buf[at:at + m * self.size].view(dtype), header.point_format,
                                         header.scales, header.offsets)
             done += m
-            if i + _HELPER_SLOTS < n_chunks:  # that slot is free again, for chunk i + slots
+            if i + self.slots < n_chunks:  # that slot is free again, for chunk i + slots
                 try:
                     self.proc.stdin.write(b"\x01")
                 except OSError as err:  # the helper ended (its error, if any, is read next)
@@ -685,18 +686,16 @@ class PendingRead:
     """A whole-file read started by :func:`start_read`; :meth:`result` returns what :func:`read_points`
     would.
 
-    With a helper process, a thread of this process fills the cloud's arrays from each decoded chunk as it
-    arrives (the fill kernel runs without the GIL), so the helper never waits for free slots while this
-    process imports; the header's checks and warnings are made again by :meth:`result`, as
-    :func:`read_points` makes them."""
+    With a helper process, :meth:`result` fills the cloud's arrays from the chunks it has decoded meanwhile
+    (up to :data:`_HELPER_SLOTS` chunks ahead; then the rest as they arrive) and makes the header's checks
+    and warnings, as :func:`read_points` makes them. (Filling in a thread while this process imports was
+    measured slower: the two threads contend for the GIL.)"""
 
     def __init__(self, path, crs, classification: bool, chunk_size: int):
-        self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
-        self._helper: _DecodeHelper | None = None
-        self._thread = None
-        self._error: BaseException | None = None
         import os
 
+        self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
+        self._helper: _DecodeHelper | None = None
         if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
             return
         if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":  # off (e.g. to measure without it)
@@ -713,74 +712,57 @@ class PendingRead:
             self._helper = _DecodeHelper(p, header, classification, chunk_size)
         except Exception as err:  # noqa: BLE001 - only a head start: result() reads (and reports) as usual
             log.debug("no helper process for %s: %s", path, err)
-            return
-        import threading
-
-        h = self._header = self._helper.header
-        dims = set(h.point_format.dimension_names)
-        if not classification:
-            dims.discard("classification")
-        self._cloud_dims = dims
-        self._cloud = _empty_cloud(int(h.point_count), dims, None)
-        self._thread = threading.Thread(target=self._fill, name="aerialmap-read", daemon=True)
-        self._thread.start()
-
-    def _fill(self) -> None:
-        """The thread's work: the cloud's arrays from every decoded chunk."""
-        try:
-            h, n = self._helper.header, 0
-            # load the fill kernel now (numba's first load takes a while), while the helper decodes the first
-            # chunk: the same kernel signature as on the decoded records, on one blank record
-            blank = np.zeros(1, dtype=h.point_format.dtype())
-            _fill_from_records(blank, h, _empty_cloud(1, set(self._cloud_dims), None), slice(0, 1))
-            for pts in self._helper.records(h):
-                m = len(pts)
-                _fill_from_records(pts.array, h, self._cloud, slice(n, n + m))
-                n += m
-                del pts
-            if n != len(self._cloud):
-                raise _HelperFailed(f"{n} points decoded of {len(self._cloud)}")
-        except BaseException as err:  # noqa: BLE001 - reported by result(), which then reads here
-            self._error = err
 
     @property
     def helped(self) -> bool:
         """True when a helper process decodes the file."""
         return self._helper is not None
 
-    def _stop(self) -> None:
-        if self._helper is not None:
-            if self._thread is not None and self._thread.is_alive() and self._error is None:
-                self._helper.close()  # ends the thread's wait for the next chunk
-            if self._thread is not None:
-                self._thread.join()
-            self._helper.close()
-            self._helper = self._thread = None
+    def _fill(self, helper: _DecodeHelper) -> PointCloud:
+        """The cloud from every chunk the helper decodes (its CRS is set by :meth:`result`)."""
+        h, n = helper.header, 0
+        dims = set(h.point_format.dimension_names)
+        if not self.classification:
+            dims.discard("classification")
+        cloud = _empty_cloud(int(h.point_count), dims, None)
+        for pts in helper.records(h):
+            m = len(pts)
+            _fill_from_records(pts.array, h, cloud, slice(n, n + m))
+            n += m
+            del pts
+        if n != len(cloud):
+            raise _HelperFailed(f"{n} points decoded of {len(cloud)}")
+        return cloud
 
     def result(self, *, allow_empty: bool = False, warn_missing_crs: bool = True) -> PointCloud:
         """The points (as :func:`read_points` with the arguments of :func:`start_read`)."""
-        if self._helper is not None:
-            self._thread.join()
-            self._stop()
-            cloud, self._cloud = self._cloud, None
-            if self._error is None:
+        helper, self._helper = self._helper, None
+        if helper is not None:
+            try:
+                cloud = self._fill(helper)
+            except _HelperFailed as err:
+                log.debug("helper process failed on %s (%s): reading it here", self.path, err)
+                cloud = None
+            finally:
+                helper.close()
+            if cloud is not None:
                 # the header's checks and warnings, as read_points makes them (the CRS given replacing the
                 # header's, the coordinate frame)
                 p = Path(self.path)
-                file_crs, f = coordinate_frame(_file_crs(self._header, p, normalise_crs(self.crs),
+                file_crs, f = coordinate_frame(_file_crs(helper.header, p, normalise_crs(self.crs),
                                                          warn_replaced=True), p)
                 if f == (1.0, 1.0, 1.0):
                     cloud.crs = file_crs
                     return finish_read(cloud, p, allow_empty=allow_empty, warn_missing_crs=warn_missing_crs)
-            log.debug("helper process failed on %s (%s): reading it here", self.path, self._error)
-            del cloud
+                del cloud
         return read_points(self.path, crs=self.crs, chunk_size=self.chunk_size, allow_empty=allow_empty,
                            warn_missing_crs=warn_missing_crs, classification=self.classification)
 
     def close(self) -> None:
-        """Stop the helper process and its thread (a read not wanted after all)."""
-        self._stop()
-        self._cloud = None
+        """Stop the helper process (a read not wanted after all)."""
+        if self._helper is not None:
+            self._helper.close()
+            self._helper = None
 
 
 def start_read(path, *, crs=None, classification: bool = True, chunk_size: int = DEFAULT_CHUNK) -> PendingRead:
