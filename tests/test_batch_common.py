@@ -17,15 +17,18 @@ from aerialmap.jobs.train import train_tool
 from aerialmap.pipeline import PipelineConfig
 from aerialmap.synth.aerial import SurveyConfig, make_tiles
 
-# 4 x 1 tiles of 30 m x 40 m: the halo (about 31 m with this ground window) is smaller than the survey,
-# so interior tiles really depend on reading their neighbours' points by bounding box
+# 4 x 1 tiles of 30 m x 40 m: the halo (about 51 m with this ground config) is smaller than the distance
+# between the first and the last tile (60 m), so interior tiles really depend on reading their neighbours'
+# points by bounding box, and the end tiles do not reach each other
 SURVEY = SurveyConfig(size_m=(120.0, 40.0), origin=(500000.0, 4100000.0), density_per_m2=6.0, seed=3)
 N_X, N_Y = 4, 1
 
 PIPELINE = PipelineConfig(
     classes="default",
-    # a small ground window and two refinement passes keep the halo (about 31 m) under the survey size
-    features=FeatureConfig(ground=GroundConfig(max_window_m=4.0, refine_passes=2)),
+    # a small ground window, two refinement passes, one final pass and a small noise window keep the
+    # ground halo at 48 m (ground.required_halo_m; the default's three final passes and 24 m window: 91.5 m)
+    features=FeatureConfig(ground=GroundConfig(max_window_m=4.0, refine_passes=2, final_passes=1,
+                                               noise_window_m=8.0)),
     model=ModelConfig(mlp=MLPConfig(hidden=(16,), steps=300, batch_per_class=32, lr=0.03),
                       context_iterations=1),
 )
