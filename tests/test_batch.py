@@ -42,7 +42,6 @@ def test_example_yaml_equals_python_form():
         output=OutputSpec(dir=base / "out"),
         routes=[RouteSpec(name="north_south", waypoints=[(770520.0, 6277590.0), (770630.0, 6277510.0)],
                           margin_m=50)],
-        run=RunSpec(scheduler="local"),
     )
     assert cfg == expected
 

@@ -43,6 +43,6 @@ tiling:
   fingerprint: stat         # stat (size + mtime) | content (SHA-256): how unchanged inputs are recognised
 
 run:
-  scheduler: local          # local (all cores) | sync (this process) | tcp://host:8786 (a Dask cluster)
+  scheduler: auto           # auto (sync on 2 cores or fewer, else local) | local (a Dask cluster on all cores) | sync (this process) | tcp://host:8786
   # workers: 4
   # memory_limit: 4GB
