@@ -216,8 +216,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
                           timings: Timings | None = None, release: bool = False,
                           geometry: bool = True,
                           geometry_sink: Callable[[TerrainLayer], Future | None] | None = None,
-                          dtm: np.ndarray | None = None, fields_only: bool = False,
-                          dtm_sink: Callable[[np.ndarray, Grid], object] | None = None) -> ClassifiedGrid:
+                          dtm: np.ndarray | None = None, fields_only: bool = False) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -235,9 +234,7 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     ``dtm``: the ground elevation at the cell centres of ``grid`` when computed beforehand (the batch's
     ground pass over the survey); the ground model is then not run. ``fields_only``: the intensity and
     return groups the model reads are computed whenever their fields exist (a batch tile, whose survey has
-    them; :func:`~aerialmap.features.stack.available_groups`). ``dtm_sink``: called with the DTM and the
-    grid as soon as they are known (after the geometry layer's sink), e.g. to write it while the features
-    are computed; the result still holds it.
+    them; :func:`~aerialmap.features.stack.available_groups`).
     """
     from .classify.context import chain_stages, project_features, projection_weights, run_chain_projected
     from .features.stack import (
@@ -311,8 +308,6 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         if geometry_sink is not None:
             sunk = geometry_sink(layer)
             layer = None
-    if dtm_sink is not None:
-        dtm_sink(dtm, g)
     stages = chain_stages(model)
     width = sum(st.b.size for st in stages)
     # projections in row-strip blocks: small blocks fit the memory the sorted coordinates leave behind

@@ -9,9 +9,7 @@ Each size is then measured in a fresh process: first the
 baseline, decoding the file with laspy alone (the floor any reader pays), then the whole ``aerialmap
 classify`` job (read -> ground -> features -> 2 context iterations -> classes.tif + dtm.tif) with the
 seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
-included) of every stage. Ratios are against the decode-only baseline of the same process (the job's read
-is started as the CLI starts it, :func:`aerialmap.io.pointcloud.start_read`: a helper process decodes a
-large LAZ file, and its CPU seconds are counted in the stages). A second
+included) of every stage. Ratios are against the decode-only baseline of the same process. A second
 table compares the PCA methods (exact radius kernel, cell moments, open3d on the smallest size).
 Then, when --real names a folder of real tiles (by default the LiDAR HD samples in
 ../shared/data/lidar/ign_tiles, skipped when absent), the same job runs on a mosaic of copies of those tiles
@@ -23,7 +21,7 @@ included), with its CPU seconds and the load average, and the start-up alone (a 
 what ``classify`` imports).
 ``--against DIR --file F --model M`` only times ``aerialmap classify F --model M --no-probabilities`` as a whole
 process, alternately with this checkout and the one in DIR (e.g. a git worktree of an earlier commit with a
-symlink to the venv), ``--reps`` runs of each: wall, CPU seconds (helper processes included), the load.
+symlink to the venv), ``--reps`` runs of each: wall, CPU seconds (its child processes included), the load.
 The last line printed is one JSON object: ``points_per_second``, ``peak_rss_bytes`` and ``bytes_per_point``
 of classify on the largest synthetic size, and the same for the real mosaic under ``real_mosaic`` (with
 ``whole_process`` there).
@@ -115,11 +113,9 @@ def train(path: str, model_path: str) -> dict:
 
 def measure_classify(path: str, model_path: str, out: str) -> dict:
     """Decode-only baseline, then the whole ``aerialmap classify`` job, in this (fresh) process."""
-    import resource
 
     import laspy
 
-    from aerialmap.io.pointcloud import start_read
     from aerialmap.jobs.classify import classify_tool
     from aerialmap.pipeline import Timings
     from aerialmap.util import keep_freed_memory
@@ -133,9 +129,8 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     sampler.window()
     rows: list[tuple[str, float, float, int]] = []
 
-    def cpu_now() -> float:  # this process's threads and the helper process that decodes the file
-        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
-        return time.process_time() + ch.ru_utime + ch.ru_stime
+    def cpu_now() -> float:  # this process's threads
+        return time.process_time()
 
     cpu = [cpu_now()]
 
@@ -147,9 +142,7 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     timings = Timings(hook=hook)
     t0 = time.perf_counter()
     cpu[0] = cpu_now()
-    # as the CLI: the read started first (a helper process decodes a large LAZ file), with its PNG preview
-    reading = start_read(Path(path), classification=False)
-    r = classify_tool(Path(path), model_path, out, timings=timings, reading=reading)
+    r = classify_tool(path, model_path, out, timings=timings)  # as the CLI: with its PNG preview
     dt = time.perf_counter() - t0
     peak = max(p for *_, p in rows)
     sampler.stop()
@@ -231,7 +224,7 @@ def whole_process(path: str, model: str, out: str, reps: int = 2) -> dict:
 def paired(path: str, model: str, against: str, work: Path, reps: int = 3) -> dict:
     """``aerialmap classify FILE --model M --no-probabilities`` in fresh processes, alternately with this
     checkout and with the one in ``against`` (its aerialmap first on PYTHONPATH, e.g. a git worktree of the
-    commit before a change): wall and CPU seconds (the helper processes included) and the load average of
+    commit before a change): wall and CPU seconds (its child processes included) and the load average of
     each run, and the medians."""
     import resource
     import shutil

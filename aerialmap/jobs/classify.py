@@ -20,7 +20,7 @@ import numpy as np
 from ..classes import load_class_list
 from ..errors import ConfigError, CRSError
 from ..features.terrain import TerrainLayer
-from ..io.pointcloud import PendingRead, read_points
+from ..io.pointcloud import read_points
 from ..pipeline import Progress, Timings, classes_from_file_grid, classify_cloud_strips, load_model
 
 
@@ -35,7 +35,7 @@ def read_geometry(path) -> TerrainLayer:
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = True,
                   geometry: bool = True, classes_from_file: bool = False, class_list: str = "asprs",
                   cell_size: float = 0.3, progress: Progress | None = None, timings: Timings | None = None,
-                  units: bool | None = None, reading: PendingRead | None = None) -> dict:
+                  units: bool | None = None) -> dict:
     """Classify one tile: writes classes.tif, dtm.tif, geometry.tif, probabilities.tif and classes.png.
 
     With a model (``model_path``) the cells are classified by it; with ``classes_from_file`` (and no model)
@@ -52,24 +52,7 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     rasters are then sparse tiled GeoTIFFs (:func:`aerialmap.io.raster.open_sparse_raster`) in which only
     the occupied blocks are stored and the rest reads as nodata. ``units``: None decides so, True always
     uses work units, False never (the whole grid, refused when it does not fit).
-
-    ``reading``: the read of ``las_path`` already started (:func:`aerialmap.io.pointcloud.start_read`, with
-    this ``crs`` and ``classification=classes_from_file``), e.g. by the command before it imported this
-    module, so that a helper process decodes the file meanwhile; the result is the same.
     """
-    try:
-        return _classify_tool(las_path, model_path, out_dir, crs=crs, preview=preview,
-                              probabilities=probabilities, geometry=geometry, classes_from_file=classes_from_file,
-                              class_list=class_list, cell_size=cell_size, progress=progress, timings=timings,
-                              units=units, reading=reading)
-    finally:
-        if reading is not None:
-            reading.close()  # a read not taken (an error before it): its helper process is stopped
-
-
-def _classify_tool(las_path, model_path, out_dir, *, crs, preview: bool, probabilities: bool, geometry: bool,
-                   classes_from_file: bool, class_list: str, cell_size: float, progress: Progress | None,
-                   timings: Timings | None, units: bool | None, reading: PendingRead | None) -> dict:
     if classes_from_file and model_path is not None:
         raise ConfigError("give either a model (--model) or --classes-from-file, not both")
     if not classes_from_file and model_path is None:
@@ -82,10 +65,7 @@ def _classify_tool(las_path, model_path, out_dir, *, crs, preview: bool, probabi
         model_path = resolve_model(model_path)  # a file, or a built-in model's name ('aerialmap models')
     model = load_model(model_path) if model_path is not None else None
     cls_list = load_class_list(class_list) if classes_from_file else None
-    if reading is not None:
-        cloud = reading.result(warn_missing_crs=False)
-    else:
-        cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)
+    cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)
     if cloud.crs is None:
         raise CRSError(f"{las_path} has no CRS in its header; pass --crs EPSG:XXXX (the CRS the survey was "
                        f"delivered in) so that the rasters are georeferenced")
@@ -95,53 +75,32 @@ def _classify_tool(las_path, model_path, out_dir, *, crs, preview: bool, probabi
     if timings:
         t0 = timings.add("read", t0)
     out = Path(out_dir)
+    geometry_done = []
     work = unit_work(model, cls_list, class_list, cell_size, las_path, model_path, geometry, timings)
     plan = unit_plan(cloud, cell_size=work.cell_size, halo_m=work.halo_m, reach=work.reach, units=units)
     if plan is not None:
         return _classify_by_units(cloud, plan, work, out, model=model, las_path=las_path,
                                   probabilities=probabilities and model is not None, geometry=geometry,
                                   preview=preview, progress=progress, timings=timings)
-    tags = work.class_tags  # every product's (jobs.products.class_product_tags)
-    with ThreadPoolExecutor(max_workers=1) as early:
-        written, res, probabilities = _classify_whole(cloud, model, cls_list, work, out, las_path, early, tags,
-                                                      geometry=geometry, probabilities=probabilities,
-                                                      preview=preview, progress=progress, timings=timings)
-        del cloud
-    classes, names = res.classes, work.names
-    counts = {n: int((classes == i).sum()) for i, n in enumerate(names)}
-    return {"classes": str(out / "classes.tif"), "dtm": str(out / "dtm.tif"), **written, "points": n_points,
-            "cells": res.grid.size, "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
-
-
-def _classify_whole(cloud, model, cls_list, work: UnitWork, out: Path, las_path, early: ThreadPoolExecutor,
-                    tags: dict, *, geometry: bool, probabilities: bool, preview: bool, progress: Progress | None,
-                    timings: Timings | None):
-    """:func:`classify_tool` on the whole grid: ``(written, ClassifiedGrid, probabilities written)``.
-
-    With a model, the geometry layer is written in the ``early`` thread while the features are computed,
-    then dropped (the peak memory of the classification never holds it); the DTM is written after it in
-    the same thread, while the features and the chain run, rather than after the chain."""
     from .products import write_class_products
 
-    geometry_done: list[Future] = []
-    dtm_done: list[Future] = []
+    tags = work.class_tags  # every product's (jobs.products.class_product_tags)
     if model is not None:
-        def sink(layer: TerrainLayer) -> Future:
-            geometry_done.append(write_class_products(out, layer.grid, geometry=layer, tags=tags,
-                                                      pool=early)["geometry"])
-            return geometry_done[-1]
+        # the geometry layer is written in a thread while the features are computed, then dropped: the
+        # peak memory of the classification never holds it
+        with ThreadPoolExecutor(max_workers=1) as early:
+            def sink(layer: TerrainLayer) -> Future:
+                geometry_done.append(write_class_products(out, layer.grid, geometry=layer, tags=tags,
+                                                          pool=early)["geometry"])
+                return geometry_done[-1]
 
-        def dtm_sink(dtm: np.ndarray, grid) -> None:
-            dtm_done.append(write_class_products(out, grid, dtm=dtm, tags=tags, pool=early)["dtm"])
-
-        res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
-                                    geometry=geometry, geometry_sink=sink if geometry else None,
-                                    dtm_sink=dtm_sink)
+            res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
+                                        geometry=geometry, geometry_sink=sink if geometry else None)
+            del cloud
     else:
-        res = classes_from_file_grid(cloud, cls_list, cell_size=work.cell_size, geometry=geometry,
-                                     timings=timings)
+        res = classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
         probabilities = False
-    del cloud
+        del cloud
     names, colors = work.names, work.colors
     t0 = time.perf_counter()
     from ..io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
@@ -151,20 +110,21 @@ def _classify_whole(cloud, model, cls_list, work: UnitWork, out: Path, las_path,
     # the rasters are written in two threads meanwhile (GDAL works without the GIL; building a file's
     # overviews and copying it into the cloud-optimised layout run on one core each)
     with ThreadPoolExecutor(max_workers=2) as pool:
-        done = write_class_products(out, res.grid, classes=classes, names=names, colors=colors,
-                                    dtm=None if dtm_done else res.dtm,
+        done = write_class_products(out, res.grid, classes=classes, names=names, colors=colors, dtm=res.dtm,
                                     probabilities=res.probs if probabilities else None, geometry=res.geometry,
                                     tags=tags, pool=pool)
         if preview:
             class_preview(out / "classes.png", classes, names, colors, title=f"classes: {Path(las_path).name}")
-        for k, f in [*done.items(), *(("dtm", f) for f in dtm_done)]:
+        for k, f in done.items():
             path = f.result()
             if k in ("probabilities", "geometry"):
                 written[k] = str(path)
     res.geometry = None
     if timings:
         timings.add("write", t0)
-    return written, res, probabilities
+    counts = {n: int((classes == i).sum()) for i, n in enumerate(names)}
+    return {"classes": str(out / "classes.tif"), "dtm": str(out / "dtm.tif"), **written, "points": n_points,
+            "cells": res.grid.size, "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}
 
 
 #: work units are considered only for grids of at least this many cells (smaller ones: the whole grid)
