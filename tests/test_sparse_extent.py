@@ -140,18 +140,19 @@ def _train(survey, fc: FeatureConfig):
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    """Two small models of the real chain (the smrf ground filter made lighter: a 62 m halo; and the
+    """Two small models of the real chain (the smrf ground filter made lighter: a 58.5 m halo; and the
     lowest-point ground: a 7 m halo, so that a short corridor already splits) and the surveys."""
     d = tmp_path_factory.mktemp("sparse")
     s = make_survey(SurveyConfig(size_m=(50.0, 50.0), seed=0))
-    write_cell_model(d / "smrf.npz", _train(s, FeatureConfig(ground=GroundConfig(max_window_m=6.0, refine_passes=2))))
+    light = GroundConfig(max_window_m=6.0, refine_passes=2, final_passes=1)
+    write_cell_model(d / "smrf.npz", _train(s, FeatureConfig(ground=light)))
     lowest = FeatureConfig(ground=GroundConfig(method="lowest", search_radius_m=2.0))
     write_cell_model(d / "lowest.npz", _train(s, lowest))
     a = make_survey(SurveyConfig(size_m=(50.0, 50.0), seed=1)).cloud
     b = make_survey(SurveyConfig(size_m=(50.0, 50.0), seed=2, origin=(500300.0, 4100100.0))).cloud
     write_las(d / "patches.las", _cat([a, b]))
     b.x, b.y = b.x + 300.0, b.y + 300.0
-    write_las(d / "patches_wide.las", _cat([a, b]))  # 550 m apart: separate units with a 98 m halo
+    write_las(d / "patches_wide.las", _cat([a, b]))  # 550 m apart: separate units with the default 145.5 m halo
     corridor = make_survey(SurveyConfig(size_m=(400.0, 10.0), seed=3)).cloud
     write_las(d / "corridor.las", _rotated(corridor, 40.0, (500000.0, 4100000.0)))
     far = make_survey(SurveyConfig(size_m=(50.0, 50.0), seed=2, origin=(505000.0, 4105000.0))).cloud
@@ -277,7 +278,7 @@ def test_real_tiles_far_apart_with_the_built_in_model(shared_data, tmp_path):
 
 
 def test_classes_from_file_by_units_equal_the_whole_grid(files):
-    """No model: the points' own ASPRS classes (default smrf ground, its 98 m halo), by units as on the
+    """No model: the points' own ASPRS classes (default smrf ground, its 145.5 m halo), by units as on the
     whole grid."""
     whole, units = files / "file_whole", files / "file_units"
     rw = classify_tool(files / "patches_wide.las", None, whole, classes_from_file=True, class_list="default",
