@@ -38,7 +38,6 @@ def classify(
     many tiles the same per tile in OUT/<tile>/ and as mosaics in OUT (with halos: no seams).
     """
     from ..errors import ConfigError
-    from ..jobs.classify import classify_tool
 
     if any(s[:8].lower().startswith(("http://", "https://")) for s in las):  # io.remote (ssl...) only then
         from ..io.remote import as_source
@@ -61,11 +60,20 @@ def classify(
 
         names = MOSAIC_OUTPUTS + tuple(unique_names(las))
     check_output_dir(out, names, overwrite)
+    reading = None
+    if len(las) == 1 and isinstance(las[0], Path):
+        # one local file: a helper process decodes it while the classification's modules load
+        from ..io.pointcloud import start_read
+
+        reading = start_read(las[0], crs=crs, classification=classes_from_file)
+    from ..jobs.classify import classify_tool
+
     with progress_printer(quiet) as show:
         if len(las) == 1:
             show(f"classifying {las[0].name}")
             r = classify_tool(las[0], model, out, crs=crs, probabilities=probabilities, geometry=geometry,
-                              classes_from_file=classes_from_file, class_list=classes, progress=show)
+                              classes_from_file=classes_from_file, class_list=classes, progress=show,
+                              reading=reading)
             typer.echo(f"wrote {r['classes']}: {r['points']} points, {r['cells']} cells, "
                        f"{r['unclassified_cells']} unclassified")
             for key in ("geometry", "probabilities"):

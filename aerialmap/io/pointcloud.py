@@ -527,6 +527,253 @@ def _read_whole(p: Path, crs, chunk_size: int, classification: bool = True) -> P
     return cloud
 
 
+#: LAZ files from this many points are decoded by a helper process when read through :func:`start_read`
+HELPER_MIN_POINTS = 1_000_000
+_HELPER_SLOTS = 16  # at most this many chunks of decoded records in the shared memory (the helper's lead)
+
+# the helper process (``python -c``; imports lazrs only): decodes the file's chunks into the slots of the
+# shared memory ``fd``, writes each chunk's point count (int64) to stdout, and reuses a slot once a byte
+# on stdin says the reader is done with it; an error is -1 and its text
+_HELPER_CODE = r"""
+import mmap, os, struct, sys
+sys.path.insert(0, sys.argv.pop(1))
+import lazrs
+path, offset, count, size, chunk, slots, sel, fd, vlr = sys.argv[1:]
+offset, count, size, chunk, slots, sel, fd = map(int, (offset, count, size, chunk, slots, sel, fd))
+out = os.fdopen(1, "wb", buffering=0)
+tokens = os.fdopen(0, "rb", buffering=0)
+try:
+    view = memoryview(mmap.mmap(fd, slots * chunk * size))
+    with open(path, "rb") as f:
+        f.seek(offset)
+        dec = lazrs.ParLasZipDecompressor(f, bytes.fromhex(vlr), lazrs.DecompressionSelection(sel))
+        done = i = 0
+        while done < count:
+            m = min(chunk, count - done)
+            if i >= slots and len(tokens.read(1)) != 1:
+                break
+            at = (i % slots) * chunk * size
+            dec.decompress_many(view[at:at + m * size])
+            out.write(struct.pack("<q", m))
+            done += m
+            i += 1
+except BaseException as err:
+    out.write(struct.pack("<q", -1) + repr(err).encode()[:2000])
+"""
+
+
+def _lazrs_bits(selection) -> int:
+    """The lazrs selection bits of a laspy :class:`~laspy.DecompressionSelection` (as its ``to_lazrs``)."""
+    import lazrs
+
+    ds = laspy.DecompressionSelection
+    names = {ds.XY_RETURNS_CHANNEL: "XY_RETURNS_CHANNEL", ds.Z: "Z", ds.CLASSIFICATION: "CLASSIFICATION",
+             ds.FLAGS: "FLAGS", ds.INTENSITY: "INTENSITY", ds.SCAN_ANGLE: "SCAN_ANGLE", ds.USER_DATA: "USER_DATA",
+             ds.POINT_SOURCE_ID: "POINT_SOURCE_ID", ds.GPS_TIME: "GPS_TIME", ds.RGB: "RGB", ds.NIR: "NIR",
+             ds.WAVEPACKET: "WAVEPACKET", ds.ALL_EXTRA_BYTES: "ALL_EXTRA_BYTES"}
+    bits = lazrs.SELECTIVE_DECOMPRESS_XY_RETURNS_CHANNEL
+    for variant, name in names.items():
+        if selection.is_set(variant):
+            bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
+    return int(bits)
+
+
+class _HelperFailed(Exception):
+    """The helper process could not decode the file (the file is then read in this process)."""
+
+
+class _DecodeHelper:
+    """A process decoding a LAZ file's records into shared memory (:func:`start_read`).
+
+    lazrs holds the GIL while it decodes, so in this process nothing else (imports, loading numba's kernels,
+    the model) would run meanwhile; the helper decodes on every core while this process gets on with those,
+    then fills the cloud from each decoded chunk as it arrives.
+    """
+
+    def __init__(self, p: Path, header, classification: bool, chunk_size: int):
+        import os
+        import subprocess
+        import sys
+
+        if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
+            raise _HelperFailed("no shared memory or parallel lazrs here")
+        h = self.header = header
+        if not h.are_points_compressed or int(h.point_count) < HELPER_MIN_POINTS:
+            raise _HelperFailed("not a large LAZ file")
+        vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
+        self.size = h.point_format.dtype().itemsize
+        self.count = int(h.point_count)
+        offset = int(h.offset_to_point_data)
+        import lazrs
+
+        if lazrs.LazVlr(vlr).item_size() != self.size:
+            raise _HelperFailed("record size of the LAZ record differs from the point format's")
+        self.chunk = min(chunk_size, self.count)
+        self.slots = min(_HELPER_SLOTS, -(-self.count // self.chunk))
+        nbytes = self.slots * self.chunk * self.size
+        self.fd = os.memfd_create("aerialmap-decode")
+        self.proc = None
+        try:
+            os.ftruncate(self.fd, nbytes)
+            import mmap
+
+            self.mem = mmap.mmap(self.fd, nbytes)
+            # -S: no site initialisation (the .pth files cost more than the helper's own start); lazrs is
+            # found where this process found it
+            site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
+            self.proc = subprocess.Popen(
+                [sys.executable, "-S", "-c", _HELPER_CODE, site, str(p), str(offset), str(self.count), str(self.size),
+                 str(self.chunk), str(self.slots), str(_lazrs_bits(_selection(classification))),
+                 str(self.fd), vlr.hex()],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(self.fd,), bufsize=0)
+        except BaseException:
+            self.close()
+            raise
+
+    def records(self, header) -> Iterator:
+        """The decoded records, chunk by chunk (each valid until the next is asked for)."""
+        import struct
+
+        from laspy.point.record import ScaleAwarePointRecord
+
+        dtype = header.point_format.dtype()
+        buf = np.frombuffer(self.mem, dtype=np.uint8)
+        n_chunks = -(-self.count // self.chunk)
+        done = i = 0
+        while done < self.count:
+            head = self.proc.stdout.read(8)
+            m = struct.unpack("<q", head)[0] if len(head) == 8 else -1
+            if m <= 0:
+                rest = self.proc.stdout.read() if len(head) == 8 else b""
+                raise _HelperFailed(rest.decode(errors="replace") or "the helper process ended early")
+            at = (i % self.slots) * self.chunk * self.size
+            yield ScaleAwarePointRecord(buf[at:at + m * self.size].view(dtype), header.point_format,
+                                        header.scales, header.offsets)
+            done += m
+            if i + self.slots < n_chunks:  # that slot is free again, for chunk i + slots
+                try:
+                    self.proc.stdin.write(b"\x01")
+                except OSError as err:  # the helper ended (its error, if any, is read next)
+                    raise _HelperFailed(f"the helper process ended early ({err})") from None
+            i += 1
+
+    def close(self) -> None:
+        import os
+
+        if self.proc is not None:
+            for f in (self.proc.stdin, self.proc.stdout):
+                try:
+                    f.close()
+                except OSError:
+                    pass
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self.proc.wait()
+            self.proc = None
+        mem = getattr(self, "mem", None)
+        if mem is not None:
+            try:
+                mem.close()
+            except BufferError:  # a record view still refers to it: freed with the last view
+                pass
+            self.mem = None
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class PendingRead:
+    """A whole-file read started by :func:`start_read`; :meth:`result` returns what :func:`read_points`
+    would.
+
+    With a helper process, :meth:`result` fills the cloud's arrays from the chunks it has decoded meanwhile
+    (up to :data:`_HELPER_SLOTS` chunks ahead; then the rest as they arrive) and makes the header's checks
+    and warnings, as :func:`read_points` makes them. (Filling in a thread while this process imports was
+    measured slower: the two threads contend for the GIL.)"""
+
+    def __init__(self, path, crs, classification: bool, chunk_size: int):
+        import os
+
+        self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
+        self._helper: _DecodeHelper | None = None
+        if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
+            return
+        if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":  # off (e.g. to measure without it)
+            return
+        try:
+            p = _check_path(path)
+            with warnings.catch_warnings():  # result() warns, as read_points, once the points are read
+                warnings.simplefilter("ignore")
+                with laspy.open(p) as reader:  # the header only (the point reader is created lazily)
+                    header = reader.header
+                    own = _file_crs(header, p, normalise_crs(crs), warn_replaced=False)
+            if own is not None and _units(own)[0] != "metre":
+                raise _HelperFailed("coordinates not in metres")  # converted (and warned about) by read_points
+            self._helper = _DecodeHelper(p, header, classification, chunk_size)
+        except Exception as err:  # noqa: BLE001 - only a head start: result() reads (and reports) as usual
+            log.debug("no helper process for %s: %s", path, err)
+
+    @property
+    def helped(self) -> bool:
+        """True when a helper process decodes the file."""
+        return self._helper is not None
+
+    def _fill(self, helper: _DecodeHelper) -> PointCloud:
+        """The cloud from every chunk the helper decodes (its CRS is set by :meth:`result`)."""
+        h, n = helper.header, 0
+        dims = set(h.point_format.dimension_names)
+        if not self.classification:
+            dims.discard("classification")
+        cloud = _empty_cloud(int(h.point_count), dims, None)
+        for pts in helper.records(h):
+            m = len(pts)
+            _fill_from_records(pts.array, h, cloud, slice(n, n + m))
+            n += m
+            del pts
+        if n != len(cloud):
+            raise _HelperFailed(f"{n} points decoded of {len(cloud)}")
+        return cloud
+
+    def result(self, *, allow_empty: bool = False, warn_missing_crs: bool = True) -> PointCloud:
+        """The points (as :func:`read_points` with the arguments of :func:`start_read`)."""
+        helper, self._helper = self._helper, None
+        if helper is not None:
+            try:
+                cloud = self._fill(helper)
+            except _HelperFailed as err:
+                log.debug("helper process failed on %s (%s): reading it here", self.path, err)
+                cloud = None
+            finally:
+                helper.close()
+            if cloud is not None:
+                # the header's checks and warnings, as read_points makes them (the CRS given replacing the
+                # header's, the coordinate frame)
+                p = Path(self.path)
+                file_crs, f = coordinate_frame(_file_crs(helper.header, p, normalise_crs(self.crs),
+                                                         warn_replaced=True), p)
+                if f == (1.0, 1.0, 1.0):
+                    cloud.crs = file_crs
+                    return finish_read(cloud, p, allow_empty=allow_empty, warn_missing_crs=warn_missing_crs)
+                del cloud
+        return read_points(self.path, crs=self.crs, chunk_size=self.chunk_size, allow_empty=allow_empty,
+                           warn_missing_crs=warn_missing_crs, classification=self.classification)
+
+    def close(self) -> None:
+        """Stop the helper process (a read not wanted after all)."""
+        if self._helper is not None:
+            self._helper.close()
+            self._helper = None
+
+
+def start_read(path, *, crs=None, classification: bool = True, chunk_size: int = DEFAULT_CHUNK) -> PendingRead:
+    """Start reading a whole LAS/LAZ file: a large LAZ file is decoded from now on by a helper process
+    (:data:`HELPER_MIN_POINTS`), so this process can import and load what it needs meanwhile; take the
+    points with :meth:`PendingRead.result` (the same cloud, bit for bit, and the same errors as
+    :func:`read_points`). Other files, or when no helper can start, are read by ``result()`` itself;
+    ``AERIALMAP_READ_HELPER=0`` in the environment turns the helper off."""
+    return PendingRead(path, crs, classification, chunk_size)
+
+
 def read_points(path, *, bbox=None, crs=None, chunk_size: int = DEFAULT_CHUNK, allow_empty: bool = False,
                 warn_missing_crs: bool = True, classification: bool = True) -> PointCloud:
     """Read a LAS/LAZ file (or the part of it inside ``bbox``) into a :class:`PointCloud`.

@@ -20,7 +20,7 @@ import numpy as np
 from ..classes import load_class_list
 from ..errors import ConfigError, CRSError
 from ..features.terrain import TerrainLayer
-from ..io.pointcloud import read_points
+from ..io.pointcloud import PendingRead, read_points
 from ..pipeline import Progress, Timings, classes_from_file_grid, classify_cloud_strips, load_model
 
 
@@ -35,7 +35,7 @@ def read_geometry(path) -> TerrainLayer:
 def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = True, probabilities: bool = True,
                   geometry: bool = True, classes_from_file: bool = False, class_list: str = "asprs",
                   cell_size: float = 0.3, progress: Progress | None = None, timings: Timings | None = None,
-                  units: bool | None = None) -> dict:
+                  units: bool | None = None, reading: PendingRead | None = None) -> dict:
     """Classify one tile: writes classes.tif, dtm.tif, geometry.tif, probabilities.tif and classes.png.
 
     With a model (``model_path``) the cells are classified by it; with ``classes_from_file`` (and no model)
@@ -52,7 +52,24 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
     rasters are then sparse tiled GeoTIFFs (:func:`aerialmap.io.raster.open_sparse_raster`) in which only
     the occupied blocks are stored and the rest reads as nodata. ``units``: None decides so, True always
     uses work units, False never (the whole grid, refused when it does not fit).
+
+    ``reading``: the read of ``las_path`` already started (:func:`aerialmap.io.pointcloud.start_read`, with
+    this ``crs`` and ``classification=classes_from_file``), e.g. by the command before it imported this
+    module, so that a helper process decodes the file meanwhile; the result is the same.
     """
+    try:
+        return _classify_tool(las_path, model_path, out_dir, crs=crs, preview=preview,
+                              probabilities=probabilities, geometry=geometry, classes_from_file=classes_from_file,
+                              class_list=class_list, cell_size=cell_size, progress=progress, timings=timings,
+                              units=units, reading=reading)
+    finally:
+        if reading is not None:
+            reading.close()  # a read not taken (an error before it): its helper process is stopped
+
+
+def _classify_tool(las_path, model_path, out_dir, *, crs, preview: bool, probabilities: bool, geometry: bool,
+                   classes_from_file: bool, class_list: str, cell_size: float, progress: Progress | None,
+                   timings: Timings | None, units: bool | None, reading: PendingRead | None) -> dict:
     if classes_from_file and model_path is not None:
         raise ConfigError("give either a model (--model) or --classes-from-file, not both")
     if not classes_from_file and model_path is None:
@@ -65,7 +82,10 @@ def classify_tool(las_path, model_path, out_dir, *, crs=None, preview: bool = Tr
         model_path = resolve_model(model_path)  # a file, or a built-in model's name ('aerialmap models')
     model = load_model(model_path) if model_path is not None else None
     cls_list = load_class_list(class_list) if classes_from_file else None
-    cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)
+    if reading is not None:
+        cloud = reading.result(warn_missing_crs=False)
+    else:
+        cloud = read_points(las_path, crs=crs, classification=classes_from_file, warn_missing_crs=False)
     if cloud.crs is None:
         raise CRSError(f"{las_path} has no CRS in its header; pass --crs EPSG:XXXX (the CRS the survey was "
                        f"delivered in) so that the rasters are georeferenced")

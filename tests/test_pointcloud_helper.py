@@ -1,0 +1,131 @@
+"""start_read: a helper process decodes a large LAZ file into shared memory while the caller does other work;
+the cloud must be the one read_points returns, bit for bit, and its errors the same."""
+
+import warnings
+
+import laspy
+import numpy as np
+import pytest
+
+from aerialmap.errors import PointCloudError
+from aerialmap.io import pointcloud
+from aerialmap.io.pointcloud import read_points, start_read
+
+N = 60_000
+
+
+def _write(path, fmt=7, n=N, seed=0):
+    rng = np.random.default_rng(seed)
+    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2"))
+    las.header.scales = [0.001] * 3
+    las.header.offsets = [700000, 6600000, 0]
+    las.header.add_crs(__import__("pyproj").CRS.from_epsg(2154))
+    las.x = 700000 + rng.uniform(0, 80, n)
+    las.y = 6600000 + rng.uniform(0, 80, n)
+    las.z = rng.uniform(100, 130, n)
+    las.intensity = rng.integers(0, 60000, n).astype(np.uint16)
+    las.classification = rng.choice([1, 2, 3, 5, 6], n).astype(np.uint8)
+    top = 15 if fmt >= 6 else 7
+    n_ret = rng.integers(1, top + 1, n).astype(np.uint8)
+    las.number_of_returns = n_ret
+    las.return_number = (rng.integers(0, 2**16, n) % n_ret + 1).astype(np.uint8)
+    las.scan_direction_flag = rng.integers(0, 2, n).astype(bool)
+    if "red" in las.point_format.dimension_names:
+        las.red, las.green, las.blue = rng.integers(0, 65536, (3, n)).astype(np.uint16)
+    if "gps_time" in las.point_format.dimension_names:
+        las.gps_time = rng.uniform(0, 1e6, n)
+    las.write(str(path))
+    return path
+
+
+@pytest.fixture
+def small_threshold(monkeypatch):
+    monkeypatch.setattr(pointcloud, "HELPER_MIN_POINTS", 1000)
+    monkeypatch.setattr(pointcloud, "_HELPER_SLOTS", 3)
+
+
+def _same(a, b):
+    for name in ("x", "y", "z", "intensity", "rgb", "return_number", "number_of_returns", "classification"):
+        u, v = getattr(a, name), getattr(b, name)
+        assert (u is None) == (v is None), name
+        if u is not None:
+            assert u.dtype == v.dtype and np.array_equal(u, v), name
+    assert a.crs == b.crs
+
+
+@pytest.mark.parametrize("fmt", [3, 7, 8])
+@pytest.mark.parametrize("classification", [False, True])
+def test_helper_read_equals_read_points(tmp_path, small_threshold, fmt, classification):
+    p = _write(tmp_path / f"f{fmt}.laz", fmt=fmt)
+    # chunks of 7 000 points: 9 chunks through 3 slots, so every slot is reused (the flow control runs)
+    pending = start_read(p, classification=classification, chunk_size=7000)
+    assert pending.helped
+    got = pending.result()
+    want = read_points(p, classification=classification)
+    _same(got, want)
+    assert (got.classification is not None) == classification
+    assert len(got) == N
+
+
+def test_small_and_uncompressed_files_are_read_in_process(tmp_path):
+    laz = _write(tmp_path / "small.laz", n=5000)
+    pending = start_read(laz)
+    assert not pending.helped  # below HELPER_MIN_POINTS
+    _same(pending.result(), read_points(laz))
+
+
+def test_uncompressed_las_has_no_helper(tmp_path, small_threshold):
+    las = _write(tmp_path / "f.las")
+    pending = start_read(las)
+    assert not pending.helped
+    _same(pending.result(), read_points(las))
+
+
+def test_truncated_file_gives_the_read_points_error(tmp_path, small_threshold):
+    p = _write(tmp_path / "whole.laz")
+    data = p.read_bytes()
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(PointCloudError) as direct:
+        read_points(cut)
+    pending = start_read(cut, chunk_size=7000)
+    with pytest.raises(PointCloudError) as helped:
+        pending.result()
+    assert str(helped.value) == str(direct.value)
+
+
+def test_missing_file_error_comes_from_result(tmp_path):
+    pending = start_read(tmp_path / "nope.laz")
+    assert not pending.helped
+    with pytest.raises(Exception) as err:
+        pending.result()
+    assert "not found" in str(err.value)
+
+
+def test_close_stops_the_helper(tmp_path, small_threshold):
+    p = _write(tmp_path / "f.laz")
+    pending = start_read(p, chunk_size=2000)  # 30 chunks: the helper waits for slots that are never freed
+    proc = pending._helper.proc
+    pending.close()
+    assert proc.poll() is not None
+    assert not pending.helped
+    _same(pending.result(), read_points(p))  # then read in this process
+
+
+def test_crs_override_warns_once(tmp_path, small_threshold):
+    p = _write(tmp_path / "f.laz")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        got = start_read(p, crs="EPSG:32631").result()
+    assert sum("replaces the header's CRS" in str(x.message) for x in w) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _same(got, read_points(p, crs="EPSG:32631"))
+
+
+def test_helper_can_be_turned_off(tmp_path, small_threshold, monkeypatch):
+    p = _write(tmp_path / "f.laz")
+    monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
+    pending = start_read(p)
+    assert not pending.helped
+    _same(pending.result(), read_points(p))
