@@ -56,7 +56,6 @@ from typing import Literal
 import numba
 import numpy as np
 from pydantic import Field
-from scipy import ndimage
 
 from ..config import StrictModel
 from ..errors import InputError
@@ -484,6 +483,7 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bo
 # ---------------------------------------------------------------------------------------------- lowest
 def _disk_minimum(a: np.ndarray, radius_cells: float) -> np.ndarray:
     """Minimum over the cells whose centres lie within ``radius_cells`` (disk), as 1-D row minima."""
+    from scipy import ndimage  # here, not at the top: its import (0.2+ s) then runs in the ground thread
     rmax = int(math.floor(radius_cells))
     out = np.full(a.shape, np.inf)
     pad = np.pad(a, ((rmax, rmax), (0, 0)), mode="constant", constant_values=np.inf)

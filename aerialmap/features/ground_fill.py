@@ -16,7 +16,6 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from ..errors import InputError
 from ._fill_kernels import jacobi_relax, thin_plate_blocks, thin_plate_blocks_stored, thin_plate_layout
@@ -53,6 +52,8 @@ def _fill_plan(known: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] |
         return None
     if not known.any():
         raise InputError("cannot fill a raster with no known cell; the ground filter found no ground")
+    from scipy import ndimage  # imported where used: off classify's start-up
+
     ri, ci = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
     return ri, ci, np.ascontiguousarray(np.argwhere(~known), dtype=np.int64)
 
@@ -128,6 +129,8 @@ class _ThinPlatePlan(NamedTuple):
 
 def _biharmonic_plan(known: np.ndarray, reach: int, origin: tuple[int, int], shift: int) -> _ThinPlatePlan | None:
     """The cells :func:`fill_gaps_biharmonic` solves for, in elimination order, and where blocks start."""
+    from scipy import ndimage
+
     unknown = ~known
     if reach <= 0 or not unknown.any() or unknown.all():
         return None
@@ -237,6 +240,8 @@ class _FillCache:
             unknown = ~known
             read = unknown & ~entry.plan.whole
             if read.any():
+                from scipy import ndimage
+
                 labels, _ = ndimage.label(unknown)
                 read = np.isin(labels, np.unique(labels[read])) & unknown
             entry.relax = np.ascontiguousarray(np.argwhere(read), dtype=np.int64)
