@@ -15,6 +15,10 @@ classes:
 unknown: 150
 # Cells are priced by their expected cost wherever class probabilities exist (probabilities.tif beside the
 # class raster); set expected_cost: false to price the most probable class only.
+# A cell is impassable when its classes that are (buildings, water) have a probability of 0.3 or more: a
+# 30 % chance of a wall is a wall. Chosen under leave one LiDAR HD tile out (docs/safety.md): at 0.5, 11 of
+# 575 routes ran into a real building (roof edges under trees predicted as tree at P(building) 0.3-0.5).
+impassable_probability: 0.3
 # Body: a Clearpath Husky A200-class UGV (0.99 x 0.67 x 0.39 m, 0.13 m ground clearance) carrying a sensor
 # mast to 1.0 m. radius_m is half its width (inflation keeps the body off walls); 0.13 m clearance is
 # answered at the geometry layer's nearest height edge (0.1 m); its 0.33 m wheels climb steps up to 0.15 m
