@@ -129,3 +129,33 @@ def test_helper_can_be_turned_off(tmp_path, small_threshold, monkeypatch):
     pending = start_read(p)
     assert not pending.helped
     _same(pending.result(), read_points(p))
+
+
+def test_ctrl_c_during_the_read_prints_no_traceback_from_the_helper(tmp_path):
+    """Ctrl-C reaches the whole process group: the helper must leave it to the reader (which stops it) and
+    print nothing (a helper that handled it itself printed a BrokenPipeError traceback when the reader had
+    already gone), so the reader's KeyboardInterrupt handling is the only thing the user sees."""
+    import subprocess
+    import sys
+
+    p = _write(tmp_path / "f.laz")
+    script = f"""
+import os, signal, sys, time
+from aerialmap.io import pointcloud
+pointcloud.HELPER_MIN_POINTS, pointcloud._HELPER_SLOTS = 1000, 3
+pending = pointcloud.start_read({str(p)!r}, chunk_size=2000)  # 30 chunks, 3 slots: the helper waits
+proc = pending._helper.proc
+time.sleep(0.5)
+try:
+    os.killpg(os.getpgid(0), signal.SIGINT)
+    time.sleep(10)
+except KeyboardInterrupt:
+    time.sleep(0.5)  # the helper got the SIGINT too: it must still be waiting, for the reader to stop it
+    helper_alive = proc.poll() is None
+    pending.close()
+    print("interrupted", helper_alive, proc.poll() is not None)
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                       start_new_session=True)
+    assert r.stdout.split() == ["interrupted", "True", "True"], r.stdout + r.stderr
+    assert "Traceback" not in r.stderr, r.stderr

@@ -535,7 +535,8 @@ _HELPER_SLOTS = 16  # at most this many chunks of decoded records in the shared 
 # shared memory ``fd``, writes each chunk's point count (int64) to stdout, and reuses a slot once a byte
 # on stdin says the reader is done with it; an error is -1 and its text
 _HELPER_CODE = r"""
-import mmap, os, struct, sys
+import mmap, os, signal, struct, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the reader's: it stops this process
 sys.path.insert(0, sys.argv.pop(1))
 import lazrs
 path, offset, count, size, chunk, slots, sel, fd, vlr = sys.argv[1:]
@@ -558,7 +559,10 @@ try:
             done += m
             i += 1
 except BaseException as err:
-    out.write(struct.pack("<q", -1) + repr(err).encode()[:2000])
+    try:
+        out.write(struct.pack("<q", -1) + repr(err).encode()[:2000])
+    except OSError:
+        pass  # the reader is gone (killed, or stopped us): nothing to tell
 """
 
 
