@@ -373,3 +373,19 @@ def test_roughness_does_not_depend_on_where_the_grid_starts():
     z[50, 60] = np.nan
     bad = np.isnan(roughness(z))
     assert bad.sum() == 9 and bad[49:52, 59:62].all()
+
+
+@pytest.mark.parametrize("rows,cols,block", [(70, 100, (80, 112)), (168, 168, (176, 176)), (300, 40, (256, 48))])
+def test_geometry_raster_blocks_fit_small_rasters(tmp_path, rows, cols, block):
+    """Blocks of 256, or the raster's side rounded up to 16 when smaller (a batch of small tiles then
+    compresses and decompresses no padding); the values round-trip exactly either way."""
+    import rasterio
+
+    g = grid(rows, cols)
+    rng = np.random.default_rng(rows)
+    x, y = rng.uniform(0, cols * CELL, 2000), rng.uniform(0, rows * CELL, 2000)
+    layer = terrain_from_points(x, y, rng.uniform(0, 3, 2000), np.zeros(g.shape), g)
+    path = write_geometry_raster(tmp_path / "geometry.tif", layer)
+    with rasterio.open(path) as src:
+        assert src.block_shapes[0] == block and src.is_tiled
+    np.testing.assert_array_equal(read_geometry_raster(path)[0], layer.bands)

@@ -124,7 +124,11 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
             # no predictor: the floating-point one costs time and bytes on counts (measured on geometry layers)
             opts = {k: v for k, v in cog_opts.items() if k not in ("BLOCKSIZE", "PREDICTOR", "LEVEL")}
             opts["ZLEVEL"] = cog_opts["LEVEL"]  # the GTiff driver's name of the DEFLATE level
-            with rasterio.open(tmp, "w", driver="GTiff", tiled=True, blockxsize=256, blockysize=256,
+            # blocks of 256, or of the raster's side rounded up to 16 (the format's unit) when it is smaller:
+            # a 168 x 168 tile is then one 176 x 176 block per band, not a padded 256 x 256 one (2.3x the
+            # cells compressed, and decompressed again by every batch mosaic)
+            bx, by = (min(256, -(-n // 16) * 16) for n in (grid.cols, grid.rows))
+            with rasterio.open(tmp, "w", driver="GTiff", tiled=True, blockxsize=bx, blockysize=by,
                                interleave="band", **base, **opts) as dst:
                 fill(dst)
         elif bands.nbytes <= _STAGED_MAX_BYTES:
