@@ -228,7 +228,8 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
                 on_result(t, r)
 
         futures = {g.name: ground_pool.submit(ground, g) for g in grounds}
-        for g in grounds:  # the blocks in the order they are computed, each block's units largest first
+        units = sorted(units, key=_mosaic_order(units))
+        for g in grounds:  # the blocks in the order they are computed, each block's units in mosaic order
             doc = futures[g.name].result()
             if on_ground:
                 on_ground(doc)
@@ -238,6 +239,28 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
         for u in units:
             if _block(u, block_of) not in futures:
                 run(u)
+
+
+def _mosaic_order(units: list[UnitTask]) -> Callable[[UnitTask], tuple]:
+    """Sort key of units in the order the geometry mosaic is composed while they run
+    (:class:`~aerialmap.batch.mosaic.EarlyMosaic`: chunks of :data:`~aerialmap.batch.mosaic.CHUNK` cells,
+    row-major from the north-west): by the chunk row of a unit's north edge, then west to east. Largest
+    first (the parallel schedulers' order) left the chunks waiting for the last units, so the serial
+    run composed most of the mosaic after its last tile. Outputs never depend on this order."""
+    from ..grid import Grid
+    from .mosaic import CHUNK
+
+    grids = {id(u): [Grid.from_dict(t.tile_grid) for t in u.tasks] for u in units}
+    if not grids:
+        return lambda u: ()
+    top = max(g.ymax for gs in grids.values() for g in gs)
+    band = CHUNK * next(iter(grids.values()))[0].cell_size
+
+    def key(u: UnitTask) -> tuple:
+        gs = grids[id(u)]
+        return (int((top - max(g.ymax for g in gs)) // band), min(g.xmin for g in gs), -u.points)
+
+    return key
 
 
 def _block(unit: UnitTask, block_of: dict[str, str]) -> str | None:
