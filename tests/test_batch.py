@@ -12,7 +12,7 @@ import rasterio
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aerialmap.batch.config import JobConfig, OutputSpec, RouteSpec, RunSpec, TrainSpec, find_tiles, load_job
+from aerialmap.batch.config import JobConfig, OutputSpec, RouteSpec, TrainSpec, find_tiles, load_job
 from aerialmap.batch.execute import SCHEDULER_ENV, default_scheduler, resolve_scheduler
 from aerialmap.batch.mosaic import build_vrt, mosaic
 from aerialmap.batch.report import BatchError, RunReport, TileRecord
