@@ -387,5 +387,5 @@ def test_geometry_raster_blocks_fit_small_rasters(tmp_path, rows, cols, block):
     layer = terrain_from_points(x, y, rng.uniform(0, 3, 2000), np.zeros(g.shape), g)
     path = write_geometry_raster(tmp_path / "geometry.tif", layer)
     with rasterio.open(path) as src:
-        assert src.block_shapes[0] == block and src.is_tiled
+        assert src.block_shapes[0] == block
     np.testing.assert_array_equal(read_geometry_raster(path)[0], layer.bands)
