@@ -22,7 +22,7 @@ import rasterio.shutil
 
 from ..errors import InputError
 from ..grid import Grid
-from ..io.raster import cog_options
+from ..io.raster import cog_options, tiff_options
 from ..util import atomic_path, write_json_atomic, write_text_atomic
 from .report import TileRecord
 
@@ -255,18 +255,13 @@ def vrt_to_cog(vrt: str | Path, out_tif: str | Path, *, resampling: str = "neare
     return out
 
 
-def _tiff_options() -> dict:
-    opts = {k: v for k, v in cog_options("float32").items() if k not in ("BLOCKSIZE", "PREDICTOR", "LEVEL")}
-    opts["ZLEVEL"] = cog_options("float32")["LEVEL"]
-    return opts
-
-
 def vrt_to_tiff(vrt: str | Path, out_tif: str | Path) -> Path:
     """A tiled, compressed GeoTIFF without overviews from a VRT mosaic, chunk by chunk, atomically: the
     format ``aerialmap classify`` writes the geometry layer in (an analysis layer, not a picture)."""
     out = Path(out_tif)
     with rasterio.open(vrt) as src, atomic_path(out) as tmp:
-        with rasterio.open(tmp, "w", driver="GTiff", interleave="band", **_profile(src, **_tiff_options())) as dst:
+        profile = _profile(src, **tiff_options("float32"))
+        with rasterio.open(tmp, "w", driver="GTiff", interleave="band", **profile) as dst:
             _copy_strips(src, dst)
             _copy_style(src, dst)
     return out
@@ -355,7 +350,7 @@ class EarlyMosaic:
             self.tmp = Path(name)
             u = self.union
             profile = dict(width=u.cols, height=u.rows, count=count, dtype=dtype, crs=crs, transform=u.transform,
-                           nodata=nodata, tiled=True, blockxsize=256, blockysize=256, **_tiff_options())
+                           nodata=nodata, tiled=True, blockxsize=256, blockysize=256, **tiff_options("float32"))
             sources = list(zip(self.paths, self.places, strict=True))
             with rasterio.open(self.tmp, "w", driver="GTiff", interleave="band", **profile) as dst:
                 for r, c, h, w in _chunks(u.rows, u.cols):

@@ -79,6 +79,18 @@ def cog_options(dtype) -> dict[str, str]:
     return opts
 
 
+def tiff_options(dtype, *, predictor: bool = False) -> dict[str, str]:
+    """GDAL GTiff creation options of the tiled GeoTIFFs that are not cloud-optimised (the geometry layer
+    and its mosaic; the sparse rasters): :func:`cog_options`' compression under the GTiff driver's names;
+    blocks are the caller's. ``predictor=False`` drops the floating-point predictor (it costs time and
+    bytes on counts, measured on geometry layers)."""
+    cog_opts = cog_options(dtype)
+    drop = ("BLOCKSIZE", "LEVEL") if predictor else ("BLOCKSIZE", "PREDICTOR", "LEVEL")
+    opts = {k: v for k, v in cog_opts.items() if k not in drop}
+    opts["ZLEVEL"] = cog_opts["LEVEL"]  # the GTiff driver's name of the DEFLATE level
+    return opts
+
+
 def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
                  tags: dict | None = None, resampling: str = "nearest",
                  description: str | list[str] | None = None, cog: bool = True) -> Path:
@@ -121,9 +133,7 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
 
     with atomic_path(p) as tmp:
         if not cog:
-            # no predictor: the floating-point one costs time and bytes on counts (measured on geometry layers)
-            opts = {k: v for k, v in cog_opts.items() if k not in ("BLOCKSIZE", "PREDICTOR", "LEVEL")}
-            opts["ZLEVEL"] = cog_opts["LEVEL"]  # the GTiff driver's name of the DEFLATE level
+            opts = tiff_options(data.dtype)
             # blocks of 256, or of the raster's side rounded up to 16 (the format's unit) when it is smaller:
             # a 168 x 168 tile is then one 176 x 176 block per band, not a padded 256 x 256 one (2.3x the
             # cells compressed, and decompressed again by every batch mosaic)
@@ -670,8 +680,7 @@ def open_sparse_raster(path, grid: Grid, *, count: int = 1, dtype="float32", nod
     either; ``overviews=False`` leaves them out.
     """
     p = Path(path)
-    opts = {k: v for k, v in cog_options(dtype).items() if k not in ("BLOCKSIZE", "LEVEL")}
-    opts["ZLEVEL"] = cog_options(dtype)["LEVEL"]
+    opts = tiff_options(dtype, predictor=True)
     descriptions = [description] if isinstance(description, str) else (description or [])
     with atomic_path(p) as tmp:
         with rasterio.open(tmp, "w", driver="GTiff", height=grid.rows, width=grid.cols, count=count,
