@@ -174,6 +174,25 @@ def test_lowest_is_the_minimum_within_the_search_radius():
     assert np.isfinite(dtm).all()
 
 
+def test_ground_filter_refuses_non_finite_points_and_takes_its_raster_from_their_bounds():
+    rng = np.random.default_rng(1)
+    x = 500.0 + rng.uniform(0.0, 40.0, 3000)
+    y = 200.0 + rng.uniform(0.0, 30.0, 3000)
+    z = 10.0 + rng.normal(0.0, 0.05, 3000)
+    m = ground_model(x, y, z)  # the raster covers the points' bounds on the 1.5 m lattice
+    assert m.grid.xmin <= x.min() < m.grid.xmin + 1.5 and m.grid.xmax - 1.5 < x.max() <= m.grid.xmax
+    assert m.grid.ymin <= y.min() < m.grid.ymin + 1.5 and m.grid.ymax - 1.5 < y.max() <= m.grid.ymax
+    for a in (x, y, z):
+        for bad in (np.nan, np.inf):
+            b = a.copy()
+            a[1234] = bad
+            with pytest.raises(InputError, match="NaN or infinity"):
+                ground_model(x, y, z)
+            with pytest.raises(InputError, match="NaN or infinity"):
+                ground_surface(x, y, z, m.grid)
+            a[:] = b
+
+
 def test_fill_gaps_keeps_known_cells_and_interpolates_a_plane():
     rr, cc = np.meshgrid(np.arange(30), np.arange(40), indexing="ij")
     truth = 0.5 * rr - 0.25 * cc

@@ -11,8 +11,11 @@ from scipy import ndimage
 
 from aerialmap.features._fill_kernels import _cholesky_band, thin_plate_blocks
 from aerialmap.features._ground_kernels import (
+    BELOW_CHUNK,
+    below_surface_sums,
     bilinear,
     cell_blocks,
+    cell_drift,
     cell_minimum_of,
     cell_runs,
     flag_below_minimum,
@@ -20,6 +23,7 @@ from aerialmap.features._ground_kernels import (
     near_surface_state,
     near_surface_sums,
     opening_objects,
+    point_bounds,
 )
 from aerialmap.features.ground_fill import _FillCache, fill_gaps, fill_gaps_biharmonic
 
@@ -182,19 +186,7 @@ def _near_surface_reference(surface_tol, x, y, z, keep, idx, col_origin, row_ori
     rows, cols = surface_tol.shape[:2]
     fr_raw = row_origin - y * inv_cell
     fc_raw = x * inv_cell - col_origin
-    fr = np.minimum(np.maximum(fr_raw, 0.0), rows - 1.0)
-    fc = np.minimum(np.maximum(fc_raw, 0.0), cols - 1.0)
-    r0 = np.minimum(fr.astype(np.int64), max(rows - 2, 0))
-    c0 = np.minimum(fc.astype(np.int64), max(cols - 2, 0))
-    r1 = np.minimum(r0 + 1, rows - 1)
-    c1 = np.minimum(c0 + 1, cols - 1)
-    tr = fr - r0
-    tc = fc - c0
-    w00, w01, w10, w11 = (1.0 - tr) * (1.0 - tc), (1.0 - tr) * tc, tr * (1.0 - tc), tr * tc
-    s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
-         + w11 * surface_tol[r1, c1, 0])
-    t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
-         + w11 * surface_tol[r1, c1, 1])
+    s, t = _surface_tol_at_points(surface_tol, x, y, col_origin, row_origin, inv_cell)
     d = z - s
     ground = keep & (d <= t) & (d >= -below * t)
     sums = np.zeros((rows * cols, 4))
@@ -260,33 +252,84 @@ def test_near_surface_sums_equal_testing_every_point(shape, n, seed, below, idx_
 
 
 @settings(max_examples=80, deadline=None)
-@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.booleans(), st.booleans())
-def test_near_surface_sums_over_passes_equal_testing_every_point(shape, n, seed, listed, many_blocks):
+@given(shapes, st.integers(1, 400), st.integers(0, 10_000), st.booleans(), st.booleans(), st.booleans())
+def test_near_surface_sums_over_passes_equal_testing_every_point(shape, n, seed, listed, many_blocks, tracked):
     # passes over the same points with surfaces that move a little, a lot or not at all: the cells not
-    # tested again keep the sums and decisions of the last pass, which must equal testing every point
+    # tested again keep the sums and decisions of the last pass, which must equal testing every point;
+    # tracked: also the cells whose least slack exceeds the drift of the surface and band since their test
+    # (as _refine passes them)
     rng, x, y, z, keep, idx, surface, tol, args = _surface_case(shape, n, seed, 1.0)
     size = shape[0] * shape[1]
     blocks = cell_blocks(idx, size, shape[1], 5 if many_blocks else 1, 1)
     runs = cell_runs(idx, blocks, idx.size if listed else -1)
     sums, bands = near_surface_state(size)
+    slack = np.full(size, -np.inf)
+    last = None
     tested = []
-    for step in range(6):
-        below = 2.0 if step == 5 else 1.0
-        if step in (1, 4):  # a small change of some cells
+    for step in range(8):
+        below = 2.0 if step >= 5 else 1.0
+        if step in (1, 4, 6):  # a small change of some cells
             pick = rng.random(shape) < 0.3
             surface = surface + pick * rng.normal(0.0, 0.05, shape)
             tol = tol + pick * np.abs(rng.normal(0.0, 0.01, shape))
         elif step == 2:  # a large change
             surface = surface + rng.normal(0.0, 1.0, shape)
+        elif step == 7:  # a tiny change everywhere
+            surface = surface + rng.normal(0.0, 1e-6, shape)
         st_ = np.stack([surface, tol], axis=-1)
-        ground = np.zeros(x.size if step % 2 else 0, dtype=bool)
-        tested.append(near_surface_sums(st_, x, y, z, keep, idx, *args, below, _margin(z, surface, tol, below),
-                                        True, ground, blocks, runs, sums, bands))
+        margin = _margin(z, surface, tol, below)
+        record = step % 2 == 1
+        ground = np.zeros(x.size if record else 0, dtype=bool)
+        extra = ()
+        if tracked:  # a pass that records the flags does not use the slacks and resets them
+            drift = (cell_drift(st_, last[0], below, 2.0 * (margin + last[2])) if last is not None and last[1] == below
+                     else np.full(size, np.inf))
+            extra = (slack, drift)
+        tested.append(near_surface_sums(st_, x, y, z, keep, idx, *args, below, margin, True, ground, blocks,
+                                        runs, sums, bands, *extra))
+        last = (st_, below, margin)
         ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, below)
         assert np.array_equal(sums, ref_sums)
-        if step % 2:
+        if record:
             assert np.array_equal(ground, ref_ground)
     assert tested[0] == size and tested[3] <= size
+
+
+def test_near_surface_slack_skips_the_cells_a_small_drift_cannot_change():
+    # a slope of 0.1 m per cell, ground points within 1 cm of it in a band of 5 cm, grass 0.25 m over it:
+    # the 3 x 3 bounds of a cell span 0.2 m, more than the band, so they vouch for no cell; the slack (4 cm
+    # at least) does: drifts of 1 mm of half the columns leave no cell to test, one of 5 cm all of them
+    rng = np.random.default_rng(3)
+    shape = (10, 12)
+    size = shape[0] * shape[1]
+    x, y, idx, col0, row0 = _points(3000, shape, 1, 1.5)
+    args = (col0 + 0.5, row0 + 0.5, 1.0 / 1.5)
+    surface = 10.0 + 0.1 * np.indices(shape)[1]
+    tol = np.full(shape, 0.05)
+    s, _ = _surface_tol_at_points(np.stack([surface, tol], axis=-1), x, y, *args)
+    z = s + np.where(rng.random(x.size) < 0.7, rng.uniform(-0.01, 0.01, x.size), 0.25)
+    keep = np.ones(x.size, dtype=bool)
+    blocks = np.array([0, x.size], dtype=np.int64)
+    runs = cell_runs(idx, blocks, x.size)
+    sums, bands = near_surface_state(size)
+    slack = np.full(size, -np.inf)
+    odd = np.indices(shape)[1] % 2
+    last = None
+    for change, want in ((0.0, size), (0.001, 0), (0.001, 0), (0.05, size)):
+        surface = surface + change * odd
+        st_ = np.stack([surface, tol], axis=-1)
+        drift = cell_drift(st_, last, 1.0, 2e-8) if last is not None else np.full(size, np.inf)
+        got = near_surface_sums(st_, x, y, z, keep, idx, *args, 1.0, 1e-8, True, np.zeros(0, dtype=bool),
+                                blocks, runs, sums, bands, slack, drift)
+        last = st_
+        assert got == want
+        assert np.array_equal(sums, _near_surface_reference(st_, x, y, z, keep, idx, *args, 1.0)[1])
+    plain = near_surface_state(size)  # without the slack: every cell tested in each pass
+    for change in (0.0, 0.001):
+        st_ = np.stack([10.0 + 0.1 * np.indices(shape)[1] + change * odd, tol], axis=-1)
+        got = near_surface_sums(st_, x, y, z, keep, idx, *args, 1.0, 1e-8, True, np.zeros(0, dtype=bool),
+                                blocks, runs, *plain)
+    assert got == size
 
 
 def test_near_surface_sums_retest_only_the_cells_whose_decisions_may_change():
@@ -314,6 +357,95 @@ def test_near_surface_sums_retest_only_the_cells_whose_decisions_may_change():
         ref_ground, ref_sums = _near_surface_reference(st_, x, y, z, keep, idx, *args, 1.0)
         assert got == want_tested
         assert np.array_equal(ground, ref_ground) and np.array_equal(sums, ref_sums)
+
+
+def _surface_tol_at_points(surface_tol, x, y, col_origin, row_origin, inv_cell):
+    """Surface and tolerance, bilinear at the points with the kernels' arithmetic (numpy)."""
+    rows, cols = surface_tol.shape[:2]
+    fr = np.minimum(np.maximum(row_origin - y * inv_cell, 0.0), rows - 1.0)
+    fc = np.minimum(np.maximum(x * inv_cell - col_origin, 0.0), cols - 1.0)
+    r0 = np.minimum(fr.astype(np.int64), max(rows - 2, 0))
+    c0 = np.minimum(fc.astype(np.int64), max(cols - 2, 0))
+    r1 = np.minimum(r0 + 1, rows - 1)
+    c1 = np.minimum(c0 + 1, cols - 1)
+    tr = fr - r0
+    tc = fc - c0
+    w00, w01, w10, w11 = (1.0 - tr) * (1.0 - tc), (1.0 - tr) * tc, tr * (1.0 - tc), tr * tc
+    s = (w00 * surface_tol[r0, c0, 0] + w01 * surface_tol[r0, c1, 0] + w10 * surface_tol[r1, c0, 0]
+         + w11 * surface_tol[r1, c1, 0])
+    t = (w00 * surface_tol[r0, c0, 1] + w01 * surface_tol[r0, c1, 1] + w10 * surface_tol[r1, c0, 1]
+         + w11 * surface_tol[r1, c1, 1])
+    return s, t
+
+
+def _below_surface_reference(surface_tol, x, y, z, keep, idx, col_origin, row_origin, inv_cell):
+    """The noise sums of every point (no bounds), in point order."""
+    s, t = _surface_tol_at_points(surface_tol, x, y, col_origin, row_origin, inv_cell)
+    d = z - s
+    sel = keep & (d >= -t) & (d < 0.0)
+    size = surface_tol.shape[0] * surface_tol.shape[1]
+    s2 = np.zeros(size)
+    cnt = np.zeros(size)
+    np.add.at(s2, idx[sel], d[sel] * d[sel])  # unbuffered: in point order, as one serial pass
+    np.add.at(cnt, idx[sel], 1.0)
+    return s2, cnt
+
+
+@settings(max_examples=80, deadline=None)
+@given(shapes, st.integers(1, 400), st.integers(0, 10_000))
+def test_below_surface_sums_equal_the_sums_of_every_point(shape, n, seed):
+    # points in cell order or not (seed), on cell edges and centres, some exactly on the surface (d = 0,
+    # not counted) or at its tolerance below (d = -t, counted), some dropped (keep), empty cells: every
+    # path (bounds or not, runs listed or found from idx, one run or several) gives the reference's bits
+    rng, x, y, z, keep, idx, surface, tol, args = _surface_case(shape, n, seed, 1.0)
+    st_ = np.stack([surface, tol], axis=-1)
+    s, t = _surface_tol_at_points(st_, x, y, *args)
+    on = rng.random(x.size) < 0.1
+    z[on] = s[on]  # d = 0 exactly: not under the surface
+    low = rng.random(x.size) < 0.1
+    z[low] = (s - t)[low]  # d = -t up to one rounding
+    ref = _below_surface_reference(st_, x, y, z, keep, idx, *args)
+    size = shape[0] * shape[1]
+    margin = _margin(z, surface, tol, 1.0)
+    for blocks in (np.array([0, x.size], dtype=np.int64), cell_blocks(idx, size, shape[1], 5, 1)):
+        for runs in (None, cell_runs(idx, blocks, idx.size), cell_runs(idx, blocks, -1)):  # listed, none, empty
+            for bounds in ((-1.0, False), (margin, True), (margin, False)):
+                got = below_surface_sums(st_, x, y, z, keep, idx, *args, blocks, *bounds, runs)
+                assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 numba threads")
+@pytest.mark.parametrize("listed", [True, False])
+def test_below_surface_sums_same_bits_with_1_and_2_threads_over_many_chunks(listed):
+    # more candidate points per run of blocks than one chunk lists: the chunks flush in point order
+    shape = (40, 50)
+    rng, x, y, z, keep, idx, surface, tol, args = _surface_case(shape, 60_000, 1, 1.0)  # sorted by cell
+    size = shape[0] * shape[1]
+    st_ = np.stack([surface, tol], axis=-1)
+    ref = _below_surface_reference(st_, x, y, z, keep, idx, *args)
+    assert ref[1].sum() > 2 * BELOW_CHUNK
+    blocks = cell_blocks(idx, size, shape[1], 2, 1000)
+    assert blocks.size == 3
+    runs = cell_runs(idx, blocks, idx.size if listed else -1)
+    margin = _margin(z, surface, tol, 1.0)
+    for k in (1, 2):
+        got = _with_threads(k, lambda: below_surface_sums(st_, x, y, z, keep, idx, *args, blocks, margin, True, runs))
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+
+
+@pytest.mark.parametrize("n_chunks", [1, 3, 64])
+def test_point_bounds_equal_numpy_and_find_every_non_finite_value(n_chunks):
+    rng = np.random.default_rng(7)
+    x, y, z = (rng.normal(0.0, 1e3, 1000) for _ in range(3))
+    finite, b = point_bounds(x, y, z, n_chunks)
+    assert finite and b.tolist() == [x.min(), y.min(), x.max(), y.max(), z.min(), z.max()]
+    for a in (x, y, z):
+        for bad in (np.nan, np.inf, -np.inf):
+            for at in (0, 517, 999):
+                keep = a[at]
+                a[at] = bad
+                assert not point_bounds(x, y, z, n_chunks)[0]
+                a[at] = keep
 
 
 def test_cell_runs_list_the_runs_of_each_block():

@@ -26,6 +26,51 @@ PARALLEL = {"fusion": False}
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def point_bounds(x: np.ndarray, y: np.ndarray, z: np.ndarray, n_chunks: int) -> tuple[bool, np.ndarray]:
+    """Whether every coordinate is finite, and ``(xmin, ymin, xmax, ymax, zmin, zmax)``: one pass over the
+    points in ``n_chunks`` parallel chunks (minima and maxima are exact in any order)."""
+    n = x.shape[0]
+    part = np.empty((n_chunks, 7))
+    for c in numba.prange(n_chunks):
+        xmn = np.inf
+        xmx = -np.inf
+        ymn = np.inf
+        ymx = -np.inf
+        zmn = np.inf
+        zmx = -np.inf
+        bad = 0.0  # v - v is 0 for a finite v, NaN for inf or NaN
+        for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
+            xi = x[i]
+            yi = y[i]
+            zi = z[i]
+            bad += (xi - xi) + (yi - yi) + (zi - zi)
+            xmn = min(xmn, xi)
+            xmx = max(xmx, xi)
+            ymn = min(ymn, yi)
+            ymx = max(ymx, yi)
+            zmn = min(zmn, zi)
+            zmx = max(zmx, zi)
+        part[c, 0] = xmn
+        part[c, 1] = ymn
+        part[c, 2] = xmx
+        part[c, 3] = ymx
+        part[c, 4] = zmn
+        part[c, 5] = zmx
+        part[c, 6] = bad
+    out = np.empty(6)
+    out[0] = out[1] = out[4] = np.inf
+    out[2] = out[3] = out[5] = -np.inf
+    finite = True
+    for c in range(n_chunks):
+        finite = finite and part[c, 6] == 0.0
+        for k in (0, 1, 4):
+            out[k] = min(out[k], part[c, k])
+        for k in (2, 3, 5):
+            out[k] = max(out[k], part[c, k])
+    return finite, out
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def _run_cell_ranges(idx: np.ndarray, cuts: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Smallest and largest (wrapped) cell index of each run ``cuts[b]:cuts[b + 1]``."""
     nb = cuts.shape[0] - 1
@@ -275,14 +320,17 @@ def square_bounds(surface_tol: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def _retest_cells(bnd: np.ndarray, below: float, margin: float, idx_exact: bool, sums: np.ndarray,
-                  bands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                  bands: np.ndarray, slack: np.ndarray, drift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per cell, the bounds of :func:`square_bounds` over the four squares around its centre as
     thresholds on z (accepted within ``[thr 0, thr 1]``, rejected outside ``[thr 2, thr 3]``), and whether
     its points must be tested again: not when the z ranges of its last pass (``bands``, see
     :func:`near_surface_sums`) put every accepted point inside the first interval and every rejected one
-    outside the second. The sums and bands of the cells to test are reset to those of no point."""
+    outside the second, nor when (``slack`` and ``drift`` of the cells' size) the cell's slack exceeds its
+    drift (see :func:`near_surface_sums`); a cell not tested has its slack lowered by its drift. The sums,
+    bands and slack of the cells to test are reset to those of no point."""
     rows = bnd.shape[0] - 1
     cols = bnd.shape[1] - 1
+    tracked = slack.shape[0] == rows * cols
     thr = np.empty((rows * cols if idx_exact else 0, 4))
     retest = np.ones(rows * cols, dtype=np.bool_)
     for jr in numba.prange(rows):
@@ -302,9 +350,11 @@ def _retest_cells(bnd: np.ndarray, below: float, margin: float, idx_exact: bool,
                 thr[j, 2] = rej_lo
                 thr[j, 3] = rej_hi
                 # NaN bands (no pass yet) compare false: tested
-                if (bands[j, 0] >= acc_lo and bands[j, 1] <= acc_hi and bands[j, 2] > rej_hi
-                        and bands[j, 3] < rej_lo):
+                if ((bands[j, 0] >= acc_lo and bands[j, 1] <= acc_hi and bands[j, 2] > rej_hi
+                     and bands[j, 3] < rej_lo) or (tracked and slack[j] > drift[j])):
                     retest[j] = False
+                    if tracked:  # (no inf - inf: an empty cell's slack is inf)
+                        slack[j] = slack[j] - drift[j] if drift[j] < np.inf else -np.inf
                     continue
             sums[j, 0] = 0.0
             sums[j, 1] = 0.0
@@ -314,6 +364,8 @@ def _retest_cells(bnd: np.ndarray, below: float, margin: float, idx_exact: bool,
             bands[j, 1] = -np.inf
             bands[j, 2] = np.inf
             bands[j, 3] = -np.inf
+            if tracked:
+                slack[j] = np.inf
     return thr, retest
 
 
@@ -323,11 +375,50 @@ def near_surface_state(size: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @numba.njit(cache=True, nogil=True)
+def cell_drift(surface_tol: np.ndarray, last: np.ndarray, below: float, margin: float) -> np.ndarray:
+    """Per cell, a bound on how much the distance of a point of it to the decision bounds of
+    :func:`near_surface_sums` may move from the pass on ``last`` to the pass on ``surface_tol`` (both
+    ``(rows, cols, 2)``, the same ``below``): the largest change of the surface plus ``below`` (at least 1)
+    times the largest change of the tolerance over the 3 x 3 cells around it (their corners hold every
+    bilinear value at its points), plus ``margin`` (a bound on the rounding of both passes' values)."""
+    ds, dt = _abs_changes(surface_tol, last)
+    return _max3_drift(ds, dt, max(below, 1.0), margin)
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _abs_changes(surface_tol: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = surface_tol.shape[0], surface_tol.shape[1]
+    ds = np.empty((rows, cols))
+    dt = np.empty((rows, cols))
+    for r in numba.prange(rows):
+        for c in range(cols):
+            ds[r, c] = abs(surface_tol[r, c, 0] - last[r, c, 0])
+            dt[r, c] = abs(surface_tol[r, c, 1] - last[r, c, 1])
+    return ds, dt
+
+
+@numba.njit(cache=True, nogil=True, parallel=PARALLEL)
+def _max3_drift(ds: np.ndarray, dt: np.ndarray, w: float, margin: float) -> np.ndarray:
+    rows, cols = ds.shape
+    out = np.empty(rows * cols)
+    for r in numba.prange(rows):
+        for c in range(cols):
+            a = 0.0
+            b = 0.0
+            for rr in range(max(r - 1, 0), min(r + 2, rows)):
+                for cc in range(max(c - 1, 0), min(c + 2, cols)):
+                    a = max(a, ds[rr, cc])
+                    b = max(b, dt[rr, cc])
+            out[r * cols + c] = (a + w * b) + margin
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                       keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                       inv_cell: float, below: float, margin: float, idx_exact: bool,
                       ground: np.ndarray, blocks: np.ndarray, runs: tuple, sums: np.ndarray,
-                      bands: np.ndarray) -> int:
+                      bands: np.ndarray, slack=None, drift=None) -> int:
     """Points kept and within the tolerance of the surface, both bilinear at the point, and their sums.
 
     Parameters
@@ -364,6 +455,13 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
     ``sums`` and ``bands`` come from :func:`near_surface_state` before the first pass and from the
     previous pass over the same points, ``keep``, ``idx`` and raster shape after it (any surface, any
     ``below``).
+    slack, drift : (rows * cols,) float64, optional
+        In and out, with ``idx_exact``: per cell, the least distance (in z, less the drifts since) of a
+        decision of its last test from the bounds that decided it (``-inf`` before any pass), and the
+        drift of this pass from the last (:func:`cell_drift`, ``inf`` when ``below`` changed). A cell whose
+        slack exceeds its drift keeps every decision too (its slack lowered by the drift). Not when
+        ``ground`` is recorded (the flags of the cells not tested are taken from their bands): the slacks
+        are then reset to ``-inf``.
 
     Returns
     -------
@@ -385,10 +483,20 @@ def near_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: 
     ``blocks`` share no cell, so each cell's sums are the same additions in the same order as in one
     serial pass.
     """
+    if slack is None or drift is None or not idx_exact:
+        sl = np.empty(0)
+        dr = np.empty(0)
+    elif ground.shape[0] == x.shape[0]:  # recording: the slacks are not used, nor kept up to date
+        slack[:] = -np.inf
+        sl = np.empty(0)
+        dr = np.empty(0)
+    else:
+        sl = slack
+        dr = drift
     bnd = square_bounds(surface_tol)
-    thr, retest = _retest_cells(bnd, below, margin, idx_exact, sums, bands)
+    thr, retest = _retest_cells(bnd, below, margin, idx_exact, sums, bands, sl, dr)
     _near_surface_runs(surface_tol, bnd, thr, retest, x, y, z, keep, idx, col_origin, row_origin, inv_cell,
-                       below, margin, idx_exact, ground, blocks, runs[0], runs[1], runs[2], sums, bands)
+                       below, margin, idx_exact, ground, blocks, runs[0], runs[1], runs[2], sums, bands, sl)
     n_tested = 0
     for j in range(retest.shape[0]):
         n_tested += retest[j]
@@ -401,10 +509,11 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
                        col_origin: float, row_origin: float, inv_cell: float, below: float, margin: float,
                        idx_exact: bool, ground: np.ndarray, blocks: np.ndarray, run_ptr: np.ndarray,
                        run_cell: np.ndarray, run_blocks: np.ndarray, sums: np.ndarray,
-                       bands: np.ndarray) -> None:
+                       bands: np.ndarray, slack: np.ndarray) -> None:
     """The point tests of :func:`near_surface_sums`, the runs of ``blocks`` in parallel."""
     n = x.shape[0]
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
+    tracked = slack.shape[0] == rows * cols
     record = ground.shape[0] == n
     listed = run_ptr.shape[0] > 0
     for blk in numba.prange(blocks.shape[0] - 1):
@@ -442,6 +551,7 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
             hi_a = bands[j, 1]
             up = bands[j, 2]
             dn = bands[j, 3]
+            sl = slack[j] if tracked else np.inf  # the least slack of a decision (see near_surface_sums)
             acc_lo = np.inf  # the sure intervals stay empty without idx_exact
             acc_hi = -np.inf
             rej_lo = -np.inf
@@ -458,9 +568,11 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
                 zi = z[p]
                 if zi > rej_hi:
                     up = min(up, zi)
+                    sl = min(sl, zi - rej_hi)
                     continue
                 if zi < rej_lo:
                     dn = max(dn, zi)
+                    sl = min(sl, rej_lo - zi)
                     continue
                 fr_raw = row_origin - y[p] * inv_cell
                 fc_raw = x[p] * inv_cell - col_origin
@@ -470,6 +582,7 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
                 if acc_lo <= zi <= acc_hi:
                     sure = True
                     acc = True
+                    sl = min(sl, min(zi - acc_lo, acc_hi - zi))
                 elif fjr - 1.0 <= fr_raw < fjr + 1.0 and fjc - 1.0 <= fc_raw < fjc + 1.0:
                     # the point's square: the quarter of its cell it lies in
                     qa = jr + 1 if fr_raw >= fjr else jr
@@ -481,16 +594,25 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
                     if hi_d <= tmin - margin and lo_d >= -below * tmin + margin:
                         sure = True
                         acc = True
+                        sl = min(sl, min((tmin - margin) - hi_d, lo_d - (-below * tmin + margin)))
                     elif lo_d > tmax + margin:
                         sure = True
                         high = True
+                        sl = min(sl, lo_d - (tmax + margin))
                     elif hi_d < -below * tmax - margin:
                         sure = True
+                        sl = min(sl, (-below * tmax - margin) - hi_d)
                 if not sure:
                     s, t = _surface_tol_at(surface_tol, rows, cols, fr_raw, fc_raw)
                     d = zi - s
                     acc = d <= t and d >= -below * t
                     high = d > t
+                    if acc:
+                        sl = min(sl, min(t - d, d + below * t))
+                    elif high:
+                        sl = min(sl, d - t)
+                    else:
+                        sl = min(sl, -below * t - d)
                 if acc:
                     if record:
                         ground[p] = True
@@ -512,6 +634,8 @@ def _near_surface_runs(surface_tol: np.ndarray, bnd: np.ndarray, thr: np.ndarray
             bands[j, 1] = hi_a
             bands[j, 2] = up
             bands[j, 3] = dn
+            if tracked:
+                slack[j] = sl
             i = stop
 
 
@@ -729,7 +853,7 @@ def gradients(a: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
 def below_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                        keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                        inv_cell: float, blocks: np.ndarray, margin: float = -1.0,
-                       idx_exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                       idx_exact: bool = False, runs=None) -> tuple[np.ndarray, np.ndarray]:
     """Per cell, the sum of squares and the count of ``d = z - surface`` (both bilinear at the point) over
     the kept points that lie under the surface and within its tolerance (``-tol <= d < 0``): the ground's
     own noise, measured where no vegetation reaches (nothing but noise lies under the ground).
@@ -739,15 +863,28 @@ def below_surface_sums(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z:
     With ``margin >= 0`` (a bound on the rounding of a bilinear value) and ``idx_exact`` (a point lies
     within half a cell of its cell ``idx``'s centre), a point whose ``z`` lies above the highest surface
     corner of the 3 x 3 cells around its cell, or below their lowest surface minus their largest
-    tolerance, by more than ``margin``, is surely outside and not interpolated: the same sums.
+    tolerance, by more than ``margin``, is surely outside and not interpolated: the same sums. ``runs``
+    (:func:`cell_runs` of ``idx`` and ``blocks``; by default none) lets the pass take each run's cell once
+    instead of reading ``idx`` at every point.
+
+    Each run of ``blocks`` is read in two steps without data-dependent branches (a mispredicted branch
+    per point cost more than the interpolation): the points within their cell's bounds are listed, a
+    chunk at a time, then interpolated and added with their decision as a factor (``+0.0`` to a sum of
+    squares that is never ``-0.0``, and ``0.0`` to a count: the same bits as not adding them).
     """
     if margin >= 0.0 and idx_exact:
         lo, hi = _cell_bounds3(surface_tol)
     else:
         lo = np.empty(0)
         hi = np.empty(0)
+    if runs is None:
+        run_ptr = np.zeros(0, dtype=np.int64)
+        run_cell = np.zeros(0, dtype=np.int32)
+        run_blocks = np.zeros(0, dtype=np.int64)
+    else:
+        run_ptr, run_cell, run_blocks = runs
     return _below_surface_runs(surface_tol, x, y, z, keep, idx, col_origin, row_origin, inv_cell, blocks,
-                               lo, hi, max(margin, 0.0))
+                               lo, hi, max(margin, 0.0), run_ptr, run_cell, run_blocks)
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
@@ -772,33 +909,76 @@ def _cell_bounds3(surface_tol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+BELOW_CHUNK = 4096  # candidate points listed before they are interpolated (per thread: 64 KiB)
+
+
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)
 def _below_surface_runs(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
                         keep: np.ndarray, idx: np.ndarray, col_origin: float, row_origin: float,
                         inv_cell: float, blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                        margin: float) -> tuple[np.ndarray, np.ndarray]:
+                        margin: float, run_ptr: np.ndarray, run_cell: np.ndarray,
+                        run_blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rows, cols = surface_tol.shape[0], surface_tol.shape[1]
     size = rows * cols
     s2 = np.zeros(size)
     cnt = np.zeros(size)
     bounded = lo.shape[0] == size
+    listed = run_ptr.shape[0] > 0
     for b in numba.prange(blocks.shape[0] - 1):
-        for i in range(blocks[b], blocks[b + 1]):
-            if not keep[i]:
-                continue
-            j = idx[i]
-            if bounded:
-                zi = z[i]
-                if zi > hi[j] + margin or zi < lo[j] - margin:
-                    continue
-            fr = row_origin - y[i] * inv_cell
-            fc = x[i] * inv_cell - col_origin
-            s, t = _surface_tol_at(surface_tol, rows, cols, fr, fc)
-            d = z[i] - s
-            if -t <= d < 0.0:
-                s2[j] += d * d
-                cnt[j] += 1.0
+        cand = np.empty(BELOW_CHUNK, dtype=np.uint64)  # points to interpolate, and their cells
+        cand_cell = np.empty(BELOW_CHUNK, dtype=np.int64)
+        n = 0
+        if listed:
+            for r in range(run_blocks[b], run_blocks[b + 1]):
+                j = np.int64(run_cell[r])
+                if j < 0:
+                    j += size
+                zlo = lo[j] - margin if bounded else -np.inf
+                zhi = hi[j] + margin if bounded else np.inf
+                for p in range(np.uint64(run_ptr[r]), np.uint64(run_ptr[r + 1])):
+                    zi = z[p]
+                    cand[n] = p
+                    cand_cell[n] = j
+                    n += keep[p] & (zlo <= zi) & (zi <= zhi)
+                    if n == BELOW_CHUNK:
+                        _below_add(surface_tol, x, y, z, col_origin, row_origin, inv_cell, cand, cand_cell, n,
+                                   s2, cnt)
+                        n = 0
+        else:
+            for p in range(np.uint64(blocks[b]), np.uint64(blocks[b + 1])):
+                j = np.int64(idx[p])
+                if j < 0:
+                    j += size
+                zi = z[p]
+                zlo = lo[j] - margin if bounded else -np.inf
+                zhi = hi[j] + margin if bounded else np.inf
+                cand[n] = p
+                cand_cell[n] = j
+                n += keep[p] & (zlo <= zi) & (zi <= zhi)
+                if n == BELOW_CHUNK:
+                    _below_add(surface_tol, x, y, z, col_origin, row_origin, inv_cell, cand, cand_cell, n, s2, cnt)
+                    n = 0
+        _below_add(surface_tol, x, y, z, col_origin, row_origin, inv_cell, cand, cand_cell, n, s2, cnt)
     return s2, cnt
+
+
+@numba.njit(cache=True, nogil=True)
+def _below_add(surface_tol: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, col_origin: float,
+               row_origin: float, inv_cell: float, cand: np.ndarray, cand_cell: np.ndarray, n: int,
+               s2: np.ndarray, cnt: np.ndarray) -> None:
+    """The test and the sums of the listed points ``cand[:n]`` (in point order), as one serial pass."""
+    rows, cols = surface_tol.shape[0], surface_tol.shape[1]
+    for q in range(n):
+        p = cand[q]
+        j = cand_cell[q]
+        fr = row_origin - y[p] * inv_cell
+        fc = x[p] * inv_cell - col_origin
+        s, t = _surface_tol_at(surface_tol, rows, cols, fr, fc)
+        d = z[p] - s
+        m = np.float64(-t <= d) * np.float64(d < 0.0)  # 1.0 or 0.0
+        dm = d * m  # d or +-0.0 (d is finite): its square is d * d or +0.0
+        s2[j] += dm * dm
+        cnt[j] += m
 
 
 @numba.njit(cache=True, nogil=True, parallel=PARALLEL)

@@ -66,6 +66,7 @@ from ._ground_kernels import (
     bilinear,
     box_sum_rows,
     cell_blocks,
+    cell_drift,
     cell_minimum_of,
     cell_runs,
     flag_below_minimum,
@@ -74,6 +75,7 @@ from ._ground_kernels import (
     near_surface_state,
     near_surface_sums,
     opening_objects,
+    point_bounds,
     resample_separable,
     third_lowest,
 )
@@ -182,6 +184,12 @@ class GroundModel:
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _check_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return _checked_points(x, y, z)[:3]
+
+
+def _checked_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, ...]]:
+    """``x, y, z`` as C-ordered float64 (refused when not 1-D of one length, empty or not finite) and their
+    bounds ``(xmin, ymin, xmax, ymax, zmin, zmax)``, from one parallel pass."""
     x = np.ascontiguousarray(x, dtype=np.float64)  # the parallel kernels take C-ordered arrays
     y = np.ascontiguousarray(y, dtype=np.float64)
     z = np.ascontiguousarray(z, dtype=np.float64)
@@ -190,9 +198,10 @@ def _check_points(x, y, z) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                          f"{z.shape}")
     if x.size == 0:
         raise InputError("ground model needs at least one point; the input holds none")
-    if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(z).all()):
+    finite, bounds = point_bounds(x, y, z, max(1, min(64, x.size // 65_536)))
+    if not finite:
         raise InputError("point coordinates contain NaN or infinity; remove those points first")
-    return x, y, z
+    return x, y, z, tuple(float(v) for v in bounds)
 
 
 def _cells(r_m: float, cell: float) -> int:
@@ -298,8 +307,11 @@ def _check_raster_size(grid: Grid) -> Grid:
     return grid
 
 
-def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None) -> Grid:
-    g = Grid.from_bounds(float(x.min()), float(y.min()), float(x.max()), float(y.max()), cell)
+def _raster_grid(x: np.ndarray, y: np.ndarray, cell: float, extent: Grid | None,
+                 bounds: tuple[float, ...] | None = None) -> Grid:
+    """The filter's raster over the points (``bounds`` of :func:`_checked_points`, when known) and ``extent``."""
+    xmin, ymin, xmax, ymax = bounds[:4] if bounds is not None else (x.min(), y.min(), x.max(), y.max())
+    g = Grid.from_bounds(float(xmin), float(ymin), float(xmax), float(ymax), cell)
     if extent is not None:
         g = g.union(Grid.from_bounds(extent.xmin, extent.ymin, extent.xmax - 1e-9 * cell,
                                      extent.ymax - 1e-9 * cell, cell))
@@ -361,8 +373,8 @@ def _object_cells(zfill: np.ndarray, config: GroundConfig, cell: float) -> np.nd
 
 
 def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, grid: Grid,
-            config: GroundConfig, blocks: np.ndarray, *, want_ground: bool = True
-            ) -> tuple[np.ndarray, np.ndarray]:
+            config: GroundConfig, blocks: np.ndarray, *, want_ground: bool = True,
+            z_scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Classify points against the surface, rebuild the surface from the ground points, repeat.
 
     A point is ground when kept and within ``elevation_threshold_m + elevation_scaler * slope`` of the
@@ -373,23 +385,28 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
     ``(ground, dtm)``; ``ground`` is empty unless ``want_ground`` (only the last pass's flags are kept).
 
     Work that a pass would repeat is kept (the same results bit for bit): a cell whose points all lie
-    well inside or outside the new band keeps its sums (:func:`near_surface_sums`), the fills keep what
+    well inside or outside the new band, or whose decisions lay further from the bounds than the surface
+    and the band moved since, keeps its sums (:func:`near_surface_sums`), the fills keep what
     depends only on an unchanged mask, and the harmonic fill skips the gaps that the thin-plate fill
     solves whole (:class:`_FillCache`).
     """
     origins = _origins(grid)
-    z_scale = max(abs(float(z.min())), abs(float(z.max())))
+    if z_scale is None:  # the largest |z|
+        z_scale = max(abs(float(z.min())), abs(float(z.max())))
     # idx is the flat cell index of x, y (see _smrf): with cell numbers this small a point lies within 0.5 cell
     # (plus rounding) of its cell's centre, so the kernel may take its square from idx
     idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
     fills = _FillCache()
     # the cell sums and z bands of the last pass: cells whose decisions cannot change are not retested
     sums, bands = near_surface_state(grid.size)
+    # and each cell's least slack of a decision, with the surface and band it was tested on: a cell whose
+    # slack exceeds how far the surface and band moved since keeps its decisions too
+    slack = np.full(grid.size, -np.inf)
+    last = None  # (surface_tol, below, margin) of the last pass
     runs = cell_runs(idx, blocks, z.size // 4)  # listed when points sorted by cell share runs
     n_pass = config.refine_passes + config.final_passes
     for it in range(n_pass):
         final = it >= config.refine_passes
-        last = it == n_pass - 1
         # the final classification also accepts points further below the refined surface: nothing but
         # noise lies under the ground, and the low-outlier test has removed that
         below = config.below_factor if final else 1.0
@@ -400,12 +417,19 @@ def _refine(x, y, z, keep: np.ndarray, idx: np.ndarray, surface: np.ndarray, gri
         if final and config.noise_band_k > 0:
             # the final band from the ground's own noise measured around each cell (tighter on smooth,
             # precise ground, where the points just above it are low vegetation, not ground)
-            tol = noise_band(surface, tol, x, y, z, keep, idx, grid, config, blocks) + config.elevation_scaler * slope
+            tol = (noise_band(surface, tol, x, y, z, keep, idx, grid, config, blocks, runs, z_scale)
+                   + config.elevation_scaler * slope)
         # bound on the rounding of a bilinear value: points this close to a bound are interpolated
         margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + (1.0 + below) * float(tol.max()))
-        ground = np.zeros(z.size if want_ground and last else 0, dtype=bool)
-        near_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *origins, below, margin,
-                          idx_exact, ground, blocks, runs, sums, bands)
+        ground = np.zeros(z.size if want_ground and it == n_pass - 1 else 0, dtype=bool)
+        surface_tol = np.stack([surface, tol], axis=-1)
+        if last is not None and last[1] == below:
+            drift = cell_drift(surface_tol, last[0], below, 2.0 * (margin + last[2]))
+        else:
+            drift = np.full(grid.size, np.inf)
+        near_surface_sums(surface_tol, x, y, z, keep, idx, *origins, below, margin, idx_exact, ground, blocks,
+                          runs, sums, bands, slack, drift)
+        last = (surface_tol, below, margin)
         cnt = sums[:, 0]
         if not cnt.any():
             return np.zeros(z.size if want_ground else 0, dtype=bool), surface
@@ -434,7 +458,8 @@ def _box(a: np.ndarray, grid: Grid, half: int) -> np.ndarray:
 
 
 def noise_band(surface: np.ndarray, tol: np.ndarray, x, y, z, keep: np.ndarray, idx: np.ndarray, grid: Grid,
-               config: GroundConfig, blocks: np.ndarray) -> np.ndarray:
+               config: GroundConfig, blocks: np.ndarray, runs: tuple | None = None,
+               z_scale: float | None = None) -> np.ndarray:
     """Per cell, the constant part of the final band from the ground's measured noise.
 
     The noise is the root mean square of ``d = z - surface`` over the kept points that lie under the
@@ -442,15 +467,17 @@ def noise_band(surface: np.ndarray, tol: np.ndarray, x, y, z, keep: np.ndarray, 
     objects are above it), pooled over the ``noise_window_m`` square around the cell (the same cells in the
     same order wherever the raster starts: tiles agree). The band is ``noise_band_k`` times that, within
     ``[noise_band_min_m, elevation_threshold_m]``; ``elevation_threshold_m`` where fewer than
-    :data:`NOISE_MIN_POINTS` points measure it (water, large roofs).
+    :data:`NOISE_MIN_POINTS` points measure it (water, large roofs). ``runs`` (:func:`cell_runs`) and
+    ``z_scale`` (the largest ``|z|``) save the pass over ``idx`` and over ``z`` when the caller has them.
     """
     # points well above the surface (vegetation, roofs) or below its band are not interpolated (bounds
     # per cell from the 3 x 3 cells around it, widened by a bound on the rounding: the same sums)
-    z_scale = max(abs(float(z.min())), abs(float(z.max())))
+    if z_scale is None:
+        z_scale = max(abs(float(z.min())), abs(float(z.max())))
     margin = 1e-9 * (1.0 + z_scale + float(np.abs(surface).max()) + float(tol.max()))
     idx_exact = max(abs(grid.row0), abs(grid.col0)) + grid.rows + grid.cols < 2**40
     s2, cnt = below_surface_sums(np.stack([surface, tol], axis=-1), x, y, z, keep, idx, *_origins(grid), blocks,
-                                 margin, idx_exact)
+                                 margin, idx_exact, runs)
     half = _cells(config.noise_window_m / 2, grid.cell_size)
     s2, cnt = _box(s2, grid, half), _box(cnt, grid, half)
     enough = cnt >= NOISE_MIN_POINTS
@@ -459,10 +486,12 @@ def noise_band(surface: np.ndarray, tol: np.ndarray, x, y, z, keep: np.ndarray, 
     return np.where(enough, band, config.elevation_threshold_m)
 
 
-def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bool = True) -> GroundModel:
-    """The ``smrf`` filter; ``want_ground=False`` leaves ``ground`` empty (the DTM alone is wanted)."""
+def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bool = True,
+          bounds: tuple[float, ...] | None = None) -> GroundModel:
+    """The ``smrf`` filter; ``want_ground=False`` leaves ``ground`` empty (the DTM alone is wanted);
+    ``bounds``: those of :func:`_checked_points`, when known."""
     c = config.cell_size_m
-    grid = _raster_grid(x, y, c, extent)
+    grid = _raster_grid(x, y, c, extent, bounds)
     idx = _flat_index(grid, x, y)
     blocks = _point_blocks(idx, grid)
     outlier, zmin = _low_outliers(idx, cell_minimum_of(idx, z, grid.size, blocks), z, grid, config, blocks)
@@ -476,7 +505,9 @@ def _smrf(x, y, z, config: GroundConfig, extent: Grid | None, *, want_ground: bo
     if not ground_cells.any():
         ground_cells = occupied
     surface = fill_gaps(zmin, ground_cells, iterations=config.relax_iterations)
-    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config, blocks, want_ground=want_ground)
+    z_scale = max(abs(bounds[4]), abs(bounds[5])) if bounds is not None else None
+    ground, dtm = _refine(x, y, z, keep, idx, surface, grid, config, blocks, want_ground=want_ground,
+                          z_scale=z_scale)
     return GroundModel(grid=grid, dtm=dtm, ground=ground, low_outlier=outlier)
 
 
@@ -513,8 +544,9 @@ def _lowest_surface(x, y, z, grid: Grid, config: GroundConfig) -> np.ndarray:
     return fill_gaps(np.where(known, low, 0.0), known, iterations=0)
 
 
-def _lowest(x, y, z, config: GroundConfig, extent: Grid | None) -> GroundModel:
-    grid = _raster_grid(x, y, config.cell_size_m, extent)
+def _lowest(x, y, z, config: GroundConfig, extent: Grid | None,
+            bounds: tuple[float, ...] | None = None) -> GroundModel:
+    grid = _raster_grid(x, y, config.cell_size_m, extent, bounds)
     dtm = _lowest_surface(x, y, z, grid, config)
     zp = sample_bilinear(dtm, grid, x, y)
     ground = (z - zp) <= config.lowest_threshold_m
@@ -539,10 +571,10 @@ def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | 
     GroundModel
     """
     config = config or GroundConfig()
-    x, y, z = _check_points(x, y, z)
+    x, y, z, bounds = _checked_points(x, y, z)
     if config.method == "lowest":
-        return _lowest(x, y, z, config, extent)
-    return _smrf(x, y, z, config, extent)
+        return _lowest(x, y, z, config, extent, bounds)
+    return _smrf(x, y, z, config, extent, bounds=bounds)
 
 
 def classify_ground(x, y, z, config: GroundConfig | None = None) -> np.ndarray:
@@ -567,12 +599,12 @@ def ground_surface(x, y, z, grid: Grid, config: GroundConfig | None = None) -> n
     (grid.rows, grid.cols) float64
     """
     config = config or GroundConfig()
-    x, y, z = _check_points(x, y, z)
+    x, y, z, bounds = _checked_points(x, y, z)
     if grid.size == 0:
         return np.zeros(grid.shape)
     if config.method == "lowest":
         return _lowest_surface(x, y, z, _check_raster_size(grid), config)
-    model = _smrf(x, y, z, config, grid, want_ground=False)
+    model = _smrf(x, y, z, config, grid, want_ground=False, bounds=bounds)
     return resample_to(model.dtm, model.grid, grid)
 
 
