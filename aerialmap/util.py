@@ -63,7 +63,10 @@ def keep_freed_memory() -> bool:
     Large arrays are otherwise mapped fresh and unmapped on release, so every big temporary pays its page
     faults again; on virtual machines whose host backs guest memory lazily a fault can cost more than the
     arithmetic on the page (measured: 5-10 ms per MB). For batch work (the CLI) the process keeps the
-    memory until it exits; the peak does not grow. Returns whether the setting took.
+    memory until it exits; the peak does not grow. All threads share one malloc arena, so what one thread
+    frees (the classification's arrays) is reused by another (a raster writer's staging buffers): with an
+    arena per thread that memory sat unused while the writer took fresh pages (35-50 MB at the 10 M point
+    peak). Returns whether the setting took.
     """
     import ctypes
     import ctypes.util
@@ -73,8 +76,9 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        m_trim_threshold, m_mmap_max = -1, -4
+        m_trim_threshold, m_mmap_max, m_arena_max = -1, -4, -8
         ok = libc.mallopt(m_mmap_max, 0) == 1
+        ok = ok and libc.mallopt(m_arena_max, 1) == 1
         return bool(ok and libc.mallopt(m_trim_threshold, 1 << 30) == 1)
     except (OSError, AttributeError):
         return False

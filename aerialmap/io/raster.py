@@ -93,7 +93,7 @@ def tiff_options(dtype, *, predictor: bool = False) -> dict[str, str]:
 
 def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: dict | None = None,
                  tags: dict | None = None, resampling: str = "nearest",
-                 description: str | list[str] | None = None, cog: bool = True) -> Path:
+                 description: str | list[str] | None = None, cog: bool = True, bands_last: bool = False) -> Path:
     """Write a single-band array as a cloud-optimised GeoTIFF, atomically.
 
     Parameters
@@ -117,18 +117,35 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
     cog : bool
         False: a tiled, compressed GeoTIFF without overviews written block by block straight from ``data``
         (no copy of the raster in memory; for large analysis layers such as the geometry raster).
+    bands_last : bool
+        ``data`` is (rows, cols, bands), the bands of a cell side by side (class probabilities as the chain
+        computes them): written in strips of rows, without a band-major copy of the whole raster (the
+        cloud-optimised file stores the bands of a cell side by side anyway: the file is the same).
+
+    Large rasters are best written inside :func:`windowed_io` (a small GDAL block cache): GDAL's default
+    cache (5 % of the machine's memory) keeps a copy of the blocks written, staged and read back.
     """
-    if data.shape[-2:] != grid.shape or data.ndim not in (2, 3):
+    shape = data.shape[:2] if bands_last else data.shape[-2:]
+    if shape != grid.shape or data.ndim not in ((3,) if bands_last else (2, 3)):
         raise InputError(f"array shape {data.shape} does not match grid shape {grid.shape}")
     bands = data[np.newaxis] if data.ndim == 2 else data
+    count = data.shape[2] if bands_last else bands.shape[0]
     p = Path(path)
     cog_opts = cog_options(data.dtype)
     descriptions = [description] if isinstance(description, str) else (description or [])
-    base = dict(height=grid.rows, width=grid.cols, count=bands.shape[0], dtype=data.dtype.name, crs=grid.crs,
+    base = dict(height=grid.rows, width=grid.cols, count=count, dtype=data.dtype.name, crs=grid.crs,
                 transform=grid.transform, nodata=nodata)
 
     def fill(dst) -> None:
-        dst.write(bands)
+        if bands_last:
+            from rasterio.windows import Window
+
+            # strips of one block row: a (bands, 256, cols) copy at a time instead of the whole raster's
+            for r0 in range(0, grid.rows, 256):
+                r1 = min(grid.rows, r0 + 256)
+                dst.write(np.moveaxis(data[r0:r1], -1, 0), window=Window(0, r0, grid.cols, r1 - r0))
+        else:
+            dst.write(bands)
         _describe(dst, colormap, tags, descriptions)
 
     with atomic_path(p) as tmp:
@@ -141,7 +158,7 @@ def write_raster(path, data: np.ndarray, grid: Grid, *, nodata=None, colormap: d
             with rasterio.open(tmp, "w", driver="GTiff", tiled=True, blockxsize=bx, blockysize=by,
                                interleave="band", **base, **opts) as dst:
                 fill(dst)
-        elif bands.nbytes <= _STAGED_MAX_BYTES:
+        elif data.nbytes <= _STAGED_MAX_BYTES:
             # staged: an uncompressed tiled GeoTIFF in memory gets its overviews, then one copy compresses
             # it into the cloud-optimised layout. The COG driver alone compresses its overviews into a
             # temporary file and decompresses them again: 1.7x (elevation) to 3.5x (classes) the time.
@@ -413,8 +430,9 @@ def write_probability_raster(path, probabilities: np.ndarray, grid: Grid, class_
     t = {"classes": ",".join(class_names), "units": "probability"}
     if tags:
         t.update(tags)
-    return write_raster(path, np.ascontiguousarray(np.moveaxis(p, -1, 0)), grid, nodata=float("nan"), tags=t,
-                        resampling="average", description=list(class_names))
+    # written from the (rows, cols, K) layout as it is (no band-major copy: the file is pixel-interleaved)
+    return write_raster(path, p, grid, nodata=float("nan"), tags=t, resampling="average",
+                        description=list(class_names), bands_last=True)
 
 
 def read_probability_raster(path) -> tuple[np.ndarray, Grid, list[str]]:
@@ -634,7 +652,7 @@ def _sparse_overviews(path: Path, blocks: set[tuple[int, int]], resampling: str,
     b, written = SPARSE_BLOCK, 0
     # an overview directory opened alone has no georeferencing of its own: rasterio warns, harmlessly
     # the small block cache of windowed_io: GDAL's default (5 % of the memory) would keep every tile read
-    with rasterio.Env(SPARSE_OK_OVERVIEW="ON", GDAL_CACHEMAX=WINDOWED_CACHE_MB), warnings.catch_warnings():
+    with _cache_env(WINDOWED_CACHE_MB), rasterio.Env(SPARSE_OK_OVERVIEW="ON"), warnings.catch_warnings():
         warnings.simplefilter("ignore", NotGeoreferencedWarning)
         _empty_overviews(path, factors)
         below = blocks
@@ -791,14 +809,23 @@ class RasterWindowReader:
                                             rows.stop - rows.start))
 
 
-#: GDAL's block cache (MB) while rasters are read and written window by window: its default, 5 % of the
-#: machine's memory, holds decompressed tiles already used (1.2 GB of a 1.4 GB peak on the corridor's costmap)
+#: GDAL's block cache (MB) while rasters are read and written window by window, and while a job writes its
+#: rasters from memory: its default, 5 % of the machine's memory, holds decompressed tiles already used
+#: (1.2 GB of a 1.4 GB peak on the corridor's costmap) and a copy of the tiles written
 WINDOWED_CACHE_MB = 64
 
 
+def _cache_env(mb: int):
+    """``rasterio.Env`` with GDAL's block cache at ``mb`` MB (rasterio hands an integer GDAL_CACHEMAX to
+    GDALSetCacheMax64, which counts bytes: 64 would be a cache of 64 bytes)."""
+    return rasterio.Env(GDAL_CACHEMAX=int(mb) << 20)
+
+
 def windowed_io():
-    """The GDAL settings of window-by-window work (a small block cache): ``with windowed_io(): ...``."""
-    return rasterio.Env(GDAL_CACHEMAX=WINDOWED_CACHE_MB)
+    """The GDAL settings of window-by-window work and of writing large rasters from memory (a block cache
+    of :data:`WINDOWED_CACHE_MB`): ``with windowed_io(): ...``. The cache size is process-wide in GDAL:
+    enter it in one thread around the work of all (e.g. a job's writer threads)."""
+    return _cache_env(WINDOWED_CACHE_MB)
 
 
 @contextlib.contextmanager

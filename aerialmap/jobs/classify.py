@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,43 +106,61 @@ def _classify_tool(las_path, model_path, out_dir, *, crs, preview: bool, probabi
     from .products import write_class_products
 
     tags = work.class_tags  # every product's (jobs.products.class_product_tags)
-    if model is not None:
-        # the geometry layer is written in a thread while the features are computed, then dropped: the
-        # peak memory of the classification never holds it
-        with ThreadPoolExecutor(max_workers=1) as early:
-            def sink(layer: TerrainLayer) -> Future:
-                geometry_done.append(write_class_products(out, layer.grid, geometry=layer, tags=tags,
-                                                          pool=early)["geometry"])
-                return geometry_done[-1]
+    with ExitStack() as gdal:
+        gdal_env: list = []
 
-            res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
-                                        geometry=geometry, geometry_sink=sink if geometry else None)
+        def small_cache() -> None:
+            """From the first raster written on: GDAL's block cache of io.raster.windowed_io (its default,
+            5 % of the memory, kept a copy of the tiles written and staged). Entered once, in this thread,
+            for the writer threads too (GDAL's cache size is process-wide); left when the job ends."""
+            if not gdal_env:
+                from ..io.raster import windowed_io
+
+                gdal_env.append(gdal.enter_context(windowed_io()))
+
+        if model is not None:
+            # the geometry layer is written in a thread while the features are computed, then dropped: the
+            # peak memory of the classification never holds it
+            with ThreadPoolExecutor(max_workers=1) as early:
+                def sink(layer: TerrainLayer) -> Future:
+                    small_cache()
+                    geometry_done.append(write_class_products(out, layer.grid, geometry=layer, tags=tags,
+                                                              pool=early)["geometry"])
+                    return geometry_done[-1]
+
+                res = classify_cloud_strips(cloud, model, progress=progress, release=True, timings=timings,
+                                            geometry=geometry, geometry_sink=sink if geometry else None)
+                del cloud
+        else:
+            res = classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
+            probabilities = False
             del cloud
-    else:
-        res = classes_from_file_grid(cloud, cls_list, cell_size, geometry=geometry, timings=timings)
-        probabilities = False
-        del cloud
-    names, colors = work.names, work.colors
-    t0 = time.perf_counter()
-    from ..io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
+        names, colors = work.names, work.colors
+        t0 = time.perf_counter()
+        from ..io.preview import class_preview  # GDAL and matplotlib load after the peak of the work
 
-    classes = res.classes
-    written = {"geometry": str(geometry_done[0].result())} if geometry_done else {}
-    # the rasters are written in two threads meanwhile (GDAL works without the GIL; building a file's
-    # overviews and copying it into the cloud-optimised layout run on one core each)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        done = write_class_products(out, res.grid, classes=classes, names=names, colors=colors, dtm=res.dtm,
-                                    probabilities=res.probs if probabilities else None, geometry=res.geometry,
-                                    tags=tags, pool=pool)
-        if preview:
-            class_preview(out / "classes.png", classes, names, colors, title=f"classes: {Path(las_path).name}")
-        for k, f in done.items():
-            path = f.result()
-            if k in ("probabilities", "geometry"):
-                written[k] = str(path)
-    res.geometry = None
-    if timings:
-        timings.add("write", t0)
+        small_cache()
+        classes = res.classes
+        written = {"geometry": str(geometry_done[0].result())} if geometry_done else {}
+        # the DTM and the classes are written in two threads (GDAL works without the GIL) while this thread
+        # draws the preview, then writes the probabilities (the longest): from this thread their large
+        # buffers (the staged raster, the overviews) reuse the memory the chain has freed, where a writer
+        # thread's were fresh memory (glibc gives each thread its own arena): +0.1-0.15 GB at the job's peak
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            done = write_class_products(out, res.grid, classes=classes, names=names, colors=colors, dtm=res.dtm,
+                                        geometry=res.geometry, tags=tags, pool=pool)
+            if preview:
+                class_preview(out / "classes.png", classes, names, colors,
+                              title=f"classes: {Path(las_path).name}")
+            if probabilities:
+                done.update(write_class_products(out, res.grid, names=names, probabilities=res.probs, tags=tags))
+            for k, f in done.items():
+                path = f.result()
+                if k in ("probabilities", "geometry"):
+                    written[k] = str(path)
+        res.geometry = None
+        if timings:
+            timings.add("write", t0)
     counts = {n: int((classes == i).sum()) for i, n in enumerate(names)}
     return {"classes": str(out / "classes.tif"), "dtm": str(out / "dtm.tif"), **written, "points": n_points,
             "cells": res.grid.size, "unclassified_cells": int((classes < 0).sum()), "class_cells": counts}

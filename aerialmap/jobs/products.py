@@ -91,19 +91,21 @@ def write_class_products(out_dir, grid: Grid, *, classes: np.ndarray | None = No
 
         def cut(a):
             return a[rs, cs]
+    # the longest first (a pool of two threads then ends with the short ones side by side): the
+    # probabilities (K float32 bands that hardly compress), the geometry layer, the DTM, the classes
     writes = []
+    if probabilities is not None:
+        writes.append(("probabilities", write_probability_raster,
+                       (out / PRODUCT_FILES["probabilities"], cut(probabilities), g, list(names)), {"tags": tags}))
+    if geometry is not None:
+        layer = geometry if crop is None else geometry.crop(crop)
+        writes.append(("geometry", write_geometry_raster, (out / PRODUCT_FILES["geometry"], layer),
+                       {"tags": tags}))
     if dtm is not None:
         writes.append(("dtm", write_raster, (out / PRODUCT_FILES["dtm"], cut(dtm).astype(np.float32), g),
                        {"nodata": None, "resampling": "average", "description": DTM_DESCRIPTION, "tags": tags}))
     if classes is not None:
         writes.append(("classes", write_class_raster, (out / PRODUCT_FILES["classes"], cut(classes), g,
                                                        list(names), colors), {"tags": tags}))
-    if geometry is not None:
-        layer = geometry if crop is None else geometry.crop(crop)
-        writes.append(("geometry", write_geometry_raster, (out / PRODUCT_FILES["geometry"], layer),
-                       {"tags": tags}))
-    if probabilities is not None:
-        writes.append(("probabilities", write_probability_raster,
-                       (out / PRODUCT_FILES["probabilities"], cut(probabilities), g, list(names)), {"tags": tags}))
     submit = _done if pool is None else pool.submit
     return {name: submit(fn, *args, **kw) for name, fn, args, kw in writes}
