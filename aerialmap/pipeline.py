@@ -216,7 +216,8 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
                           timings: Timings | None = None, release: bool = False,
                           geometry: bool = True,
                           geometry_sink: Callable[[TerrainLayer], Future | None] | None = None,
-                          dtm: np.ndarray | None = None, fields_only: bool = False) -> ClassifiedGrid:
+                          dtm: np.ndarray | Callable[[], np.ndarray] | None = None,
+                          fields_only: bool = False) -> ClassifiedGrid:
     """Classify a large cloud strip by strip, holding only a few numbers per cell for the whole grid.
 
     The points are sorted by cell once; the ground model (whole grid) runs in a thread beside the PCA
@@ -232,7 +233,9 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
     so the peak memory of the classification does not hold it; when the sink returns a future (that
     write), it is awaited before the context chain allocates its arrays, so the two never coexist.
     ``dtm``: the ground elevation at the cell centres of ``grid`` when computed beforehand (the batch's
-    ground pass over the survey); the ground model is then not run. ``fields_only``: the intensity and
+    ground pass over the survey); the ground model is then not run. ``dtm`` may also be a callable that
+    returns it (e.g. waiting on that ground pass): it is called in the ground thread, after the points are
+    read and sorted, so the sort and the PCA kernel run meanwhile. ``fields_only``: the intensity and
     return groups the model reads are computed whenever their fields exist (a batch tile, whose survey has
     them; :func:`~aerialmap.features.stack.available_groups`).
     """
@@ -277,8 +280,6 @@ def classify_cloud_strips(cloud: PointCloud, model: CellModel, *, grid: Grid | N
         if dtm is None:
             ground = pool.submit(_ground_and_hag, sp.x, sp.y, sp.z, g, fc.ground, geometry or "height" in groups)
         else:
-            if dtm.shape != g.shape:
-                raise ModelError(f"the given DTM has shape {dtm.shape}, the grid {g.shape}")
             ground = pool.submit(_hag_of, sp.x, sp.y, sp.z, dtm, g, geometry or "height" in groups)
         pca = None
         if "pca" in groups:
@@ -406,8 +407,14 @@ def _ground_and_hag(x, y, z, grid: Grid, config, need_hag: bool):
 
 
 def _hag_of(x, y, z, dtm: np.ndarray, grid: Grid, need_hag: bool):
-    """``(dtm, heights above it)`` for a DTM computed beforehand (as :func:`_ground_and_hag` returns them)."""
+    """``(dtm, heights above it)`` for a DTM computed beforehand (as :func:`_ground_and_hag` returns them);
+    ``dtm`` may be a callable returning it."""
     from .features.ground import height_above_ground
+
+    if callable(dtm):
+        dtm = dtm()
+    if dtm.shape != grid.shape:
+        raise ModelError(f"the given DTM has shape {dtm.shape}, the grid {grid.shape}")
 
     return dtm, (height_above_ground(x, y, z, dtm, grid, dtype=np.float32) if need_hag else None)
 
@@ -439,7 +446,8 @@ def classes_from_file(x: np.ndarray, y: np.ndarray, classification: np.ndarray |
 
 def classes_from_file_grid(cloud: PointCloud, classes: ClassList, cell_size: float, *, geometry: bool = True,
                            grid: Grid | None = None, ground=None, timings: Timings | None = None,
-                           dtm: np.ndarray | None = None, fields_only: bool = False) -> ClassifiedGrid:
+                           dtm: np.ndarray | Callable[[], np.ndarray] | None = None,
+                          fields_only: bool = False) -> ClassifiedGrid:
     """Classes from the file's own codes (:func:`classes_from_file`), the DTM and the geometry layer of a
     cloud on its own grid (or on ``grid``); ``ground``: the :class:`~aerialmap.features.ground.GroundConfig`
     (default: that of the default features); ``dtm``: the ground on ``grid`` computed beforehand (the

@@ -4,7 +4,7 @@ Usage::
 
     .venv/bin/python scripts/bench_batch.py [--points 5000000] [--sizes 50,200,1000] [--work /tmp/bench_batch]
                                             [--runs sync,default,local1,local2,ext1,ext2] [--cost]
-                                            [--snapshot DIR] [--real DIR | --no-real]
+                                            [--snapshot DIR [--base REV]] [--real DIR | --no-real]
 
 A synthetic survey (``synth.aerial``, a 2 km x 120 m strip of about ``--points`` points, so that 1 km tiles
 are more than one) is written once as one LAZ file, then cut on lattices of each ``--sizes`` (metres) into
@@ -35,7 +35,10 @@ them side by side as ``bench_pipeline.py`` makes them (``--points`` points), cut
 average of the machine is printed before and after every measurement: the machine may be shared, ratios
 are only meaningful within one run. ``--snapshot DIR`` times a copy of the package, so that edits of the
 checkout during the run (a shared tree) neither change what is timed nor make processes recompile their
-numba kernels. The last line is one JSON object of every figure.
+numba kernels; with ``--base REV`` a second copy holds the package at git revision ``REV`` (the files under
+``--base-paths``, default ``aerialmap/batch``, that differ), timed by the runs named ``NAME@base``
+(``--runs sync,sync@base,sync,sync@base``: old against new in one run, alternating). The last line is one
+JSON object of every figure.
 """
 
 from __future__ import annotations
@@ -55,7 +58,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 REAL_TILES = HERE.parents[0].parent / "shared" / "data" / "lidar" / "ign_tiles"
-CLI = [sys.executable, "-c", "import sys; from aerialmap.cli import main; sys.exit(main(sys.argv[1:]))"]
+# -P: the working directory is not put first on sys.path (with -c or -m it is), so the package imported is
+# the --snapshot copy (PYTHONPATH) or the installed one, never the checkout the script runs from by accident
+CLI = [sys.executable, "-P", "-c", "import sys; from aerialmap.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 
 def load() -> str:
@@ -151,11 +156,11 @@ def timed(cmd: list[str], env: dict | None = None, cluster=None) -> tuple[float,
     wall = time.perf_counter() - t0
     LAST_CPU[0] = children_cpu() + (cluster.cpu() if cluster else 0.0) - c0
     if proc.returncode != 0:
-        raise SystemExit(f"failed: {' '.join(cmd[3:])}\n{proc.stderr[-3000:]}")
+        raise SystemExit(f"failed: {' '.join(c for c in cmd if c not in CLI)}\n{proc.stderr[-3000:]}")
     return wall, f"{before} -> {load()}"
 
 
-DASK = [sys.executable, "-m"]
+DASK = [sys.executable, "-P", "-m"]
 
 
 def pin(cores: str) -> list[str]:
@@ -164,7 +169,7 @@ def pin(cores: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def external_cluster(work: Path, n: int):
+def external_cluster(work: Path, n: int, base_env: dict | None = None):
     """An external Dask scheduler and ``n`` workers of ONE core each (``dask worker --nthreads 1``,
     ``NUMBA_NUM_THREADS=1``, worker ``i`` pinned to core ``i``), started (workers registered) before the timed
     run and stopped after it; yields the scheduler address and the cores of the job (``0`` .. ``n - 1``),
@@ -173,7 +178,7 @@ def external_cluster(work: Path, n: int):
 
     sfile = work / "scheduler.json"
     sfile.unlink(missing_ok=True)
-    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    env = dict(base_env or os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
     cores = f"0-{n - 1}"
     logs = open(work / "cluster.log", "w")  # noqa: SIM115 - closed below
     procs = [subprocess.Popen(pin(cores) + DASK + ["distributed.cli.dask_scheduler", "--scheduler-file",
@@ -212,24 +217,51 @@ def external_cluster(work: Path, n: int):
         logs.close()
 
 
+BASE_PATH: list[str] = []  # --base: the folder holding the base revision's copy of the package
+
+
+def run_env(r: str) -> dict:
+    """The environment of run ``r``: ``NAME@base`` times the base revision's copy of the package."""
+    env = dict(os.environ)
+    env.pop("AERIALMAP_SCHEDULER", None)
+    if r.endswith("@base"):
+        if not BASE_PATH:
+            raise SystemExit(f"run {r}: give --base REV (with --snapshot)")
+        env["PYTHONPATH"] = os.pathsep.join([BASE_PATH[0]] + [v for v in [os.environ.get("PYTHONPATH")] if v])
+    return env
+
+
+def timeline(rep: dict) -> dict:
+    """Seconds from the job's start (its report's ``started``): the ground blocks' spans, the first unit's
+    start, the last unit's end and the end of the run (mosaics, catalog: what follows the units)."""
+    t0 = rep.get("started") or 0.0
+    units = {(t["started"], t["ended"]) for t in rep["tiles"] if t.get("started")}
+    if not t0 or not units:
+        return {}
+    blocks = [(round(b["started"] - t0, 2), round(b["ended"] - t0, 2)) for b in rep.get("blocks", [])
+              if b.get("started")]
+    return {"blocks": blocks, "first_unit": round(min(u[0] for u in units) - t0, 2),
+            "units_end": round(max(u[1] for u in units) - t0, 2), "end": round(rep.get("seconds", 0.0), 2)}
+
+
 def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Path, runs: list[str],
                classify_row: dict, baseline_rss: int, cost: bool = False) -> list[dict]:
     rows = []
     n = classify_row["points"]
     for r in runs:
-        out = work / f"out_{name}_{r}"
+        out = work / f"out_{name}_{r.replace('@', '_')}"
         shutil.rmtree(out, ignore_errors=True)  # a first run: every tile, mosaic and catalog made
         cfg = job_file(work, paths[0].parent, out, model, cost=cost)
         base = CLI + ["run", str(cfg), "--force", "-q"]
-        if r.startswith("ext"):  # an external cluster of one-core workers, started before the timed run
-            with external_cluster(work, int(r[3:])) as (address, cores, cluster):
-                wall, ld = timed(pin(cores) + base + ["--scheduler", address], cluster=cluster)
+        env = run_env(r)
+        kind = r.split("@")[0]
+        if kind.startswith("ext"):  # an external cluster of one-core workers, started before the timed run
+            with external_cluster(work, int(kind[3:]), env) as (address, cores, cluster):
+                wall, ld = timed(pin(cores) + base + ["--scheduler", address], env=env, cluster=cluster)
         else:
-            sched = {"sync": ["--scheduler", "sync"], "default": []}.get(r)
+            sched = {"sync": ["--scheduler", "sync"], "default": []}.get(kind)
             if sched is None:  # localN: a LocalCluster of N workers sharing the cores
-                sched = ["--scheduler", "local", "--workers", r[5:]]
-            env = dict(os.environ)
-            env.pop("AERIALMAP_SCHEDULER", None)
+                sched = ["--scheduler", "local", "--workers", kind[5:]]
             wall, ld = timed(base + sched, env=env)
         rep = json.loads((out / "report.json").read_text())
         tiles = rep["tiles"]
@@ -247,13 +279,15 @@ def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Pa
                "bytes_per_point_block": round((peak - baseline_rss) / max(block_pts, 1)) if block_pts else None,
                "blocks": len(blocks), "units": len({t.get("unit") or t["name"] for t in tiles}),
                "stages": {k: round(v, 1) for k, v in rep.get("stages", {}).items()}, "load": ld}
+        row["timeline"] = timeline(rep)
         rows.append(row)
         print(f"  {name:>10s} run {r:7s} {len(tiles):4d} tiles {wall:7.1f} s ({LAST_CPU[0]:5.1f} CPU s) "
               f"{n / wall / 1e6:6.2f} M pts/s "
               f"x{row['ratio_to_classify']:.2f} of classify (CPU x{row['cpu_ratio_to_classify']:.2f}); "
               f"peak {row['peak_rss_mb']} MB "
               f"({row['bytes_per_point_tile']} B/pt of {tile_pts:,} tile+halo pts; ground blocks {len(blocks)}, "
-              f"largest {block_pts:,} pts; {row['units']} units) stages {row['stages']} load {ld}", flush=True)
+              f"largest {block_pts:,} pts; {row['units']} units) stages {row['stages']} load {ld}; "
+              f"timeline {row['timeline']}", flush=True)
     by = {r["run"]: r for r in rows}
     for one, two in (("local1", "local2"), ("ext1", "ext2")):
         if one in by and two in by:
@@ -309,11 +343,39 @@ def main() -> None:
                    help="copy the aerialmap package (and its numba caches) to DIR and time that copy: edits of "
                         "the tree during the run (a shared checkout) then neither change what is timed nor make "
                         "a process recompile its kernels")
+    p.add_argument("--base", metavar="REV",
+                   help="with --snapshot: also a copy of the package at git revision REV (the snapshot with the "
+                        "files under --base-paths that differ taken from REV), timed by the runs named NAME@base, "
+                        "e.g. --runs sync,sync@base,sync,sync@base: old against new in one run, alternating")
+    p.add_argument("--base-paths", default="aerialmap/batch",
+                   help="with --base: the paths whose files are taken from REV (default aerialmap/batch: other "
+                        "files, e.g. other engineers' uncommitted kernels in a shared checkout, stay the same in "
+                        "both copies)")
     args = p.parse_args()
+    if args.base and not args.snapshot:
+        raise SystemExit("--base needs --snapshot DIR")
     if args.snapshot:
         snap = Path(args.snapshot)
         shutil.rmtree(snap / "aerialmap", ignore_errors=True)
         shutil.copytree(HERE.parent / "aerialmap", snap / "aerialmap")  # copy2: mtimes kept, caches valid
+        if args.base:
+            base_root = snap / "base"
+            shutil.rmtree(base_root, ignore_errors=True)
+            shutil.copytree(snap / "aerialmap", base_root / "aerialmap")
+            changed = subprocess.run(["git", "-C", str(HERE.parent), "diff", "--name-only", args.base, "--",
+                                      *args.base_paths.split(",")],
+                                     capture_output=True, text=True, check=True).stdout.split()
+            for rel in changed:
+                shown = subprocess.run(["git", "-C", str(HERE.parent), "show", f"{args.base}:{rel}"],
+                                       capture_output=True)
+                dest = base_root / rel
+                if shown.returncode != 0:  # not in REV
+                    dest.unlink(missing_ok=True)
+                    continue
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                dest.write_bytes(shown.stdout)
+            BASE_PATH.append(str(base_root))
+            print(f"base {args.base}: {len(changed)} files differ ({', '.join(changed[:8])})", flush=True)
         os.environ["PYTHONPATH"] = os.pathsep.join([str(snap)] + [v for v in [os.environ.get("PYTHONPATH")] if v])
         print(f"timing the copy of the package in {snap}", flush=True)
     work = Path(args.work)

@@ -7,10 +7,13 @@ on each (separate processes, not timed). A warm-up classify of a 200 000-point s
 numba's one-time compilation after an install (cached from then on) is not charged to the first size.
 Each size is then measured in a fresh process: first the
 baseline, decoding the file with laspy alone (the floor any reader pays), then the whole ``aerialmap
-classify`` job (read -> ground -> features -> 2 context iterations -> classes.tif + dtm.tif) with the
-seconds, CPU seconds (all threads) and peak resident memory (sampled every 5 ms, whole process, libraries
-included) of every stage. Ratios are against the decode-only baseline of the same process. A second
-table compares the PCA methods (exact radius kernel, cell moments, open3d on the smallest size).
+classify`` job as the CLI runs it on one file (the file's decode started in a helper process,
+``io.pointcloud.start_read``; ``AERIALMAP_READ_HELPER=0`` reads it in the process instead; read -> sort ->
+PCA || ground -> geometry layer -> features -> 2 context iterations -> classes.tif, dtm.tif, geometry.tif,
+probabilities.tif, classes.png) with the seconds, CPU seconds (all threads, and the helper process in the
+read's) and peak resident memory (sampled every 5 ms, whole process, libraries included) of every stage.
+Ratios are against the decode-only baseline of the same process. A second table compares the PCA
+methods (exact radius kernel, cell moments, open3d on the smallest size).
 Then, when --real names a folder of real tiles (by default the LiDAR HD samples in
 ../shared/data/lidar/ign_tiles, skipped when absent), the same job runs on a mosaic of copies of those tiles
 as large as the largest size: real files compress about 2.7 times better than the synthetic survey, whose
@@ -114,8 +117,11 @@ def train(path: str, model_path: str) -> dict:
 def measure_classify(path: str, model_path: str, out: str) -> dict:
     """Decode-only baseline, then the whole ``aerialmap classify`` job, in this (fresh) process."""
 
+    import resource
+
     import laspy
 
+    from aerialmap.io.pointcloud import start_read
     from aerialmap.jobs.classify import classify_tool
     from aerialmap.pipeline import Timings
     from aerialmap.util import keep_freed_memory
@@ -129,8 +135,9 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     sampler.window()
     rows: list[tuple[str, float, float, int]] = []
 
-    def cpu_now() -> float:  # this process's threads
-        return time.process_time()
+    def cpu_now() -> float:  # this process's threads and the read's helper process (once it has ended)
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.process_time() + ru.ru_utime + ru.ru_stime
 
     cpu = [cpu_now()]
 
@@ -142,13 +149,17 @@ def measure_classify(path: str, model_path: str, out: str) -> dict:
     timings = Timings(hook=hook)
     t0 = time.perf_counter()
     cpu[0] = cpu_now()
-    r = classify_tool(path, model_path, out, timings=timings)  # as the CLI: with its PNG preview
+    # as the CLI: the file's decode started in a helper process (AERIALMAP_READ_HELPER=0: read here), the
+    # job with its PNG preview
+    reading = start_read(path, classification=False)
+    helped = reading.helped
+    r = classify_tool(path, model_path, out, timings=timings, reading=reading)
     dt = time.perf_counter() - t0
     peak = max(p for *_, p in rows)
     sampler.stop()
     rows = [(name, timings.stages[name], c, p) for name, _, c, p in rows]
     return {"points": r["points"], "decoded": n_dec, "baseline_seconds": base, "seconds": dt,
-            "peak_rss_bytes": peak, "rows": rows, "cells": r["cells"]}
+            "peak_rss_bytes": peak, "rows": rows, "cells": r["cells"], "read_helper": helped}
 
 
 def measure_pca(path: str, with_open3d: bool) -> dict:
@@ -328,8 +339,10 @@ def report(cl: dict, title: str) -> dict:
     """Print one classify measurement as a table; return its summary."""
     pts = cl["points"]
     pps = pts / cl["seconds"]
-    print(f"\n{title}: {pts:,} points, {cl['cells']:,} cells (cpu count {os.cpu_count()}); baseline: laspy "
-          f"decode {cl['baseline_seconds']:.2f} s ({pts / cl['baseline_seconds'] / 1e6:.2f} M points/s)")
+    read = "helper process" if cl.get("read_helper") else "in process"
+    print(f"\n{title}: {pts:,} points, {cl['cells']:,} cells (cpu count {os.cpu_count()}, load "
+          f"{os.getloadavg()[0]:.1f}); baseline: laspy decode {cl['baseline_seconds']:.2f} s "
+          f"({pts / cl['baseline_seconds'] / 1e6:.2f} M points/s); read by {read}")
     print(f"{'stage':14s} {'seconds':>8s} {'cpu s':>7s} {'M pts/s':>8s} {'x decode':>9s} {'peak MB':>8s} "
           f"{'B/point':>8s}")
     for name, dt, c, peak in cl["rows"]:
@@ -340,7 +353,7 @@ def report(cl: dict, title: str) -> dict:
           f"{cl['peak_rss_bytes'] / pts:8.0f}")
     print("* whole 'aerialmap classify' job: read, ground, features, 2 context iterations, rasters written")
     return {"points": pts, "points_per_second": round(pps), "peak_rss_bytes": cl["peak_rss_bytes"],
-            "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1)}
+            "bytes_per_point": round(cl["peak_rss_bytes"] / pts, 1), "read_helper": bool(cl.get("read_helper"))}
 
 
 def main(argv=None) -> int:

@@ -18,6 +18,18 @@ def shared(*parts: str) -> Path:
     return p
 
 
+def assert_same_cloud(a, b) -> None:
+    """Two point clouds hold the same fields, dtypes, values (bit for bit) and CRS."""
+    import numpy as np
+
+    for name in ("x", "y", "z", "intensity", "rgb", "return_number", "number_of_returns", "classification"):
+        u, v = getattr(a, name), getattr(b, name)
+        assert (u is None) == (v is None), name
+        if u is not None:
+            assert u.dtype == v.dtype and np.array_equal(u, v), name
+    assert a.crs == b.crs
+
+
 @pytest.fixture
 def shared_data():
     return shared

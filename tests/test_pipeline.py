@@ -66,6 +66,28 @@ def test_keep_freed_memory_reuses_released_arrays():
     assert out == ["True", "True", "True"]
 
 
+def test_keep_freed_memory_shares_freed_memory_between_threads():
+    """Memory the main thread frees is reused by another thread (one malloc arena: with one per thread,
+    the thread's 200 MB array took fresh pages beside the 200 MB freed)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import threading, numpy as np, psutil\n"
+        "from aerialmap.util import keep_freed_memory\n"
+        "p = psutil.Process()\n"
+        "ok = keep_freed_memory()\n"
+        "a = np.ones(25_000_000); base = p.memory_info().rss; del a\n"
+        "seen = []\n"
+        "def other():\n"
+        "    b = np.ones(25_000_000); seen.append(p.memory_info().rss)\n"
+        "t = threading.Thread(target=other); t.start(); t.join()\n"
+        "print(ok, seen[0] < base + 50e6)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "True"]
+
+
 @pytest.mark.parametrize("features, mlp", [
     # a finer local window (window statistics and projection in separate passes) and cell-moment PCA
     ({"local_window": 3, "pca_method": "moments"}, MLPConfig(hidden=(6,), steps=200, batch_per_class=16)),
@@ -149,3 +171,68 @@ def test_warm_up_loads_the_kernels_the_run_uses(shared_data, tmp_path):
     model = CellModel.from_state(read_cell_model_state(resolve_model("lidarhd")))
     want = classify_cloud_strips(read_points(tile, classification=False), model)
     assert np.array_equal(np.load(tmp_path / "c.npy"), want.classes)
+
+
+def test_given_dtm_as_array_or_callable(survey_and_model):
+    """A DTM given beforehand (array, or a callable called in the ground thread) gives the run's classes
+    and probabilities bit for bit; a DTM of the wrong shape is refused in one line."""
+    from aerialmap.errors import ModelError
+
+    s, g, model = survey_and_model
+    c = s.cloud
+    want = classify_cloud_strips(c, model, grid=g)
+    dtm = want.dtm.copy()  # the ground model's own DTM (of the sorted points)
+    calls = []
+
+    def later():
+        calls.append(1)
+        return dtm
+
+    for given in (dtm, later):
+        got = classify_cloud_strips(c, model, grid=g, dtm=given)
+        assert np.array_equal(got.classes, want.classes)
+        assert np.array_equal(got.probs, want.probs, equal_nan=True)
+    assert calls == [1]
+    with pytest.raises(ModelError, match="DTM has shape"):
+        classify_cloud_strips(c, model, grid=g, dtm=lambda: dtm[1:])
+
+
+def test_classify_tool_writes_the_strips_result(survey_and_model, tmp_path):
+    """classify_tool's products (the probabilities written from the chain's cell layout by this thread, the
+    DTM and classes in writer threads, geometry.tif during the features) hold the values of
+    classify_cloud_strips on the same file, and GDAL's block cache is restored once the job ends."""
+    import ctypes
+
+    from aerialmap.io.cellmodel import write_cell_model
+    from aerialmap.io.pointcloud import read_points, write_las
+    from aerialmap.io.raster import (
+        _loaded_libgdal,
+        read_class_raster,
+        read_geometry_raster,
+        read_probability_raster,
+        read_raster,
+    )
+    from aerialmap.jobs.classify import classify_tool
+
+    s, _, model = survey_and_model
+    las = write_las(tmp_path / "s.laz", s.cloud, point_format=7)
+    write_cell_model(tmp_path / "m.aerialmap", model)
+    lib = _loaded_libgdal()
+    if lib is not None:
+        lib.GDALGetCacheMax64.restype = ctypes.c_int64
+        before = lib.GDALGetCacheMax64()
+    r = classify_tool(las, tmp_path / "m.aerialmap", tmp_path / "out")
+    want = classify_cloud_strips(read_points(las, classification=False), model)
+    cls, grid, names, _ = read_class_raster(r["classes"])
+    assert names == list(model.class_names) and grid.shape == want.grid.shape
+    assert np.array_equal(cls, want.classes)
+    probs, _, _ = read_probability_raster(r["probabilities"])
+    assert np.array_equal(probs, want.probs.astype(np.float64), equal_nan=True)
+    dtm, _, meta = read_raster(r["dtm"])
+    assert meta["dtype"] == "float32" and np.array_equal(dtm, want.dtm.astype(np.float32))
+    bands, _, bnames, _, _ = read_geometry_raster(r["geometry"])
+    assert bnames == list(want.geometry.names)
+    assert np.array_equal(bands, want.geometry.bands, equal_nan=True)
+    assert (tmp_path / "out" / "classes.png").stat().st_size > 0
+    if lib is not None:
+        assert lib.GDALGetCacheMax64() == before

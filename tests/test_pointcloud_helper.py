@@ -6,6 +6,7 @@ import warnings
 import laspy
 import numpy as np
 import pytest
+from conftest import assert_same_cloud
 
 from aerialmap.errors import PointCloudError
 from aerialmap.io import pointcloud
@@ -44,15 +45,6 @@ def small_threshold(monkeypatch):
     monkeypatch.setattr(pointcloud, "_HELPER_SLOTS", 3)
 
 
-def _same(a, b):
-    for name in ("x", "y", "z", "intensity", "rgb", "return_number", "number_of_returns", "classification"):
-        u, v = getattr(a, name), getattr(b, name)
-        assert (u is None) == (v is None), name
-        if u is not None:
-            assert u.dtype == v.dtype and np.array_equal(u, v), name
-    assert a.crs == b.crs
-
-
 @pytest.mark.parametrize("fmt", [3, 7, 8])
 @pytest.mark.parametrize("classification", [False, True])
 def test_helper_read_equals_read_points(tmp_path, small_threshold, fmt, classification):
@@ -62,7 +54,7 @@ def test_helper_read_equals_read_points(tmp_path, small_threshold, fmt, classifi
     assert pending.helped
     got = pending.result()
     want = read_points(p, classification=classification)
-    _same(got, want)
+    assert_same_cloud(got, want)
     assert (got.classification is not None) == classification
     assert len(got) == N
 
@@ -71,14 +63,14 @@ def test_small_and_uncompressed_files_are_read_in_process(tmp_path):
     laz = _write(tmp_path / "small.laz", n=5000)
     pending = start_read(laz)
     assert not pending.helped  # below HELPER_MIN_POINTS
-    _same(pending.result(), read_points(laz))
+    assert_same_cloud(pending.result(), read_points(laz))
 
 
 def test_uncompressed_las_has_no_helper(tmp_path, small_threshold):
     las = _write(tmp_path / "f.las")
     pending = start_read(las)
     assert not pending.helped
-    _same(pending.result(), read_points(las))
+    assert_same_cloud(pending.result(), read_points(las))
 
 
 def test_truncated_file_gives_the_read_points_error(tmp_path, small_threshold):
@@ -109,7 +101,7 @@ def test_close_stops_the_helper(tmp_path, small_threshold):
     pending.close()
     assert proc.poll() is not None
     assert not pending.helped
-    _same(pending.result(), read_points(p))  # then read in this process
+    assert_same_cloud(pending.result(), read_points(p))  # then read in this process
 
 
 def test_crs_override_warns_once(tmp_path, small_threshold):
@@ -120,7 +112,7 @@ def test_crs_override_warns_once(tmp_path, small_threshold):
     assert sum("replaces the header's CRS" in str(x.message) for x in w) == 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        _same(got, read_points(p, crs="EPSG:32631"))
+        assert_same_cloud(got, read_points(p, crs="EPSG:32631"))
 
 
 def test_helper_can_be_turned_off(tmp_path, small_threshold, monkeypatch):
@@ -128,7 +120,7 @@ def test_helper_can_be_turned_off(tmp_path, small_threshold, monkeypatch):
     monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
     pending = start_read(p)
     assert not pending.helped
-    _same(pending.result(), read_points(p))
+    assert_same_cloud(pending.result(), read_points(p))
 
 
 def test_ctrl_c_during_the_read_prints_no_traceback_from_the_helper(tmp_path):

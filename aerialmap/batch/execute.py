@@ -14,11 +14,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
 import uuid
 from collections.abc import Callable
+from pathlib import Path
 
 from ..errors import ConfigError
 from .report import TileRecord
+from .tiles import store_status
 from .tilework import GroundTask, StoreTask, TileTask, UnitTask, process_unit, run_ground, run_store
 
 TileFunction = Callable[[TileTask], dict]
@@ -111,10 +114,17 @@ def _quiet_shutdown():
             lg.setLevel(lv)
 
 
-def _after(fn: TileFunction | None, unit: UnitTask, *_dependencies) -> list[dict]:
+def _after(fn: TileFunction | None, unit: UnitTask, *_dependencies,
+           ground_ready: Callable[[], object] | None = None) -> list[dict]:
     """Run a unit once the ground block and the point stores it reads are done (Dask passes their
-    results, which the unit reads from the files they wrote); ``fn``: the tile function of a unit of one."""
-    return [fn(unit.tasks[0])] if fn is not None else process_unit(unit)
+    results, which the unit reads from the files they wrote); ``fn``: the tile function of a unit of one.
+    ``ground_ready`` (in-process): returns once the unit's ground block is done; the unit reads, sorts and
+    runs its PCA kernel before it waits (:func:`~aerialmap.batch.tilework.process_unit`)."""
+    if fn is None:
+        return process_unit(unit, ground_ready)
+    if ground_ready is not None:
+        ground_ready()
+    return [fn(unit.tasks[0])]
 
 
 def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | None = None,
@@ -198,20 +208,50 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
 
 def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, stores: list[StoreTask],
                   grounds: list[GroundTask], block_of: dict[str, str], on_ground) -> None:
-    """In this process: the point stores two at a time (a small file decodes on one core), those of the
-    first ground block first; each ground block in a thread, one after the other, as soon as its stores are
-    written (beside the decoding of the others); the units of each block once its ground is done, while the
-    next block's ground runs (the ground filter is mostly serial, the tiles' kernels use every core: as
-    ``classify`` runs its ground model beside the PCA kernel)."""
+    """In this process: the point stores two at a time (a small file decodes on one core), in the order
+    the first ground block, then the units in their run order, need them; each ground block in a thread,
+    one after the other, as soon as its stores are written (beside the decoding of the others); the units
+    one at a time, block after block, each block's in mosaic order, each as soon as the stores it reads
+    are written: it reads, sorts and runs its PCA kernel while its block's ground may still run, and waits
+    for the block's raster only then (the ground filter is mostly serial, the tiles' kernels use every
+    core: as ``classify`` runs its ground model beside the PCA kernel). The next block's ground runs
+    beside the units of the blocks done."""
     from concurrent.futures import ThreadPoolExecutor
 
+    units = sorted(units, key=_mosaic_order(units))
+    order = [g.name for g in grounds]
+    run_order = sorted(units, key=lambda u: order.index(_block(u, block_of)) if _block(u, block_of) in order
+                       else len(order))  # stable: each block's units stay in mosaic order
     rank = {}
     for i, g in enumerate(grounds):  # the stores in the order the ground blocks need them
         for n in g.stores:
             rank.setdefault(n, i)
-    stores = sorted(stores, key=lambda st: rank.get(st.tile.name, len(grounds)))
-    with ThreadPoolExecutor(max_workers=2) as store_pool, ThreadPoolExecutor(max_workers=1) as ground_pool:
-        sf = {st.tile.name: store_pool.submit(run_store, st) for st in stores}
+    need = {}
+    for i, u in enumerate(run_order):  # then in the order the units read them
+        for n in _reads(u):
+            need.setdefault(n, i)
+    stores = sorted(stores, key=lambda st: (rank.get(st.tile.name, len(grounds)),
+                                            need.get(st.tile.name, len(run_order))))
+    pool = _decode_pool(stores)
+    with contextlib.ExitStack() as stack:
+        if pool is not None:
+            stack.callback(pool.close)
+        store_pool = stack.enter_context(ThreadPoolExecutor(max_workers=2))
+        ground_pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
+        sf = {st.tile.name: store_pool.submit(run_store, st, pool) for st in stores}
+        if pool is not None:  # the helpers stop once every store is written
+            left = [len(sf)]
+            lock = threading.Lock()
+
+            def stored(_f) -> None:
+                with lock:
+                    left[0] -= 1
+                    last = left[0] == 0
+                if last:
+                    pool.close()
+
+            for f in sf.values():
+                f.add_done_callback(stored)
 
         def wait_stores(names) -> None:
             for n in names:
@@ -222,23 +262,46 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             wait_stores(g.stores)
             return run_ground(g)
 
-        def run(u: UnitTask) -> None:
-            wait_stores([n for t in u.tasks for n in (t.stores or {})])
-            for t, r in zip(u.written, _after(fn, u), strict=True):
-                on_result(t, r)
-
         futures = {g.name: ground_pool.submit(ground, g) for g in grounds}
-        units = sorted(units, key=_mosaic_order(units))
-        for g in grounds:  # the blocks in the order they are computed, each block's units in mosaic order
-            doc = futures[g.name].result()
-            if on_ground:
-                on_ground(doc)
-            for u in units:
-                if _block(u, block_of) == g.name:
-                    run(u)
-        for u in units:
-            if _block(u, block_of) not in futures:
-                run(u)
+        reported: set[str] = set()
+
+        def report_grounds(done_only: bool) -> None:  # in block order, each once, as they finish
+            for g in grounds:
+                f = futures[g.name]
+                if g.name in reported or (done_only and not f.done()):
+                    continue
+                reported.add(g.name)
+                with contextlib.suppress(Exception):  # a block that raised is reported by its tiles
+                    doc = f.result()
+                    if on_ground:
+                        on_ground(doc)
+
+        for u in run_order:
+            wait_stores([n for t in u.tasks for n in (t.stores or {})])
+            b = _block(u, block_of)
+            ready = futures[b].result if b in futures else None
+            for t, r in zip(u.written, _after(fn, u, ground_ready=ready), strict=True):
+                on_result(t, r)
+            report_grounds(done_only=True)
+        report_grounds(done_only=False)
+
+
+def _decode_pool(stores: list[StoreTask]):
+    """Helper processes decoding the LAZ files of the stores to write (:class:`~aerialmap.io.pointcloud.
+    DecodePool`: two, one per store thread), or None when there is nothing for them."""
+    from ..io.pointcloud import POOL_MAX_POINTS, DecodePool
+
+    todo = [st for st in stores if 0 < st.tile.count <= POOL_MAX_POINTS
+            and str(st.tile.path).lower().endswith(".laz") and store_status(Path(st.folder), st.key) is None]
+    if not todo:
+        return None
+    pool = DecodePool(min(2, len(todo)))
+    return pool if pool.size else None
+
+
+def _reads(unit: UnitTask) -> list[str]:
+    """The point stores a unit reads (its tiles' and their neighbours')."""
+    return sorted({n for t in unit.tasks for n in (t.stores or {})})
 
 
 def _mosaic_order(units: list[UnitTask]) -> Callable[[UnitTask], tuple]:

@@ -42,16 +42,21 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def _source_meta(path: Path) -> dict:
+def _source_meta(path: Path, full: bool = True) -> dict:
+    """A tile raster's grid, dtype, band count and nodata; with ``full`` also its CRS (as WKT, in the grid),
+    tags, colour map and band descriptions, which the VRT takes from its first source only (exporting each
+    source's CRS as WKT cost a third of a 120-tile VRT's time)."""
     with rasterio.open(path) as src:
-        try:
-            cmap = src.colormap(1)
-        except ValueError:
-            cmap = None
-        return {"grid": Grid.from_transform(src.transform, (src.height, src.width),
-                                            src.crs.to_wkt() if src.crs else None),
-                "dtype": src.dtypes[0], "count": src.count, "nodata": src.nodata, "tags": src.tags(),
-                "colormap": cmap, "descriptions": list(src.descriptions)}
+        meta = {"grid": Grid.from_transform(src.transform, (src.height, src.width),
+                                            src.crs.to_wkt() if full and src.crs else None),
+                "dtype": src.dtypes[0], "count": src.count, "nodata": src.nodata}
+        if full:
+            try:
+                cmap = src.colormap(1)
+            except ValueError:
+                cmap = None
+            meta.update(tags=src.tags(), colormap=cmap, descriptions=list(src.descriptions))
+        return meta
 
 
 def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
@@ -71,7 +76,7 @@ def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
     if not sources:
         raise InputError("no tile rasters to mosaic; every tile failed (see the run report)")
     out = Path(out_vrt)
-    metas = [_source_meta(Path(s)) for s in sources]
+    metas = [_source_meta(Path(s), full=i == 0) for i, s in enumerate(sources)]
     first = metas[0]
     for s, m in zip(sources, metas, strict=True):
         if m["dtype"] != first["dtype"] or m["count"] != first["count"]:
@@ -98,6 +103,12 @@ def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
         lines += [f"    <MDI key={quoteattr(k)}>{escape(v)}</MDI>" for k, v in tags.items()]
         lines.append("  </Metadata>")
     rel_base = out.resolve().parent
+    # each source's path and place once (not once per band: 17 bands of 120 tiles resolved 2040 paths)
+    placed = []
+    for s, m in zip(sources, metas, strict=True):
+        g = m["grid"]
+        rs, cs = g.window_in(union)
+        placed.append((escape(os.path.relpath(Path(s).resolve(), rel_base)), g, rs, cs, m["nodata"]))
     for band in range(1, first["count"] + 1):
         lines.append(f'  <VRTRasterBand dataType="{dtype}" band="{band}">')
         if first["nodata"] is not None:
@@ -113,18 +124,15 @@ def build_vrt(sources: list[str | Path], out_vrt: str | Path) -> Path:
                 r, g, b, a = cmap.get(i, (0, 0, 0, 0))
                 lines.append(f'      <Entry c1="{r}" c2="{g}" c3="{b}" c4="{a}"/>')
             lines.append("    </ColorTable>")
-        for s, m in zip(sources, metas, strict=True):
-            g = m["grid"]
-            rs, cs = g.window_in(union)
-            rel = os.path.relpath(Path(s).resolve(), rel_base)
+        for rel, g, rs, cs, nodata in placed:
             lines.append("    <ComplexSource>")
-            lines.append(f'      <SourceFilename relativeToVRT="1">{escape(rel)}</SourceFilename>')
+            lines.append(f'      <SourceFilename relativeToVRT="1">{rel}</SourceFilename>')
             lines.append(f"      <SourceBand>{band}</SourceBand>")
             lines.append(f'      <SrcRect xOff="0" yOff="0" xSize="{g.cols}" ySize="{g.rows}"/>')
             lines.append(f'      <DstRect xOff="{cs.start}" yOff="{rs.start}" xSize="{g.cols}" '
                          f'ySize="{g.rows}"/>')
-            if m["nodata"] is not None:
-                lines.append(f"      <NODATA>{_fmt(m['nodata'])}</NODATA>")
+            if nodata is not None:
+                lines.append(f"      <NODATA>{_fmt(nodata)}</NODATA>")
             lines.append("    </ComplexSource>")
         lines.append("  </VRTRasterBand>")
     lines.append("</VRTDataset>")

@@ -55,6 +55,8 @@ class TileRecord:
     attempts: int = 1
     peak_rss: int = 0  # bytes: the worker process's peak resident memory when the tile was done
     unit: str = ""  # the unit of work that computed the tile with its neighbours (small tiles), if any
+    started: float = 0.0  # epoch seconds: when its unit started and ended (a run's timeline, with the blocks')
+    ended: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -61,6 +61,11 @@ __all__ = ["GROUND_BLOCK_POINTS", "MIN_UNITS", "MOSAIC_FORMAT", "SCHEDULER_ENV",
            "check_output_dir", "classify_tiles_tool", "default_scheduler", "make_tasks", "run_job", "run_tiles"]
 
 
+# the in-process scheduler takes one ground block rather than two when two would filter more than this times
+# the points (one block then runs beside its units' reading and PCA only); 1 km tiles of the bench strip: 1.15
+SYNC_MAX_HALO_SHARE = 1.3
+
+
 def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progress: JobProgress, *,
               force: bool, scheduler: str, workers: int | None, memory_limit: str | None,
               tile_function: TileFunction | None, unit_points: int = 0,
@@ -110,15 +115,18 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
             groups = [g for g in unit_groups(tasks, unit_points=unit_points)
                       if any(t.tile.name in pending for t in g)]
         members = [t for g in groups for t in g]
-        planned, stores, grounds, block_of = plan_ground_pass(members, index, store_root, parallel=parallel,
-                                                             groups=groups)
+        # sync: two blocks unless their halos overlap so much that one block filters far fewer points (the
+        # compact LiDAR HD copies: 7.79 M points in two blocks for 5.28 M; docs/batch.md, fourth round)
+        planned, stores, grounds, block_of = plan_ground_pass(
+            members, index, store_root, parallel=parallel, groups=groups,
+            max_halo_share=SYNC_MAX_HALO_SHARE if scheduler == "sync" else None)
         by_name = {t.tile.name: t for t in planned}
         units = make_units([[by_name[t.tile.name] for t in g] for g in groups], pending)
         report.workers = execute(units, scheduler=scheduler, workers=workers, memory_limit=memory_limit,
                                  tile_function=tile_function, on_result=on_result, stores=stores,
                                  grounds=grounds, block_of=block_of, on_ground=lambda d: report.blocks.append(
                                      {k: d.get(k) for k in ("name", "ok", "points", "seconds", "peak_rss",
-                                                            "error")}))
+                                                            "error", "started", "ended")}))
         remove_later(store_root)  # the stores and blocks are not outputs
     else:
         report.workers = 0

@@ -391,21 +391,28 @@ def _bucket_indices(x: np.ndarray, y: np.ndarray, cell_size: float) -> tuple[np.
     return np.floor_divide(r, BUCKET_CELLS), np.floor_divide(c, BUCKET_CELLS)
 
 
-def write_store(tile: Tile, folder: Path, *, crs: str | None, cell_size: float, key: str) -> dict:
+def write_store(tile: Tile, folder: Path, *, crs: str | None, cell_size: float, key: str,
+                pool=None) -> dict:
     """Decode ``tile`` once into a point store in ``folder`` (one file, then the sidecar, each atomically).
 
     The file :data:`STORE_FILE` holds the bucket offsets and every field, each array starting on a
     64-byte boundary; the sidecar gives each array's dtype, shape and byte offset (one memory map per store
     serves every field). Returns the sidecar: ``ok`` and ``count``, or ``ok: False`` and the one-line
     ``error`` of an unreadable file (the store then holds no arrays; a halo read reports it as the tile's
-    problem).
+    problem). ``pool``, a :class:`~aerialmap.io.pointcloud.DecodePool`, has one of its helper processes
+    decode the file (the same points, the same errors).
     """
     from ..util import atomic_path, write_json_atomic
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     try:
-        parts = [c for c in iter_points(tile.path, crs=crs) if len(c)]
+        if pool is not None:
+            whole = pool.read(tile.path, crs=crs)
+            parts = [whole] if len(whole) else []
+            del whole
+        else:
+            parts = [c for c in iter_points(tile.path, crs=crs) if len(c)]
     except PointCloudError as err:
         doc = {"key": key, "ok": False, "error": str(err).splitlines()[0] if str(err) else "unreadable"}
         write_json_atomic(folder / STORE_SIDECAR, doc)

@@ -20,6 +20,7 @@ import json
 import logging
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -177,7 +178,8 @@ def load_model_cached(path: str, digest: str) -> CellModel:
 
 
 def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellModel, *,
-                     timings: Timings | None = None, geometry: bool = True, dtm: np.ndarray | None = None
+                     timings: Timings | None = None, geometry: bool = True,
+                     dtm: np.ndarray | Callable[[], np.ndarray] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, TerrainLayer | None]:
     """Classify on ``work`` (the tile padded by the halo, clipped to the survey) and crop to ``out_grid``.
 
@@ -185,7 +187,8 @@ def classify_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, model: CellM
     raster edges a whole-survey run sees (the ground filter fills the empty cells of its raster, so a grid
     padded past the data would change the ground near the survey edge).
     ``dtm``: the ground on ``work`` from the survey's ground pass (else the ground model runs here, and
-    ``work`` must then hold its halo).
+    ``work`` must then hold its halo), or a callable returning it (called once the points are sorted,
+    beside the PCA kernel: :func:`~aerialmap.pipeline.classify_cloud_strips`).
     Returns ``(classes, probabilities, dtm, geometry layer or None)`` on ``out_grid``; the cloud's arrays
     are released on the way.
     """
@@ -270,28 +273,37 @@ class UnitTask:
         return sum(t.tile.count for t in self.tasks)  # for the scheduling order
 
 
-def process_tile(task: TileTask) -> dict:
+def process_tile(task: TileTask, ground_ready: Callable[[], object] | None = None) -> dict:
     """Process one tile; returns its :class:`TileRecord` as a dict (status ``ok`` or ``error``)."""
-    return process_unit(UnitTask.of(task))[0]
+    return process_unit(UnitTask.of(task), ground_ready)[0]
 
 
-def process_unit(unit: UnitTask) -> list[dict]:
+def process_unit(unit: UnitTask, ground_ready: Callable[[], object] | None = None) -> list[dict]:
     """Process the tiles of a unit; returns the :class:`TileRecord` dicts of ``unit.written`` (status
     ``ok`` or ``error``: a failure of the shared read or classification fails every tile of the unit, a
-    failure while writing one tile only that tile)."""
+    failure while writing one tile only that tile).
+
+    ``ground_ready``: when the unit's ground block may still be running, a callable that returns once it
+    is done (the in-process scheduler's future): the unit then reads its points, sorts them and runs the
+    PCA kernel meanwhile, and takes its DTM from the block's raster in the classification's ground thread
+    (:func:`~aerialmap.pipeline.classify_cloud_strips` with a callable ``dtm``). The outputs are the same:
+    only the moment the block's raster is read changes."""
     t_start = time.perf_counter()
+    started = time.time()
     _worker_setup()
     recs = [TileRecord(name=t.tile.name, path=str(t.tile.path), status="ok", points=t.tile.count,
                        unit=unit.name) for t in unit.tasks]
     try:
-        _run_unit(unit, recs)
+        _run_unit(unit, recs, ground_ready)
     except Exception as err:  # noqa: BLE001 - a failing tile must never stop the batch
         _fail(recs, err, unit.name or unit.tasks[0].tile.name)
     seconds = time.perf_counter() - t_start
+    ended = time.time()
     n = max(1, sum(r.cells for r in recs))
     for r in recs:  # the unit's time shared by cells
         r.seconds = round(seconds * (r.cells / n if r.cells else 1.0 / len(recs)), 3)
         r.peak_rss = peak_rss()
+        r.started, r.ended = round(started, 3), round(ended, 3)
     return [r.to_dict() for t, r in zip(unit.tasks, recs, strict=True) if t.tile.name not in unit.skip]
 
 
@@ -307,7 +319,7 @@ def _fail(recs: list[TileRecord], err: BaseException, what: str) -> None:
             r.status, r.error = "error", msg
 
 
-def _run_unit(unit: UnitTask, recs: list[TileRecord]) -> None:
+def _run_unit(unit: UnitTask, recs: list[TileRecord], ground_ready: Callable[[], object] | None) -> None:
     timings = Timings()
     t0 = time.perf_counter()
     first = unit.tasks[0]
@@ -330,13 +342,21 @@ def _run_unit(unit: UnitTask, recs: list[TileRecord]) -> None:
         rest = [(t, r) for t, r in zip(unit.tasks, recs, strict=True)
                 if t.tile.name not in own and t.tile.name not in unit.skip]
         for t, r in rest:
-            done = process_tile(t)
+            done = process_tile(t, ground_ready)
             r.__dict__.update(TileRecord.from_dict({**done, "unit": r.unit}).__dict__)
         return
     dtm = None
+    ground_problems: dict[str, str] = {}
     if unit.ground is not None:
-        dtm, ground_problems = tile_dtm(unit.ground, work)
-        problems = {**ground_problems, **problems}
+        def take_dtm() -> np.ndarray:  # with ground_ready: in the classification's ground thread
+            if ground_ready is not None:
+                ground_ready()
+            raster, found = tile_dtm(unit.ground, work)
+            ground_problems.update(found)
+            return raster
+
+        # the block done: its raster now, as before; else once the points are sorted
+        dtm = take_dtm() if ground_ready is None else take_dtm
     t0 = timings.add("read", t0)
     cost_grids = [Grid.from_dict(t.tile_grid).pad(t.cost_pad).clip(survey) for t in unit.tasks]
     out_grid = cost_grids[0]
@@ -345,6 +365,8 @@ def _run_unit(unit: UnitTask, recs: list[TileRecord]) -> None:
     halo_points = len(cloud)
     geometry = any(t.geometry or t.vehicle is not None for t in unit.tasks)
     if first.classes_from_file is not None:
+        if callable(dtm):
+            dtm = dtm()
         classes, probs, dtm, layer, names, colors = _classes_from_file_on_grid(cloud, out_grid, work,
                                                                                first.classes_from_file, timings,
                                                                                dtm)
@@ -354,6 +376,7 @@ def _run_unit(unit: UnitTask, recs: list[TileRecord]) -> None:
                                                       geometry=geometry, dtm=dtm)
         names, colors = model.class_names, model.class_colors
     del cloud
+    problems = {**ground_problems, **problems}
     shared = dict(timings.stages)
     cells = sum(Grid.from_dict(t.tile_grid).size for t in unit.tasks)
     # the tiles' rasters are written two at a time (GDAL compresses without the GIL)
@@ -443,14 +466,16 @@ class StoreTask:
     cell_size: float
 
 
-def run_store(task: StoreTask) -> dict:
+def run_store(task: StoreTask, pool=None) -> dict:
     """Write a tile's point store unless a complete one holds the key; returns its sidecar (never raises
-    for a bad file: the sidecar then holds the error)."""
+    for a bad file: the sidecar then holds the error). ``pool``: a
+    :class:`~aerialmap.io.pointcloud.DecodePool` decoding the file in a helper process."""
     _worker_setup()
     done = store_status(Path(task.folder), task.key)
     if done is not None:
         return done
-    return write_store(task.tile, Path(task.folder), crs=task.crs, cell_size=task.cell_size, key=task.key)
+    return write_store(task.tile, Path(task.folder), crs=task.crs, cell_size=task.cell_size, key=task.key,
+                       pool=pool)
 
 
 @dataclass(frozen=True)
@@ -496,6 +521,7 @@ def run_ground(task: GroundTask) -> dict:
     data (the sidecar then holds the error, which the block's tiles report)."""
     _worker_setup()
     t0 = time.perf_counter()
+    started = time.time()
     side = Path(task.out).with_suffix(".json")
     try:
         doc = _ground_block(task)
@@ -503,6 +529,7 @@ def run_ground(task: GroundTask) -> dict:
         doc = {"ok": False, "error": f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
                "problems": {}}
     doc["seconds"] = round(time.perf_counter() - t0, 3)
+    doc["started"], doc["ended"] = round(started, 3), round(time.time(), 3)
     doc["peak_rss"] = peak_rss()
     doc["name"] = task.name
     write_json_atomic(side, doc)

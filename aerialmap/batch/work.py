@@ -162,7 +162,8 @@ def make_tasks(index: TileIndex, model_path: Path | None, out_root: Path, *, til
 
 
 def plan_ground_pass(todo: list[TileTask], index: TileIndex, work_root: Path, *, parallel: int = 1,
-                     block_points: int = GROUND_BLOCK_POINTS, groups: list[list[TileTask]] | None = None
+                     block_points: int = GROUND_BLOCK_POINTS, groups: list[list[TileTask]] | None = None,
+                     max_halo_share: float | None = None
                      ) -> tuple[list[TileTask], list[StoreTask], list[GroundTask], dict[str, str]]:
     """The point stores and ground blocks the pending tiles need.
 
@@ -172,6 +173,9 @@ def plan_ground_pass(todo: list[TileTask], index: TileIndex, work_root: Path, *,
     take. Returns ``(tasks with their block's file, store tasks, ground tasks, tile name -> block name)``;
     stores already complete are not redone. ``groups``: the units of tiles (:func:`unit_groups`) that
     ``todo`` is made of; a block then holds whole units (a unit takes its DTM from one block).
+    ``max_halo_share``: when the ``parallel`` blocks would filter more than this times the points of one
+    block over all (their halos overlapping on a compact survey), one block is taken instead (it must fit
+    ``block_points``).
     """
     from ..features.ground import GroundConfig, required_halo_m
 
@@ -193,13 +197,19 @@ def plan_ground_pass(todo: list[TileTask], index: TileIndex, work_root: Path, *,
     config = GroundConfig.model_validate(two[0].ground["config"])
     gpad = int(math.ceil((required_halo_m(config) + 2 * config.cell_size_m + 1.0) / cell - 1e-9))
     if groups is None:
-        blocks = _ground_blocks(two, index, survey, gpad, parallel, block_points)
+        items = two
     else:  # whole units: each seen by _ground_blocks as one tile over the union of its footprints
         items = [_Unit(_Box((min(t.tile.footprint[0] for t in g), min(t.tile.footprint[1] for t in g),
                              max(t.tile.footprint[2] for t in g), max(t.tile.footprint[3] for t in g))), tuple(g))
                  for g in groups if g[0].ground is not None]
-        blocks = [[t for u in b for t in u.members]
-                  for b in _ground_blocks(items, index, survey, gpad, parallel, block_points)]
+    split = _ground_blocks(items, index, survey, gpad, parallel, block_points)
+    if max_halo_share is not None and len(split) > 1:
+        halo_m = gpad * survey.cell_size
+        one = _ground_blocks(items, index, survey, gpad, 1, block_points)
+        many, whole = _block_points(split, index, halo_m), _block_points(one, index, halo_m)
+        if len(one) == 1 and sum(many) > max_halo_share * sum(whole):
+            split = one
+    blocks = split if groups is None else [[t for u in b for t in u.members] for b in split]
     grounds, block_of, out = [], {}, []
     for b, members in enumerate(blocks):
         union = keep = None
@@ -252,6 +262,18 @@ def _points_in(bbox, tiles) -> int:
     return int(n)
 
 
+def _block_points(blocks: list[list], index: TileIndex, halo_m: float) -> list[int]:
+    """Points of each block of tiles (or units) with the ground halo, estimated from the tiles' counts."""
+    sizes = []
+    for members in blocks:
+        fx0 = min(t.tile.footprint[0] for t in members) - halo_m
+        fy0 = min(t.tile.footprint[1] for t in members) - halo_m
+        fx1 = max(t.tile.footprint[2] for t in members) + halo_m
+        fy1 = max(t.tile.footprint[3] for t in members) + halo_m
+        sizes.append(_points_in((fx0, fy0, fx1, fy1), index.tiles))
+    return sizes
+
+
 def _ground_blocks(tasks: list[TileTask], index: TileIndex, survey: Grid, gpad: int, parallel: int,
                    block_points: int) -> list[list[TileTask]]:
     """Pending tiles grouped into blocks of ``mx`` x ``my`` cells over the survey (tiles by the centre of
@@ -278,13 +300,7 @@ def _ground_blocks(tasks: list[TileTask], index: TileIndex, survey: Grid, gpad: 
                 groups.setdefault((int((cx - x0) // bx), int((cy - y0) // by)), []).append(t)
             if len(groups) < want and (mx, my) != (nx, ny):
                 continue
-            sizes = []
-            for members in groups.values():
-                fx0 = min(t.tile.footprint[0] for t in members) - halo_m
-                fy0 = min(t.tile.footprint[1] for t in members) - halo_m
-                fx1 = max(t.tile.footprint[2] for t in members) + halo_m
-                fy1 = max(t.tile.footprint[3] for t in members) + halo_m
-                sizes.append(_points_in((fx0, fy0, fx1, fy1), index.tiles))
+            sizes = _block_points(list(groups.values()), index, halo_m)
             if max(sizes) <= block_points or (mx, my) == (nx, ny):
                 if best is None or sum(sizes) < best[0]:
                     best = (sum(sizes), [groups[k] for k in sorted(groups)])

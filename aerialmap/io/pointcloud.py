@@ -582,6 +582,21 @@ def _lazrs_bits(selection) -> int:
     return int(bits)
 
 
+def _spawn_lazrs_helper(code: str, fd: int, *args: str):
+    """Start ``python -S -c code SITE *args`` with the file descriptor ``fd`` passed on and pipes for stdin
+    and stdout (unbuffered). ``-S``: no site initialisation (the .pth files cost more than the helper's own
+    start); ``SITE`` is where this process found lazrs, which the code puts first on its path."""
+    import os
+    import subprocess
+    import sys
+
+    import lazrs
+
+    site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
+    return subprocess.Popen([sys.executable, "-S", "-c", code, site, *args], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, pass_fds=(fd,), bufsize=0)
+
+
 class _HelperFailed(Exception):
     """The helper process could not decode the file (the file is then read in this process)."""
 
@@ -596,8 +611,6 @@ class _DecodeHelper:
 
     def __init__(self, p: Path, header, classification: bool, chunk_size: int):
         import os
-        import subprocess
-        import sys
 
         if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
             raise _HelperFailed("no shared memory or parallel lazrs here")
@@ -622,14 +635,9 @@ class _DecodeHelper:
             import mmap
 
             self.mem = mmap.mmap(self.fd, nbytes)
-            # -S: no site initialisation (the .pth files cost more than the helper's own start); lazrs is
-            # found where this process found it
-            site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
-            self.proc = subprocess.Popen(
-                [sys.executable, "-S", "-c", _HELPER_CODE, site, str(p), str(offset), str(self.count), str(self.size),
-                 str(self.chunk), str(self.slots), str(_lazrs_bits(_selection(classification))),
-                 str(self.fd), vlr.hex()],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(self.fd,), bufsize=0)
+            self.proc = _spawn_lazrs_helper(
+                _HELPER_CODE, self.fd, str(p), str(offset), str(self.count), str(self.size), str(self.chunk),
+                str(self.slots), str(_lazrs_bits(_selection(classification))), str(self.fd), vlr.hex())
         except BaseException:
             self.close()
             raise
@@ -662,8 +670,6 @@ class _DecodeHelper:
             i += 1
 
     def close(self) -> None:
-        import os
-
         if self.proc is not None:
             for f in (self.proc.stdin, self.proc.stdout):
                 try:
@@ -674,16 +680,24 @@ class _DecodeHelper:
                 self.proc.kill()
             self.proc.wait()
             self.proc = None
-        mem = getattr(self, "mem", None)
-        if mem is not None:
-            try:
-                mem.close()
-            except BufferError:  # a record view still refers to it: freed with the last view
-                pass
-            self.mem = None
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
+        _release_mapping(self)
+
+
+def _release_mapping(owner) -> None:
+    """Close ``owner.mem`` (a shared-memory mapping, if any; one a record view still refers to is freed with
+    the last view) and the file descriptor ``owner.fd`` (if open), and mark both closed."""
+    import os
+
+    mem = getattr(owner, "mem", None)
+    if mem is not None:
+        try:
+            mem.close()
+        except BufferError:
+            pass
+        owner.mem = None
+    if owner.fd >= 0:
+        os.close(owner.fd)
+        owner.fd = -1
 
 
 class PendingRead:
@@ -856,3 +870,209 @@ def write_las(path, cloud: PointCloud, *, point_format: int = 3, scale: float = 
     with atomic_path(p) as tmp:
         las.write(str(tmp), do_compress=p.suffix.lower() == ".laz")
     return p
+
+
+# ---------------------------------------------------------------------------------------------- decode pool
+#: files up to this many points (two LAZ chunks of 50 k) are decoded by a :class:`DecodePool` helper;
+#: larger ones in this process, whose parallel decoder already uses every core on their many chunks (the
+#: 200 m tiles' stores, 420-510 k points each, measured no faster with the helpers: 1.22-1.65 s either way)
+POOL_MAX_POINTS = 100_000
+
+# a pool helper (``python -S -c``; imports lazrs only): serves requests read from stdin, one line each
+# (path in hex, offset, count, record size, selection bits, shared memory size, LAZ VLR in hex), decoding
+# the whole file into the start of the shared memory ``fd``; answers the point count (int64), or -1, the
+# length of the error's text (int64) and the text
+_POOL_CODE = r"""
+import mmap, os, signal, struct, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the pool's owner's: it stops this process
+sys.path.insert(0, sys.argv.pop(1))
+import lazrs
+fd = int(sys.argv[1])
+out = os.fdopen(1, "wb", buffering=0)
+mem, view, cap = None, None, 0
+for line in sys.stdin.buffer:
+    try:
+        path, offset, count, size, sel, size_mem, vlr = line.split()
+        offset, count, size, sel, size_mem = map(int, (offset, count, size, sel, size_mem))
+        if size_mem != cap:  # the owner grew the shared memory
+            if view is not None:
+                view.release()
+                mem.close()
+            mem, cap = mmap.mmap(fd, size_mem), size_mem
+            view = memoryview(mem)
+        with open(bytes.fromhex(path.decode()).decode("utf-8", "surrogateescape"), "rb") as f:
+            f.seek(offset)
+            dec = lazrs.ParLasZipDecompressor(f, bytes.fromhex(vlr.decode()), lazrs.DecompressionSelection(sel))
+            dec.decompress_many(view[:count * size])
+        out.write(struct.pack("<q", count))
+    except Exception as err:
+        text = repr(err).encode()[:2000]
+        out.write(struct.pack("<qq", -1, len(text)) + text)
+"""
+
+
+class _PoolHelper:
+    """One long-lived decoding process of a :class:`DecodePool` and its shared memory."""
+
+    def __init__(self):
+        import mmap
+        import os
+
+        self.fd, self.proc, self.mem, self.cap = -1, None, None, 1 << 20
+        self.fd = os.memfd_create("aerialmap-pool")
+        try:
+            os.ftruncate(self.fd, self.cap)
+            self.mem = mmap.mmap(self.fd, self.cap)
+            self.proc = _spawn_lazrs_helper(_POOL_CODE, self.fd, str(self.fd))
+        except BaseException:
+            self.close()
+            raise
+
+    def decode(self, p: Path, header, selection_bits: int) -> np.ndarray:
+        """The file's records decoded by the helper (a view of the shared memory, valid until the next
+        call); raises :class:`_HelperFailed` when the helper could not decode them."""
+        import mmap
+        import os
+        import struct
+
+        size = header.point_format.dtype().itemsize
+        count = int(header.point_count)
+        need = count * size
+        if need > self.cap:
+            cap = max(need, 2 * self.cap)
+            self.mem.close()
+            os.ftruncate(self.fd, cap)
+            self.mem, self.cap = mmap.mmap(self.fd, cap), cap
+        vlr = header.vlrs[header.vlrs.index("LasZipVlr")].record_data
+        line = (f"{os.fsencode(p).hex()} {int(header.offset_to_point_data)} {count} {size} {selection_bits} "
+                f"{self.cap} {vlr.hex()}\n").encode()
+        try:
+            self.proc.stdin.write(line)
+            head = self.proc.stdout.read(8)
+        except OSError as err:
+            raise _HelperFailed(f"the helper process ended ({err})") from None
+        m = struct.unpack("<q", head)[0] if len(head) == 8 else None
+        if m is None:
+            raise _HelperFailed("the helper process ended")
+        if m != count:
+            text = b""
+            if m == -1:
+                n = self.proc.stdout.read(8)
+                text = self.proc.stdout.read(struct.unpack("<q", n)[0]) if len(n) == 8 else b""
+            raise _HelperFailed(text.decode(errors="replace") or f"{m} points decoded of {count}")
+        return np.frombuffer(self.mem, dtype=np.uint8, count=need).view(header.point_format.dtype())
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def close(self) -> None:
+        if self.proc is not None:
+            for f in (self.proc.stdin, self.proc.stdout):
+                try:
+                    f.close()  # stdin closed: the helper's loop ends
+                except OSError:
+                    pass
+            try:
+                self.proc.wait(timeout=2)
+            except Exception:  # noqa: BLE001 - stuck: stopped
+                self.proc.kill()
+                self.proc.wait()
+            self.proc = None
+        _release_mapping(self)
+
+
+class DecodePool:
+    """A few long-lived helper processes decoding small LAZ files for threads of this process.
+
+    lazrs holds the GIL while it decodes, and a file of one LAZ chunk decodes on one core, so two threads
+    decoding small files in this process run one file at a time; :meth:`read` has a helper decode the file
+    (``python -S``, spawned, not forked: safe beside threads in GDAL) while this process fills, sorts and
+    writes the previous one. Each caller thread takes a free helper (at most ``size`` at once). The cloud is
+    the one :func:`iter_points` gives (concatenated), bit for bit, with its errors: a file the helper cannot
+    decode, a LAS file, one in feet or a large one is read by :func:`iter_points` in this process; a helper
+    that fails to start or dies is not used again. ``AERIALMAP_READ_HELPER=0`` turns the helpers off.
+    """
+
+    def __init__(self, size: int = 2):
+        import os
+        import queue
+
+        self._free: queue.Queue = queue.Queue()
+        self._all: list[_PoolHelper] = []
+        self.helped = 0  # files decoded by a helper
+        if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":
+            return
+        if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
+            return
+        for _ in range(size):
+            try:
+                h = _PoolHelper()
+            except Exception as err:  # noqa: BLE001 - no helper: files are read in this process
+                log.debug("no decode helper: %s", err)
+                break
+            self._all.append(h)
+            self._free.put(h)
+
+    @property
+    def size(self) -> int:
+        """Helpers running (0: every file is read in this process)."""
+        return len(self._all)
+
+    def __enter__(self) -> DecodePool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def read(self, path, *, crs=None) -> PointCloud:
+        """All points of a LAS/LAZ file, as ``PointCloud.concat(list(iter_points(path, crs=crs)))``
+        (an empty file: a cloud of no points); raises what :func:`iter_points` raises."""
+        remote = isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))
+        if self._all and not remote:  # a URL is read (ranged or cached) by iter_points, in this process
+            cloud = self._read_helped(_check_path(path), crs)
+            if cloud is not None:
+                return cloud
+        parts = list(iter_points(path, crs=crs))
+        if not parts:
+            return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=None)
+        return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+
+    def _read_helped(self, p: Path, crs) -> PointCloud | None:
+        """The cloud decoded by a helper, or None to read the file in this process."""
+        from . import copc
+
+        if copc.handles(p):
+            return None
+        try:  # (no warnings.catch_warnings: not thread-safe; the header warns as iter_points' would)
+            with laspy.open(p) as reader:
+                h = reader.header
+            if not h.are_points_compressed or not 0 < int(h.point_count) <= POOL_MAX_POINTS:
+                return None
+            file_crs, f = coordinate_frame(_file_crs(h, p, normalise_crs(crs), warn_replaced=False), p)
+        except Exception:  # noqa: BLE001 - iter_points reads (and reports) it
+            return None
+        if f != (1.0, 1.0, 1.0):
+            return None
+        helper = self._free.get()
+        try:
+            if not helper.alive:
+                return None
+            try:
+                rec = helper.decode(p, h, _lazrs_bits(_selection(True)))
+            except _HelperFailed as err:  # a bad file (iter_points gives its error) or a dead helper
+                log.debug("decode helper failed on %s (%s): reading it here", p, err)
+                return None
+            cloud = _empty_cloud(int(h.point_count), set(h.point_format.dimension_names), file_crs)
+            _fill_from_records(rec, h, cloud, slice(0, len(cloud)))
+            del rec
+            self.helped += 1
+            return cloud
+        finally:
+            self._free.put(helper)
+
+    def close(self) -> None:
+        """Stop the helpers."""
+        for h in self._all:
+            h.close()
+        self._all = []

@@ -1,0 +1,126 @@
+"""DecodePool: long-lived helper processes decode small LAZ files for the batch's point stores; the cloud
+must be the one iter_points gives, bit for bit, its errors the same, and a store written with the pool the
+same bytes as one written without."""
+
+import os
+import signal
+
+import laspy
+import numpy as np
+import pytest
+from conftest import assert_same_cloud
+
+from aerialmap.batch.tiles import STORE_FILE, STORE_SIDECAR, Tile, write_store
+from aerialmap.errors import PointCloudError
+from aerialmap.io import pointcloud
+from aerialmap.io.pointcloud import DecodePool, PointCloud, iter_points
+
+
+def _write(path, fmt=7, n=30_000, seed=0, crs=2154):
+    rng = np.random.default_rng(seed)
+    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2"))
+    las.header.scales = [0.001] * 3
+    las.header.offsets = [700000, 6600000, 0]
+    if crs:
+        las.header.add_crs(__import__("pyproj").CRS.from_epsg(crs))
+    las.x = 700000 + rng.uniform(0, 80, n)
+    las.y = 6600000 + rng.uniform(0, 80, n)
+    las.z = rng.uniform(100, 130, n)
+    las.intensity = rng.integers(0, 60000, n).astype(np.uint16)
+    las.classification = rng.choice([1, 2, 3, 5, 6], n).astype(np.uint8)
+    n_ret = rng.integers(1, (15 if fmt >= 6 else 7) + 1, n).astype(np.uint8)
+    las.number_of_returns = n_ret
+    las.return_number = (rng.integers(0, 2**16, n) % n_ret + 1).astype(np.uint8)
+    if "red" in las.point_format.dimension_names:
+        las.red, las.green, las.blue = rng.integers(0, 65536, (3, n)).astype(np.uint16)
+    if "gps_time" in las.point_format.dimension_names:
+        las.gps_time = rng.uniform(0, 1e6, n)
+    las.write(str(path))
+    return path
+
+
+def _in_process(path, crs=None):
+    parts = list(iter_points(path, crs=crs))
+    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+
+
+@pytest.fixture
+def pool():
+    with DecodePool(2) as p:
+        assert p.size == 2  # memfd and the lazrs wheel are there on Linux
+        yield p
+
+
+def test_pool_read_equals_iter_points(tmp_path, pool):
+    # formats 3 (LAS 1.2), 7 and 8 (layered LAS 1.4); sizes growing, so the shared memory grows; a CRS given
+    for i, (fmt, n) in enumerate([(3, 5_000), (7, 30_000), (8, 90_000), (7, 70_000)]):
+        p = _write(tmp_path / f"f{i}.laz", fmt=fmt, n=n, seed=i)
+        assert_same_cloud(pool.read(p), _in_process(p))
+    assert_same_cloud(pool.read(p, crs="EPSG:2154"), _in_process(p, crs="EPSG:2154"))
+    assert pool.helped == 5
+
+
+def test_pool_errors_are_iter_points_errors(tmp_path, pool):
+    good = _write(tmp_path / "good.laz", n=60_000)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(data[:len(data) // 2])  # points cut short: the helper fails, the error is iter_points'
+    garbage = tmp_path / "garbage.laz"
+    garbage.write_bytes(data[:2000] + bytes(np.random.default_rng(1).integers(0, 256, len(data) - 2000,
+                                                                              dtype=np.uint8)))
+    notlas = tmp_path / "notlas.laz"
+    notlas.write_bytes(b"hello" * 100)
+    for bad in (cut, garbage, notlas):
+        with pytest.raises(PointCloudError) as want:
+            _in_process(bad)
+        with pytest.raises(PointCloudError) as got:
+            pool.read(bad)
+        assert str(got.value) == str(want.value) and "\n" not in str(got.value)
+    assert_same_cloud(pool.read(good), _in_process(good))  # the helpers still serve after a bad file
+    assert pool.helped >= 1
+
+
+def test_dead_helper_falls_back(tmp_path, pool):
+    p = _write(tmp_path / "a.laz")
+    for h in pool._all:
+        os.kill(h.proc.pid, signal.SIGKILL)
+        h.proc.wait()
+    assert_same_cloud(pool.read(p), _in_process(p))
+    assert pool.helped == 0
+
+
+def test_helpers_off_by_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
+    p = _write(tmp_path / "a.laz")
+    with DecodePool(2) as off:
+        assert off.size == 0
+        assert_same_cloud(off.read(p), _in_process(p))
+
+
+def test_large_and_las_files_read_here(tmp_path, pool, monkeypatch):
+    monkeypatch.setattr(pointcloud, "POOL_MAX_POINTS", 10_000)
+    big = _write(tmp_path / "big.laz", n=20_000)
+    las = _write(tmp_path / "plain.las", n=5_000)
+    assert_same_cloud(pool.read(big), _in_process(big))
+    assert_same_cloud(pool.read(las), _in_process(las))
+    assert pool.helped == 0
+
+
+def test_store_with_pool_same_bytes(tmp_path, pool):
+    files = [_write(tmp_path / "t.laz", fmt=8, n=50_000, seed=3), _write(tmp_path / "nocrs.laz", n=9_000, crs=None)]
+    data = files[0].read_bytes()
+    (tmp_path / "cut.laz").write_bytes(data[:len(data) // 3])
+    files.append(tmp_path / "cut.laz")
+    for f in files:
+        box = (700000, 6600000, 700080, 6600080)
+        tile = Tile(name=f.stem, path=f, count=50_000, bounds=box, footprint=box, fingerprint="x")
+        a = write_store(tile, tmp_path / "plain" / f.stem, crs=None, cell_size=0.5, key="k")
+        b = write_store(tile, tmp_path / "pooled" / f.stem, crs=None, cell_size=0.5, key="k", pool=pool)
+        assert a == b
+        for name in (STORE_SIDECAR, STORE_FILE):
+            pa, pb = tmp_path / "plain" / f.stem / name, tmp_path / "pooled" / f.stem / name
+            assert pa.exists() == pb.exists()
+            if pa.exists():
+                assert pa.read_bytes() == pb.read_bytes()
+    assert not b["ok"] and "cut.laz" in b["error"]
+    assert pool.helped == 2
