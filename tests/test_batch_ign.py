@@ -121,7 +121,7 @@ def test_ign_classes_from_file_mosaic_equals_merged_run(ign, tmp_path):
                              geometry=ref.geometry)
     same = float(((np.isinf(cost) == np.isinf(want)) & ((cost == want.astype(np.float32)) | np.isinf(want))).mean())
     assert same >= 0.999, f"only {same:.4%} of cost cells equal the merged run's"
-    assert (tmp_path / "out" / "geometry.tif").is_file() and "model" not in report.outputs
+    assert (tmp_path / "out" / "geometry.vrt").is_file() and "model" not in report.outputs
 
 
 def test_ign_classify_many_tiles_from_their_own_classes(ign, tmp_path):

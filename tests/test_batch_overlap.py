@@ -39,16 +39,24 @@ def plan(paths, model, out: Path, max_halo_share: float | None = None):
     return units, stores, grounds, block_of
 
 
-def test_unit_started_before_its_ground_block_writes_the_same_bytes(data):
+@pytest.fixture(scope="module")
+def after(data):
+    """The reference: every block's ground done before its units start (ground_ready None); each test
+    that compares with it gets it whichever worker runs the test."""
     d, paths, model = data
-    # after: every block's ground done before its units start (ground_ready None)
     units, stores, grounds, block_of = plan(paths, model, d / "after")
     assert len(grounds) == 2 and len(units) >= 2 and all(len(u.tasks) >= 1 for u in units)
     for st in stores:
         assert run_store(st)["ok"]
     for g in grounds:
         assert run_ground(g)["ok"]
-    recs_after = [r for u in units for r in process_unit(u)]
+    recs = [r for u in units for r in process_unit(u)]
+    return tree_bytes(d / "after" / "tiles"), recs
+
+
+def test_unit_started_before_its_ground_block_writes_the_same_bytes(data, after):
+    d, paths, model = data
+    a, recs_after = after
     # during: the ground block computed only when the unit asks for it, i.e. after its points were read,
     # sorted and their PCA computed (the block's raster does not exist before)
     units, stores, grounds, block_of = plan(paths, model, d / "during")
@@ -67,7 +75,7 @@ def test_unit_started_before_its_ground_block_writes_the_same_bytes(data):
     recs_during = [r for u in units for r in process_unit(u, ready(by_block[block_of[u.tasks[0].tile.name]]))]
     assert [a for a in asked if not a[1]] and {a[0] for a in asked} == set(by_block)
     assert [r["status"] for r in recs_during] == ["ok"] * len(recs_during) == [r["status"] for r in recs_after]
-    a, b = tree_bytes(d / "after" / "tiles"), tree_bytes(d / "during" / "tiles")
+    b = tree_bytes(d / "during" / "tiles")
     assert a.keys() == b.keys() and len(a) == 4 * len(paths)  # classes, probabilities, DTM, geometry
     assert a == b
     for ra, rb in zip(recs_after, recs_during, strict=True):
@@ -75,7 +83,7 @@ def test_unit_started_before_its_ground_block_writes_the_same_bytes(data):
             (rb["name"], rb["cells"], rb["halo_points"], rb["unclassified_cells"])
 
 
-def test_sync_scheduler_overlaps_and_reports_every_block(data):
+def test_sync_scheduler_overlaps_and_reports_every_block(data, after):
     d, paths, model = data
     units, stores, grounds, block_of = plan(paths, model, d / "sync")
     results, blocks = {}, []
@@ -84,7 +92,7 @@ def test_sync_scheduler_overlaps_and_reports_every_block(data):
     assert sorted(results) == sorted(t.tile.name for u in units for t in u.tasks)
     assert all(r["status"] == "ok" for r in results.values())
     assert [b["name"] for b in blocks] == [g.name for g in grounds] and all(b["ok"] for b in blocks)
-    assert tree_bytes(d / "sync" / "tiles") == tree_bytes(d / "after" / "tiles")
+    assert tree_bytes(d / "sync" / "tiles") == after[0]
 
 
 def test_a_failed_ground_block_fails_its_units_with_the_reason(data):
@@ -103,7 +111,7 @@ def test_a_failed_ground_block_fails_its_units_with_the_reason(data):
     assert not any((d / "failed" / "tiles" / r["name"] / "tile.json").exists() for r in recs)
 
 
-def test_one_ground_block_when_two_would_filter_much_more_writes_the_same_bytes(data):
+def test_one_ground_block_when_two_would_filter_much_more_writes_the_same_bytes(data, after):
     d, paths, model = data
     # the 120 m survey's two blocks each take a 48 m ground halo: together 1.7 x the points of one block
     two = plan(paths, model, d / "share", max_halo_share=10.0)[2]
@@ -113,7 +121,7 @@ def test_one_ground_block_when_two_would_filter_much_more_writes_the_same_bytes(
     results = {}
     _execute_sync(units, None, lambda t, r: results.__setitem__(t.tile.name, r), stores, grounds, block_of, None)
     assert all(r["status"] == "ok" for r in results.values()) and len(results) == len(paths)
-    assert tree_bytes(d / "one" / "tiles") == tree_bytes(d / "after" / "tiles")
+    assert tree_bytes(d / "one" / "tiles") == after[0]
 
 
 def test_stores_decoded_by_helper_processes_write_the_same_bytes_and_errors(data, tmp_path, monkeypatch):

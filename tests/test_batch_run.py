@@ -24,7 +24,7 @@ from test_batch_common import (
 )
 
 from aerialmap.batch.config import load_job
-from aerialmap.batch.mosaic import PER_TILE_TAGS, EarlyMosaic, vrt_to_tiff
+from aerialmap.batch.mosaic import PER_TILE_TAGS
 from aerialmap.batch.runner import make_tasks, run_job
 from aerialmap.batch.tiles import build_index, footprint_grid, read_halo, work_grid
 from aerialmap.cli import main
@@ -164,33 +164,50 @@ def test_a_job_without_vehicle_writes_the_products_of_classify_and_no_cost(data,
         np.testing.assert_array_equal(a[0], b[0])
 
 
-def test_early_geometry_mosaic_is_the_mosaic_made_after_the_tiles(data, reference_run, tmp_path):
-    d, paths, model, vehicle = data
+def test_geometry_mosaic_is_a_vrt_over_the_tiles_that_costmap_takes(data, merged, reference_run, tmp_path):
+    """The geometry mosaic is the VRT alone (no GeoTIFF copy of 17 float bands): it reads as the merged
+    run's geometry layer, and ``costmap`` on the class mosaic takes it as its geometry sibling, giving the
+    run's cost mosaic; a copy left by an older format is removed when the mosaics are rebuilt."""
+    from aerialmap.features.terrain import terrain_from_points
+    from aerialmap.io.raster import read_geometry_raster
+    from aerialmap.jobs.classify import read_geometry
+    from aerialmap.jobs.costmap import sibling_inputs
+
+    d, paths, model_path, vehicle = data
+    cloud, model, grid, classes, probs, cube = merged
+    cfg, report = reference_run
     out = d / "out"
-    late = vrt_to_tiff(out / "geometry.vrt", tmp_path / "late.tif")
-    assert (out / "geometry.tif").read_bytes() == late.read_bytes()
-    tasks = make_tasks(build_index(paths), model, out, tile_dir=lambda n: out / "tiles" / n,
-                       vehicle=load_vehicle(vehicle), geometry=True)
-    names = [t.tile.name for t in tasks]
-    early = EarlyMosaic("geometry", tasks, tmp_path)
-    for n in reversed(names):  # tiles done in another order: the same file, byte for byte
-        early.tile_done(n, True)
-    got = early.result(names)
-    assert got is not None and got.read_bytes() == late.read_bytes()
-    # a tile failed: nothing is taken, nothing is left
-    (tmp_path / "x").mkdir()
-    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
-    early.tile_done(names[0], True)
-    early.tile_done(names[-1], False)
-    assert early.result(names) is None and list((tmp_path / "x").iterdir()) == []
-    # the run ended before every tile was done, or the mosaic holds other tiles: nothing taken
-    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
-    early.tile_done(names[0], True)
-    assert early.result(names) is None and list((tmp_path / "x").iterdir()) == []
-    early = EarlyMosaic("geometry", tasks, tmp_path / "x")
-    for n in names:
-        early.tile_done(n, True)
-    assert early.result(names[:-1]) is None and list((tmp_path / "x").iterdir()) == []
+    assert (out / "geometry.vrt").is_file() and not (out / "geometry.tif").exists()
+    assert report.outputs["geometry_vrt"] == str(out / "geometry.vrt") and "geometry_mosaic" not in report.outputs
+    bands, ggrid, names, _edges, tags = read_geometry_raster(out / "geometry.vrt")
+    layer = terrain_from_points(cloud.x, cloud.y, cloud.z, cube.dtm, grid, return_number=cloud.return_number,
+                                number_of_returns=cloud.number_of_returns)
+    assert ggrid.with_crs(None) == grid.with_crs(None) and names == list(layer.names)
+    np.testing.assert_allclose(bands, layer.bands, rtol=0, atol=1e-4)
+    assert sibling_inputs(out / "classes.tif")["geometry"] == out / "geometry.vrt"
+    assert main(["costmap", str(out / "classes.tif"), "--vehicle", str(vehicle), "--out",
+                 str(tmp_path / "cost.tif"), "--no-preview"]) == 0
+    assert main(["costmap", str(out / "classes.tif"), "--vehicle", str(vehicle), "--out",
+                 str(tmp_path / "flat.tif"), "--no-preview", "--no-geometry"]) == 0
+    got, flat = read_cost_raster(tmp_path / "cost.tif")[0], read_cost_raster(tmp_path / "flat.tif")[0]
+    mosaic_classes, _, cnames, _ = read_class_raster(out / "classes.tif")
+    dtm = read_raster(out / "dtm.tif")[0]
+    want = cost_from_classes(mosaic_classes, cnames, load_vehicle(vehicle),
+                             cell_size=grid.cell_size, dtm=dtm, geometry=read_geometry(out / "geometry.vrt"))
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+    np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-6)
+    assert (np.isinf(got) != np.isinf(flat)).any()  # the geometry layer was used: it blocks more cells
+    # an output folder of the format before: its geometry.tif goes when the mosaics are made again
+    copy = tmp_path / "older"
+    shutil.copytree(out, copy)
+    (copy / "geometry.tif").write_bytes(b"stale")
+    side = json.loads((copy / ".mosaic.json").read_text())
+    (copy / ".mosaic.json").write_text(json.dumps({k: {**v, "format": v["format"] - 1} for k, v in side.items()}))
+    again = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=copy, model=model_path, vehicle=vehicle,
+                     extra={"output": {"dtm": True, "write_las": True}})
+    rerun = run_job(load_job(again), scheduler="sync")
+    assert rerun.ok
+    assert not (copy / "geometry.tif").exists() and (copy / "geometry.vrt").is_file()
 
 
 def _tile_folder(tmp_path, paths) -> Path:
@@ -270,8 +287,8 @@ def test_classify_command_on_many_tiles(data, merged, tmp_path, monkeypatch, cap
     assert main(["classify", *map(str, paths), "--model", str(model), "--out", str(out), "--probabilities",
                  "-q"]) == 0
     printed = capsys.readouterr().out
-    assert single <= {p.name for p in out.iterdir()}
-    for name in ("dtm.tif", "probabilities.tif", "geometry.tif", "classes.png"):
+    assert single - {"geometry.tif"} | {"geometry.vrt"} <= {p.name for p in out.iterdir()}
+    for name in ("dtm.tif", "probabilities.tif", "geometry.vrt", "classes.png"):
         assert f"wrote {out / name}" in printed
     for p in paths:
         assert {"classes.tif", "dtm.tif", "probabilities.tif", "geometry.tif"} <= {

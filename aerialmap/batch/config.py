@@ -86,7 +86,7 @@ class OutputSpec(StrictModel):
         Also write per-tile ground elevation rasters (and their mosaic).
     geometry : bool
         Also write per-tile geometry rasters (``geometry.tif``: obstacles, steps, slope, roofs) and their
-        mosaic; the cost rasters use the geometry layer either way.
+        mosaic (``geometry.vrt``); the cost rasters use the geometry layer either way.
     write_las : bool
         Write every tile back as LAZ (``las/<tile>.laz``) with classification from its cell's class.
     las_keep_codes : list of int

@@ -211,17 +211,17 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     """In this process: the point stores two at a time (a small file decodes on one core), in the order
     the first ground block, then the units in their run order, need them; each ground block in a thread,
     one after the other, as soon as its stores are written (beside the decoding of the others); the units
-    one at a time, block after block, each block's in mosaic order, each as soon as the stores it reads
+    one at a time, block after block, each block's in spatial order, each as soon as the stores it reads
     are written: it reads, sorts and runs its PCA kernel while its block's ground may still run, and waits
     for the block's raster only then (the ground filter is mostly serial, the tiles' kernels use every
     core: as ``classify`` runs its ground model beside the PCA kernel). The next block's ground runs
     beside the units of the blocks done."""
     from concurrent.futures import ThreadPoolExecutor
 
-    units = sorted(units, key=_mosaic_order(units))
+    units = sorted(units, key=_spatial_order(units))
     order = [g.name for g in grounds]
     run_order = sorted(units, key=lambda u: order.index(_block(u, block_of)) if _block(u, block_of) in order
-                       else len(order))  # stable: each block's units stay in mosaic order
+                       else len(order))  # stable: each block's units stay in spatial order
     rank = {}
     for i, g in enumerate(grounds):  # the stores in the order the ground blocks need them
         for n in g.stores:
@@ -304,12 +304,11 @@ def _reads(unit: UnitTask) -> list[str]:
     return sorted({n for t in unit.tasks for n in (t.stores or {})})
 
 
-def _mosaic_order(units: list[UnitTask]) -> Callable[[UnitTask], tuple]:
-    """Sort key of units in the order the geometry mosaic is composed while they run
-    (:class:`~aerialmap.batch.mosaic.EarlyMosaic`: chunks of :data:`~aerialmap.batch.mosaic.CHUNK` cells,
-    row-major from the north-west): by the chunk row of a unit's north edge, then west to east. Largest
-    first (the parallel schedulers' order) left the chunks waiting for the last units, so the serial
-    run composed most of the mosaic after its last tile. Outputs never depend on this order."""
+def _spatial_order(units: list[UnitTask]) -> Callable[[UnitTask], tuple]:
+    """Sort key of units from the north-west, row-major: by the band of :data:`~aerialmap.batch.mosaic.
+    CHUNK` cells holding a unit's north edge, then west to east (neighbours run one after the other, so
+    the point stores a unit shares with the one before are still in the page cache). Outputs never depend
+    on this order."""
     from ..grid import Grid
     from .mosaic import CHUNK
 

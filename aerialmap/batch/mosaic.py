@@ -1,4 +1,5 @@
-"""Mosaics of per-tile rasters: a GDAL VRT over the tiles and one cloud-optimised GeoTIFF made from it.
+"""Mosaics of per-tile rasters: a GDAL VRT over the tiles and one cloud-optimised GeoTIFF made from it (the
+geometry layer: the VRT only, :data:`VRT_ONLY`).
 
 Every tile raster of a job is on the same global lattice (:mod:`aerialmap.grid`), so the VRT is a plain
 placement of each tile at its offset; tiles that share a boundary cell hold the same value there (each was
@@ -22,7 +23,7 @@ import rasterio.shutil
 
 from ..errors import InputError
 from ..grid import Grid
-from ..io.raster import cog_options, tiff_options
+from ..io.raster import cog_options
 from ..util import atomic_path, write_json_atomic, write_text_atomic
 from .report import TileRecord
 
@@ -263,175 +264,19 @@ def vrt_to_cog(vrt: str | Path, out_tif: str | Path, *, resampling: str = "neare
     return out
 
 
-def vrt_to_tiff(vrt: str | Path, out_tif: str | Path) -> Path:
-    """A tiled, compressed GeoTIFF without overviews from a VRT mosaic, chunk by chunk, atomically: the
-    format ``aerialmap classify`` writes the geometry layer in (an analysis layer, not a picture)."""
-    out = Path(out_tif)
-    with rasterio.open(vrt) as src, atomic_path(out) as tmp:
-        profile = _profile(src, **tiff_options("float32"))
-        with rasterio.open(tmp, "w", driver="GTiff", interleave="band", **profile) as dst:
-            _copy_strips(src, dst)
-            _copy_style(src, dst)
-    return out
-
-
 def mosaic(sources: list[str | Path], out_dir: str | Path, name: str, *, resampling: str = "nearest",
-           cog: bool = True) -> tuple[Path, Path]:
-    """``<out_dir>/<name>.vrt`` and ``<out_dir>/<name>.tif`` over the per-tile rasters: a COG, or with
-    ``cog=False`` a tiled GeoTIFF without overviews (the geometry layer)."""
+           cog: bool = True) -> tuple[Path, Path | None]:
+    """``<out_dir>/<name>.vrt`` over the per-tile rasters and, with ``cog``, ``<out_dir>/<name>.tif``, a COG
+    made from it (``cog=False``: the VRT only, and no TIFF: an older one is removed)."""
     out = Path(out_dir)
     vrt = build_vrt(sources, out / f"{name}.vrt")
+    tif = None
     if cog:
         tif = vrt_to_cog(vrt, out / f"{name}.tif", resampling=resampling)
     else:
-        tif = vrt_to_tiff(vrt, out / f"{name}.tif")
-    log.info("mosaic %s of %d tiles", tif, len(sources))
+        (out / f"{name}.tif").unlink(missing_ok=True)  # an older format's copy would now be stale
+    log.info("mosaic %s of %d tiles", tif or vrt, len(sources))
     return vrt, tif
-
-
-class _Abort(Exception):
-    """An early mosaic that cannot be finished (a tile failed, or the run ended first)."""
-
-
-class EarlyMosaic:
-    """A mosaic without overviews (the geometry layer, the largest) composed while the tiles are computed.
-
-    A thread writes the mosaic's chunks (:func:`_chunks`, in the same order and from the same sources as
-    :func:`vrt_to_tiff`, so the file is byte for byte the one made after the tiles) into a temporary file
-    beside it, each chunk as soon as every tile raster it covers is written (:meth:`tile_done`), so most of
-    the mosaic is made while later tiles still run. :meth:`result` after the tiles gives the file when every
-    tile of the mosaic was done (the tiles in ``tasks`` order), else removes it: the mosaic is then made the
-    usual way from the tiles that were.
-    """
-
-    def __init__(self, kind: str, tasks: list[TileTask], out_dir: Path) -> None:
-        import threading
-
-        self.kind, self.out_dir = kind, Path(out_dir)
-        tasks = [t for t in tasks if kind in t.outputs()]
-        self.names = [t.tile.name for t in tasks]
-        self.paths = [str(t.outputs()[kind]) for t in tasks]
-        grids = [Grid.from_dict(t.tile_grid) for t in tasks]
-        union = grids[0]
-        for g in grids[1:]:
-            union = union.union(g)
-        self.union = union
-        self.places = []
-        for g in grids:
-            rs, cs = g.window_in(union)
-            self.places.append((cs.start, rs.start, g.cols, g.rows))
-        self.status: dict[str, bool] = {}
-        self.closed = False
-        self.tmp: Path | None = None
-        self.error: BaseException | None = None
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name=f"early-{kind}-mosaic", daemon=True)
-        self._thread.start()
-
-    def tile_done(self, name: str, ok: bool) -> None:
-        """A tile's rasters are written (``ok``) or it failed."""
-        with self._cond:
-            self.status[name] = ok
-            self._cond.notify_all()
-
-    def _wait(self, idx: list[int]) -> None:
-        names = [self.names[i] for i in idx]
-        with self._cond:
-            self._cond.wait_for(lambda: self.closed or all(n in self.status for n in names))
-            if not all(self.status.get(n) for n in names):
-                raise _Abort
-
-    def _run(self) -> None:
-        import tempfile
-
-        import numpy as np
-
-        fd = None
-        try:
-            self._wait([0])
-            with rasterio.open(self.paths[0]) as first:
-                dtype, count, nodata, crs = first.dtypes[0], first.count, first.nodata, first.crs
-                tags = {k: v for k, v in first.tags().items() if k not in PER_TILE_TAGS}
-                descriptions = first.descriptions
-            fd, name = tempfile.mkstemp(prefix=f".{self.kind}.tif.", suffix=".part.tif", dir=self.out_dir)
-            os.close(fd)
-            self.tmp = Path(name)
-            u = self.union
-            profile = dict(width=u.cols, height=u.rows, count=count, dtype=dtype, crs=crs, transform=u.transform,
-                           nodata=nodata, tiled=True, blockxsize=256, blockysize=256, **tiff_options("float32"))
-            sources = list(zip(self.paths, self.places, strict=True))
-            with rasterio.open(self.tmp, "w", driver="GTiff", interleave="band", **profile) as dst:
-                for r, c, h, w in _chunks(u.rows, u.cols):
-                    idx = [i for i, p in enumerate(self.places) if _overlaps(p, r, c, h, w)]
-                    self._wait(idx)
-                    _compose(dst, [sources[i] for i in idx], r, c, h, w, nodata, np.dtype(dtype), count)
-                if tags:
-                    dst.update_tags(**tags)
-                for i, d in enumerate(descriptions):
-                    if d:
-                        dst.set_band_description(i + 1, d)
-        except _Abort:
-            self._drop()
-        except Exception as err:  # noqa: BLE001 - the mosaic is then made after the tiles, as before
-            log.warning("early %s mosaic given up (%s); made after the tiles", self.kind, err)
-            self.error = err
-            self._drop()
-
-    def _drop(self) -> None:
-        if self.tmp is not None:
-            self.tmp.unlink(missing_ok=True)
-            self.tmp = None
-
-    def close(self) -> None:
-        """Stop waiting for tiles and end the thread (a chunk being written is finished first)."""
-        with self._cond:
-            self.closed = True
-            self._cond.notify_all()
-        self._thread.join()
-
-    def result(self, done: list[str]) -> Path | None:
-        """The composed file if ``done`` (the tiles of the mosaic now, in order) are the tiles it was made
-        of, else None (the file is removed)."""
-        self.close()
-        if self.tmp is not None and list(done) == self.names and self._placed():
-            return self.tmp
-        self._drop()
-        return None
-
-    def _placed(self) -> bool:
-        """Every tile raster is where the mosaic drew it (its tile grid)."""
-        u = self.union
-        for path, (xoff, yoff, xs, ys) in zip(self.paths, self.places, strict=True):
-            try:
-                with rasterio.open(path) as t:
-                    g = Grid.from_transform(t.transform, (t.height, t.width))
-                rs, cs = g.window_in(u)
-            except (InputError, OSError, rasterio.errors.RasterioError):
-                return False
-            if (cs.start, rs.start, g.cols, g.rows) != (xoff, yoff, xs, ys):
-                return False
-        return True
-
-
-def start_early_mosaics(tasks: list[TileTask], out_dir: Path, kinds: dict[str, str], *,
-                        force: bool = False) -> dict[str, EarlyMosaic]:
-    """An :class:`EarlyMosaic` of the geometry layer when the run will make it again (``force``, a tile
-    changed, or a file is missing: as :func:`build_mosaics` decides when every tile succeeds)."""
-    if "geometry" not in kinds:
-        return {}
-    with_kind = [t for t in tasks if "geometry" in t.outputs()]
-    if not with_kind:
-        return {}
-    try:
-        previous = json.loads((out_dir / ".mosaic.json").read_text()).get("geometry")
-    except (OSError, ValueError, AttributeError):
-        previous = None
-    key = {"format": MOSAIC_FORMAT, "tiles": [[t.tile.name, t.key] for t in tasks]}
-    if (not force and previous == key and (out_dir / "geometry.vrt").is_file()
-            and (out_dir / "geometry.tif").is_file()):
-        return {}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return {"geometry": EarlyMosaic("geometry", tasks, out_dir)}
 
 
 def mosaic_preview(classes_tif: str | Path, out_png: str | Path, class_names: list[str],
@@ -458,7 +303,13 @@ def mosaic_preview(classes_tif: str | Path, out_png: str | Path, class_names: li
 
 # ---------------------------------------------------------------------------------------------- a run's mosaics
 # how mosaics are written (creation options, tags); in the mosaic sidecar, so older mosaics are rebuilt
-MOSAIC_FORMAT = 3  # 3: staged COGs, the geometry mosaic as classify writes geometry.tif (issue 19)
+MOSAIC_FORMAT = 4  # 4: staged COGs; the geometry mosaic a VRT only (VRT_ONLY)
+
+# mosaics made as a VRT over the tiles only, without a GeoTIFF copy: the geometry layer (17 float bands, an
+# analysis layer read by costmap and GDAL, not a picture) was 90 % of a run's bytes, and copying it cost
+# 1.5-2 CPU s per 5 M points (its tiles decompressed, compressed again), the largest part of what a run over
+# tiles paid beyond classify of the merged file (docs/batch.md, issue 19)
+VRT_ONLY = ("geometry",)
 
 
 def mosaic_kinds(*, cost: bool, probabilities: bool, dtm: bool, geometry: bool = False) -> dict[str, str]:
@@ -485,24 +336,14 @@ def _tiles_lost(previous: dict | None, done: list[TileTask], failed: set[str]) -
 
 
 def build_mosaics(tasks: list[TileTask], records: list[TileRecord], out_dir: Path, kinds: dict[str, str],
-                  kept: list[str] | None = None, *, force: bool = False,
-                  early: dict[str, EarlyMosaic] | None = None) -> dict[str, str]:
-    """VRT + COG per output kind over the finished tiles; skipped when its sidecar shows nothing changed
-    (``force``: made again all the same, as ``--force`` recomputes everything).
+                  kept: list[str] | None = None, *, force: bool = False) -> dict[str, str]:
+    """VRT + COG per output kind over the finished tiles (a VRT only for :data:`VRT_ONLY`); skipped when
+    its sidecar shows nothing changed (``force``: made again all the same, as ``--force`` recomputes
+    everything). Returns the report's outputs: ``<kind>_vrt`` and ``<kind>_mosaic`` (the COG).
 
     A mosaic that holds a tile which failed in this run is kept as it is (a rebuilt one would have a hole
-    there): one line per such mosaic is appended to ``kept``. ``early``: mosaics composed while the tiles
-    ran (:func:`start_early_mosaics`), taken when they hold exactly the finished tiles.
+    there): one line per such mosaic is appended to ``kept``.
     """
-    early = dict(early or {})
-    try:
-        return _build_mosaics(tasks, records, out_dir, kinds, kept, force, early)
-    finally:
-        for e in early.values():
-            e.result([])  # not taken: removed
-
-
-def _build_mosaics(tasks, records, out_dir, kinds, kept, force, early) -> dict[str, str]:
     kept = [] if kept is None else kept
     failed = {r.name for r in records if r.status in ("error", "bad")}
     good = {r.name for r in records if r.status in ("ok", "skipped")}
@@ -522,33 +363,25 @@ def _build_mosaics(tasks, records, out_dir, kinds, kept, force, early) -> dict[s
             continue
         key = {"format": MOSAIC_FORMAT, "tiles": [[t.tile.name, t.key] for t in done]}
         vrt, tif = out_dir / f"{kind}.vrt", out_dir / f"{kind}.tif"
+        names = {f"{kind}_vrt": str(vrt)} if kind in VRT_ONLY else {f"{kind}_vrt": str(vrt),
+                                                                     f"{kind}_mosaic": str(tif)}
+        whole = vrt.is_file() and (kind in VRT_ONLY or tif.is_file())
         lost = _tiles_lost(previous.get(kind), done, failed)
-        if lost and vrt.is_file() and tif.is_file():
+        if lost and whole:
             # never replace a mosaic with one that has holes where tiles failed this time
             kept.append(f"{kind} mosaic kept as it was: rebuilt now it would lose tile(s) "
                         f"{', '.join(lost[:5])}, which failed; fix them and run again")
-            outputs[f"{kind}_vrt"], outputs[f"{kind}_mosaic"] = str(vrt), str(tif)
+            outputs.update(names)
             continue
-        if force or previous.get(kind) != key or not vrt.is_file() or not tif.is_file():
+        if force or previous.get(kind) != key or not whole:
             todo.append((kind, srcs, resampling, key))
-        outputs[f"{kind}_vrt"], outputs[f"{kind}_mosaic"] = str(vrt), str(tif)
+        outputs.update(names)
     # the kinds are made side by side (GDAL compresses without the GIL); each is recorded when done
     from concurrent.futures import ThreadPoolExecutor
 
     def make(kind: str, srcs: list[Path], resampling: str) -> None:
-        e = early.pop(kind, None)
-        names = [t.tile.name for t in done if kind in t.outputs() and t.outputs()[kind].is_file()]
-        tmp = e.result(names) if e is not None else None
-        if tmp is None:
-            mosaic(srcs, out_dir, kind, resampling=resampling, cog=kind != "geometry")
-            return
-        build_vrt(srcs, out_dir / f"{kind}.vrt")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out_dir / f"{kind}.tif")
-        e.tmp = None
+        mosaic(srcs, out_dir, kind, resampling=resampling, cog=kind not in VRT_ONLY)
 
-    # the early ones first: what is left of them is the last chunks
-    todo.sort(key=lambda item: item[0] not in early)
     with ThreadPoolExecutor(max_workers=max(1, min(len(todo), os.cpu_count() or 1))) as pool:
         futures = [(kind, key, pool.submit(make, kind, srcs, resampling)) for kind, srcs, resampling, key in todo]
         for kind, key, fut in futures:

@@ -20,7 +20,6 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from .housekeeping import (
     run_lock,
     wait_removals,
 )
-from .mosaic import MOSAIC_FORMAT, EarlyMosaic, build_mosaics, mosaic_kinds, mosaic_preview, start_early_mosaics
+from .mosaic import MOSAIC_FORMAT, build_mosaics, mosaic_kinds, mosaic_preview
 from .report import JobProgress, RunReport, TileRecord, as_progress
 from .routes import check_routes, plan_routes
 from .tiles import CRS_FIX_CLI, TileIndex, build_index
@@ -68,11 +67,9 @@ SYNC_MAX_HALO_SHARE = 1.3
 
 def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progress: JobProgress, *,
               force: bool, scheduler: str, workers: int | None, memory_limit: str | None,
-              tile_function: TileFunction | None, unit_points: int = 0,
-              on_record: Callable[[TileRecord], None] | None = None) -> list[TileRecord]:
+              tile_function: TileFunction | None, unit_points: int = 0) -> list[TileRecord]:
     """Skip complete tiles, run the others (in units of up to ``unit_points`` points of neighbouring small
-    tiles, :func:`make_units`), fill the report; returns the records in tile order. ``on_record`` is
-    called with each tile's record as it is known (skipped, done or failed)."""
+    tiles, :func:`make_units`), fill the report; returns the records in tile order."""
     records: dict[str, TileRecord] = {}
     for b in index.bad:
         records[b.name] = TileRecord(name=b.name, path=str(b.path), status="bad", points=b.count,
@@ -87,8 +84,6 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
             rec = replace(done, status="skipped", seconds=0.0)
             records[t.tile.name] = rec
             progress.tile_done(rec)
-            if on_record is not None:
-                on_record(rec)
         else:
             todo.append(t)
 
@@ -96,8 +91,6 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
         rec = TileRecord.from_dict(res)
         records[task.tile.name] = rec
         progress.tile_done(rec)
-        if on_record is not None:
-            on_record(rec)
 
     t0 = time.perf_counter()
     if todo:
@@ -134,17 +127,6 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
     order = [t.tile.name for t in tasks] + [b.name for b in index.bad]
     report.tiles = [records[n] for n in order]
     return report.tiles
-
-
-def _feed(early: dict[str, EarlyMosaic]) -> Callable[[TileRecord], None] | None:
-    """The tile records into the mosaics composed while the tiles run."""
-    if not early:
-        return None
-
-    def on_record(rec: TileRecord) -> None:
-        for e in early.values():
-            e.tile_done(rec.name, rec.status in ("ok", "skipped"))
-    return on_record
 
 
 def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None = None, force: bool = False,
@@ -229,23 +211,17 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
         prog.stage(f"classifying {len(tasks)} tile(s)")
         kinds = mosaic_kinds(cost=vehicle is not None, probabilities=cfg.output.probabilities,
                              dtm=cfg.output.dtm, geometry=cfg.output.geometry)
-        early = start_early_mosaics(tasks, out_dir, kinds, force=force)
+        records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
+                            memory_limit=cfg.run.memory_limit, tile_function=tile_function,
+                            unit_points=cfg.run.unit_points)
+        prog.stage("mosaics")
+        t0 = time.perf_counter()
         try:
-            records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
-                                memory_limit=cfg.run.memory_limit, tile_function=tile_function,
-                                unit_points=cfg.run.unit_points, on_record=_feed(early))
-            prog.stage("mosaics")
-            t0 = time.perf_counter()
-            try:
-                kept: list[str] = []
-                report.outputs.update(build_mosaics(tasks, records, out_dir, kinds, kept, force=force,
-                                                    early=early))
-                report.warnings += kept
-            except AerialmapError as err:
-                report.errors.append(f"mosaic: {err}")
-        finally:
-            for e in early.values():
-                e.result([])  # a run that stopped early: the composed file is removed
+            kept: list[str] = []
+            report.outputs.update(build_mosaics(tasks, records, out_dir, kinds, kept, force=force))
+            report.warnings += kept
+        except AerialmapError as err:
+            report.errors.append(f"mosaic: {err}")
         if model_path is not None:
             report.outputs["model"] = str(model_path)
         if any(k.endswith("_mosaic") for k in report.outputs):
@@ -351,18 +327,12 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
                            dtm=True, geometry=geometry, classes_from_file=from_file)
         prog.stage(f"classifying {len(tasks)} tile(s)")
         kinds = mosaic_kinds(cost=False, probabilities=probabilities, dtm=True, geometry=geometry)
-        early = start_early_mosaics(tasks, out, kinds, force=force)
-        try:
-            records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
-                                memory_limit=None, tile_function=None, unit_points=UNIT_POINTS,
-                                on_record=_feed(early))
-            prog.stage("mosaics")
-            t0 = time.perf_counter()
-            kept: list[str] = []
-            outputs = build_mosaics(tasks, records, out, kinds, kept, force=force, early=early)
-        finally:
-            for e in early.values():
-                e.result([])
+        records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
+                            memory_limit=None, tile_function=None, unit_points=UNIT_POINTS)
+        prog.stage("mosaics")
+        t0 = time.perf_counter()
+        kept: list[str] = []
+        outputs = build_mosaics(tasks, records, out, kinds, kept, force=force)
         report.warnings += kept
         report.outputs.update(outputs)
         if preview and "classes_mosaic" in outputs:
@@ -382,7 +352,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     n_ok = sum(r.status in ("ok", "skipped") for r in records)
     return {"mosaic": outputs.get("classes_mosaic", str(out / "classes.tif")),
             "vrt": outputs.get("classes_vrt"), "dtm": outputs.get("dtm_mosaic"),
-            "geometry": outputs.get("geometry_mosaic"),
+            "geometry": outputs.get("geometry_vrt"),
             "probabilities": outputs.get("probabilities_mosaic"),
             "preview": report.outputs.get("classes_preview"), "tiles": n_ok, "failed": len(report.failed),
             "report": str(out / "report.json")}

@@ -8,7 +8,8 @@ import typer
 
 from ._common import check_input_file, check_output_dir, progress_printer
 
-#: what ``classify`` writes in OUT for one tile, and the mosaics (plus OUT/<tile>/) for many
+#: what ``classify`` writes in OUT for one tile, and the mosaics (plus OUT/<tile>/) for many (geometry.tif:
+#: an older version's mosaic, which a run removes)
 ONE_TILE_OUTPUTS = ("classes.tif", "dtm.tif", "geometry.tif", "probabilities.tif", "classes.png")
 MOSAIC_OUTPUTS = ("classes.tif", "classes.vrt", "dtm.tif", "dtm.vrt", "geometry.tif", "geometry.vrt",
                   "probabilities.tif", "probabilities.vrt", "classes.png", "report.json")

@@ -22,7 +22,8 @@ def costmap(
                                     "profile's max_slope_deg when no geometry layer is used (default: dtm.tif "
                                     "beside the class raster)."),
     geometry: Path | None = typer.Option(None, "--geometry", help="Geometry raster (obstacles, steps, slope) "
-                                         "on the same grid (default: geometry.tif beside the class raster)."),
+                                         "on the same grid (default: geometry.tif, or a batch's geometry.vrt, "
+                                         "beside the class raster)."),
     no_geometry: bool = typer.Option(False, "--no-geometry", help="Price the classes without the geometry "
                                      "layer (walls, steps and roofs then block only where classified so)."),
     no_probabilities: bool = typer.Option(False, "--no-probabilities", help="Price the most probable class "

@@ -49,15 +49,24 @@ def preview_path(out_tif: str | Path) -> Path:
     return Path(out_tif).with_suffix(".png")
 
 
-SIBLINGS = {"probabilities": "probabilities.tif", "dtm": "dtm.tif", "geometry": "geometry.tif"}
+# the rasters beside a class raster, each by the names it may have, the first found taken: a batch's
+# geometry mosaic is a VRT over its tiles (aerialmap.batch.mosaic.VRT_ONLY)
+SIBLINGS = {"probabilities": ("probabilities.tif",), "dtm": ("dtm.tif",),
+            "geometry": ("geometry.tif", "geometry.vrt")}
 
 
 def sibling_inputs(classes_tif: str | Path, *, probabilities: bool = True, dtm: bool = True,
                    geometry: bool = True) -> dict[str, Path]:
-    """The rasters ``aerialmap classify`` writes beside a class raster that exist (role -> path)."""
+    """The rasters ``aerialmap classify`` (or ``aerialmap run``) writes beside a class raster that exist
+    (role -> path)."""
     d = Path(classes_tif).parent
     want = {"probabilities": probabilities, "dtm": dtm, "geometry": geometry}
-    return {k: d / name for k, name in SIBLINGS.items() if want[k] and (d / name).is_file()}
+    found = {}
+    for k, names in SIBLINGS.items():
+        path = next((d / n for n in names if (d / n).is_file()), None)
+        if want[k] and path is not None:
+            found[k] = path
+    return found
 
 
 def costmap_tool(classes_tif: str | Path, out_tif: str | Path, *,
