@@ -158,5 +158,40 @@ def main(argv: list[str] | None = None) -> int:
     return int(rv) if isinstance(rv, int) else 0
 
 
+def entry() -> None:
+    """The console script: :func:`main`, then the process ends without the interpreter's teardown when
+    nothing is left running (:func:`exit_now`)."""
+    exit_now(main())
+
+
+def exit_now(code: int) -> None:
+    """End the process with ``code`` once the command is done, skipping Python's finalisation: after a
+    command that did real work, tearing down the modules and objects (numba's dispatchers, GDAL, the
+    arrays) took 0.4-0.6 s of a 6 s ``classify`` (measured: 0.06 s this way). Taken only when it cannot
+    lose anything: the outputs are written and renamed by then (every writer is atomic), stdout and stderr
+    are flushed and the ``atexit`` handlers run; a thread still running that is not a daemon, a
+    multiprocessing child or a Dask client (its cluster closes at exit) gives the usual exit instead."""
+    import atexit
+    import os
+    import threading
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed or broken stream: let the interpreter report it as usual
+        sys.exit(code)
+    busy = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    mp = sys.modules.get("multiprocessing")
+    if busy or (mp is not None and mp.active_children()) or "distributed" in sys.modules:
+        sys.exit(code)
+    atexit._run_exitfuncs()  # logging's flush, temporary files, ...: what a normal exit runs
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

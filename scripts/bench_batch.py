@@ -37,8 +37,11 @@ are only meaningful within one run. ``--snapshot DIR`` times a copy of the packa
 checkout during the run (a shared tree) neither change what is timed nor make processes recompile their
 numba kernels; with ``--base REV`` a second copy holds the package at git revision ``REV`` (the files under
 ``--base-paths``, default ``aerialmap/batch``, that differ), timed by the runs named ``NAME@base``
-(``--runs sync,sync@base,sync,sync@base``: old against new in one run, alternating). The last line is one
-JSON object of every figure.
+(``--runs sync,sync@base,sync,sync@base``: old against new in one run, alternating). ``classify`` in
+``--runs`` times the baseline again there (``--runs sync,classify,sync,classify,sync``): each run's ratio
+is to the ``classify`` timed last before it (its row's ``classify_seconds``), so a machine whose speed
+drifts during the run (a shared host) is compared within minutes. The last line is one JSON object of
+every figure.
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ sys.path.insert(0, str(HERE))
 REAL_TILES = HERE.parents[0].parent / "shared" / "data" / "lidar" / "ign_tiles"
 # -P: the working directory is not put first on sys.path (with -c or -m it is), so the package imported is
 # the --snapshot copy (PYTHONPATH) or the installed one, never the checkout the script runs from by accident
-CLI = [sys.executable, "-P", "-c", "import sys; from aerialmap.cli import main; sys.exit(main(sys.argv[1:]))"]
+CLI = [sys.executable, "-P", "-c", "from aerialmap.cli import entry; entry()"]
 
 
 def load() -> str:
@@ -249,6 +252,10 @@ def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Pa
     rows = []
     n = classify_row["points"]
     for r in runs:
+        if r == "classify":  # the baseline timed again: the runs after it are compared with this one
+            classify_row = classify_merged(name, merged, model, work, n, cost=cost)
+            rows.append(classify_row)
+            continue
         out = work / f"out_{name}_{r.replace('@', '_')}"
         shutil.rmtree(out, ignore_errors=True)  # a first run: every tile, mosaic and catalog made
         cfg = job_file(work, paths[0].parent, out, model, cost=cost)
@@ -270,7 +277,7 @@ def run_tiling(name: str, merged: Path, paths: list[Path], model: Path, work: Pa
         tile_pts = max(t["halo_points"] for t in tiles)
         block_pts = max([b.get("points") or 0 for b in blocks] + [0])
         row = {"tiling": name, "run": r, "tiles": len(tiles), "points": n, "seconds": round(wall, 2),
-               "cpu_seconds": round(LAST_CPU[0], 1),
+               "cpu_seconds": round(LAST_CPU[0], 1), "classify_seconds": classify_row["seconds"],
                "cpu_ratio_to_classify": round(classify_row["cpu_seconds"] / max(LAST_CPU[0], 1e-9), 2),
                "points_per_s": round(n / wall), "ratio_to_classify": round(classify_row["seconds"] / wall, 2),
                "peak_rss_mb": round(peak / 2**20), "largest_tile_with_halo_points": tile_pts,

@@ -198,7 +198,7 @@ def measure_pca(path: str, with_open3d: bool) -> dict:
     return {"points": len(cloud), "points_per_second": rates}
 
 
-CLI = "import sys; from aerialmap.cli import main; sys.exit(main(sys.argv[1:]))"
+CLI = "from aerialmap.cli import entry; entry()"
 STARTUP = ("import aerialmap.cli as c; c._register_for(['classify']); import aerialmap.jobs.classify, "
            "aerialmap.io.raster")
 
