@@ -210,6 +210,43 @@ def test_malformed_headers_are_refused_before_laspy_reads_them(tmp_path):
         read_info(beyond)
 
 
+def test_a_garbage_laz_chunk_table_is_a_one_line_error_not_an_abort(tmp_path):
+    """lazrs allocates the chunk table from its count before reading it: a garbage count (a file whose
+    points were overwritten) aborted the process (SIGABRT, a 63 GB allocation). Checked in a child process
+    for that reason, through the CLI as a user meets it; and the error is the same from every reader."""
+    import struct
+    import subprocess
+    import sys
+
+    laz = write_las(tmp_path / "good.laz", _cloud(3000))
+    data = bytearray(laz.read_bytes())
+    offset = laspy.read(laz).header.offset_to_point_data
+    table = struct.unpack_from("<q", data, offset)[0]
+    chunks = bytearray(data)
+    struct.pack_into("<I", chunks, table + 4, 0xFFFFFFF0)  # the chunk count
+    (tmp_path / "chunks.laz").write_bytes(chunks)
+    moved = bytearray(data)
+    struct.pack_into("<q", moved, offset, len(data) * 7)  # the table's place past the end: lazrs raises
+    (tmp_path / "moved.laz").write_bytes(moved)
+    for name, want in (("chunks.laz", "chunk table lists 4,294,967,280 chunks"),
+                       ("moved.laz", "the file is truncated, corrupt or not LAS/LAZ")):
+        r = subprocess.run([sys.executable, "-c", "import sys; from aerialmap.cli import main; "
+                            "sys.exit(main(sys.argv[1:]))", "classify", str(tmp_path / name), "--model", "lidarhd",
+                            "--out", str(tmp_path / f"out_{name}")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, (r.returncode, r.stderr[-400:])
+        last = r.stderr.strip().splitlines()[-1]  # after the progress line
+        assert last.startswith("error: ") and want in last and "Traceback" not in r.stderr
+        assert not (tmp_path / f"out_{name}" / "classes.tif").exists()
+        for fn in (read_points, lambda p: list(iter_points(p))):
+            with pytest.raises(PointCloudError, match=want):
+                fn(tmp_path / name)
+    with pytest.raises(PointCloudError, match="4,294,967,280 chunks"):  # indexing refuses it (a bad tile)
+        read_info(tmp_path / "chunks.laz")
+    assert read_info(tmp_path / "moved.laz").count == 3000  # the header alone is whole: read when decoded
+    assert len(read_points(laz)) == 3000
+
+
 def _raw_las(path, x, y, z, crs, scale=0.01):
     from pyproj import CRS
 

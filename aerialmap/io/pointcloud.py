@@ -310,6 +310,49 @@ def check_header(path) -> None:
         records = (end - offset_points) // rec_len
         if count > records:
             raise short_file_error(p, count, records)
+    if compressed:
+        _check_chunk_table(p, size, header_size, offset_points, n_vlrs)
+
+
+_LASZIP_USER, _LASZIP_RECORD = b"laszip encoded", 22204
+_CHUNK_MIN = 16  # bytes: a LAZ chunk holds at least its first point raw (20 bytes or more)
+
+
+def _check_chunk_table(p: Path, size: int, header_size: int, offset_points: int, n_vlrs: int) -> None:
+    """Refuse a chunked LAZ file whose chunk table lists more chunks than the file has bytes for: lazrs
+    allocates the table from that count before reading it, and a garbage count (a file whose points were
+    overwritten) aborted the whole process (a 63 GB allocation, SIGABRT) instead of raising. A table past
+    the end (a truncated file) is left to lazrs, which cannot read a count there and raises."""
+    import struct
+
+    with open(p, "rb") as f:
+        f.seek(header_size)
+        compressor = None
+        for _ in range(n_vlrs):  # the LASzip VLR: which compressor (only the chunked ones have a table)
+            vh = f.read(_VLR_MIN)
+            if len(vh) < _VLR_MIN:
+                return  # laspy reports the VLRs cut short
+            user, record, length = vh[2:18].rstrip(b"\0"), *struct.unpack_from("<HH", vh, 18)
+            body = f.read(length)
+            if user == _LASZIP_USER and record == _LASZIP_RECORD and len(body) >= 2:
+                compressor = struct.unpack_from("<H", body)[0]
+                break
+        if compressor not in (2, 3):  # pointwise or not LASzip: no chunk table (laspy/lazrs decide)
+            return
+        f.seek(offset_points)
+        raw = f.read(8)
+        if len(raw) < 8:  # no points at all: laspy decides
+            return
+        start = struct.unpack("<q", raw)[0]
+        if start == -1:  # written as a stream: the offset is the file's last 8 bytes
+            f.seek(size - 8)
+            start = struct.unpack("<q", f.read(8))[0]
+        if not 0 <= start <= size - 8:  # past the end (a truncated file): lazrs fails to read it, cleanly
+            return
+        f.seek(start)
+        _version, chunks = struct.unpack("<II", f.read(8))
+    if chunks > (size - offset_points) // _CHUNK_MIN:
+        raise _corrupt(p, f"its LAZ chunk table lists {chunks:,} chunks, more than its {size:,} bytes can hold")
 
 
 def read_info(path, *, crs=None) -> LasInfo:
