@@ -3,10 +3,8 @@ the cloud must be the one read_points returns, bit for bit, and its errors the s
 
 import warnings
 
-import laspy
-import numpy as np
 import pytest
-from conftest import assert_same_cloud
+from conftest import assert_same_cloud, random_las
 
 from aerialmap.errors import PointCloudError
 from aerialmap.io import pointcloud
@@ -16,27 +14,7 @@ N = 60_000
 
 
 def _write(path, fmt=7, n=N, seed=0):
-    rng = np.random.default_rng(seed)
-    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2"))
-    las.header.scales = [0.001] * 3
-    las.header.offsets = [700000, 6600000, 0]
-    las.header.add_crs(__import__("pyproj").CRS.from_epsg(2154))
-    las.x = 700000 + rng.uniform(0, 80, n)
-    las.y = 6600000 + rng.uniform(0, 80, n)
-    las.z = rng.uniform(100, 130, n)
-    las.intensity = rng.integers(0, 60000, n).astype(np.uint16)
-    las.classification = rng.choice([1, 2, 3, 5, 6], n).astype(np.uint8)
-    top = 15 if fmt >= 6 else 7
-    n_ret = rng.integers(1, top + 1, n).astype(np.uint8)
-    las.number_of_returns = n_ret
-    las.return_number = (rng.integers(0, 2**16, n) % n_ret + 1).astype(np.uint8)
-    las.scan_direction_flag = rng.integers(0, 2, n).astype(bool)
-    if "red" in las.point_format.dimension_names:
-        las.red, las.green, las.blue = rng.integers(0, 65536, (3, n)).astype(np.uint16)
-    if "gps_time" in las.point_format.dimension_names:
-        las.gps_time = rng.uniform(0, 1e6, n)
-    las.write(str(path))
-    return path
+    return random_las(path, fmt=fmt, n=n, seed=seed)
 
 
 @pytest.fixture

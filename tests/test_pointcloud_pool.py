@@ -5,10 +5,9 @@ same bytes as one written without."""
 import os
 import signal
 
-import laspy
 import numpy as np
 import pytest
-from conftest import assert_same_cloud
+from conftest import assert_same_cloud, random_las
 
 from aerialmap.batch.tiles import STORE_FILE, STORE_SIDECAR, Tile, write_store
 from aerialmap.errors import PointCloudError
@@ -17,26 +16,7 @@ from aerialmap.io.pointcloud import DecodePool, PointCloud, iter_points
 
 
 def _write(path, fmt=7, n=30_000, seed=0, crs=2154):
-    rng = np.random.default_rng(seed)
-    las = laspy.LasData(laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2"))
-    las.header.scales = [0.001] * 3
-    las.header.offsets = [700000, 6600000, 0]
-    if crs:
-        las.header.add_crs(__import__("pyproj").CRS.from_epsg(crs))
-    las.x = 700000 + rng.uniform(0, 80, n)
-    las.y = 6600000 + rng.uniform(0, 80, n)
-    las.z = rng.uniform(100, 130, n)
-    las.intensity = rng.integers(0, 60000, n).astype(np.uint16)
-    las.classification = rng.choice([1, 2, 3, 5, 6], n).astype(np.uint8)
-    n_ret = rng.integers(1, (15 if fmt >= 6 else 7) + 1, n).astype(np.uint8)
-    las.number_of_returns = n_ret
-    las.return_number = (rng.integers(0, 2**16, n) % n_ret + 1).astype(np.uint8)
-    if "red" in las.point_format.dimension_names:
-        las.red, las.green, las.blue = rng.integers(0, 65536, (3, n)).astype(np.uint16)
-    if "gps_time" in las.point_format.dimension_names:
-        las.gps_time = rng.uniform(0, 1e6, n)
-    las.write(str(path))
-    return path
+    return random_las(path, fmt=fmt, n=n, seed=seed, crs=crs, scan_flags=False)
 
 
 def _in_process(path, crs=None):

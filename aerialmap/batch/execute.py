@@ -306,8 +306,8 @@ def _reads(unit: UnitTask) -> list[str]:
 
 def _spatial_order(units: list[UnitTask]) -> Callable[[UnitTask], tuple]:
     """Sort key of units from the north-west, row-major: by the band of :data:`~aerialmap.batch.mosaic.
-    CHUNK` cells holding a unit's north edge, then west to east (neighbours run one after the other, so
-    the point stores a unit shares with the one before are still in the page cache). Outputs never depend
+    CHUNK` cells holding a unit's north edge, then west to east, so that consecutive units are neighbours
+    (the order the early geometry mosaic needed; kept as a fixed, reproducible order). Outputs never depend
     on this order."""
     from ..grid import Grid
     from .mosaic import CHUNK
