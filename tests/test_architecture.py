@@ -31,7 +31,7 @@ FLOOR_OF = {
     "aerialmap.pipeline": "jobs",
     "aerialmap.configdoc": "edges",  # the configuration reference of every edge's files
     "aerialmap.cli": "edges", "aerialmap.commands": "edges", "aerialmap.batch": "edges",
-    "aerialmap.service": "edges", "aerialmap.batch.config": "jobs",
+    "aerialmap.service": "edges", "aerialmap.batch.config": "jobs", "aerialmap.batch.jobfile": "jobs",
 }
 
 # (importer, imported) -> what it is. Upward imports that exist; each is a known debt of issue 18.

@@ -156,3 +156,21 @@ def test_stores_decoded_by_helper_processes_write_the_same_bytes_and_errors(data
     assert with_[bad]["status"] == without[bad]["status"] == "error"
     assert with_[bad]["error"] == without[bad]["error"] and str(copies[-1]) in with_[bad]["error"]
     assert {n: r["status"] for n, r in with_.items()} == {n: r["status"] for n, r in without.items()}
+
+
+def test_stores_from_early_reads_and_units_written_behind_write_the_same_bytes(data, after):
+    from aerialmap.io.early import EarlyReads
+
+    d, paths, model = data
+    units, stores, grounds, block_of = plan(paths, model, d / "early")
+    # the helper decoded every tile before the run (as during the command's imports), in the reverse order
+    # of the stores' need; each unit's tiles are written while the next unit computes
+    early = EarlyReads(list(reversed(paths)))
+    assert early.wait_idle(60) and early.decoded == len(paths)
+    results: dict = {}
+    _execute_sync(units, None, lambda t, r: results.__setitem__(t.tile.name, r), stores, grounds, block_of,
+                  None, early)
+    assert early.taken == len(stores) == len(paths) and early._helpers == []  # closed with the stores
+    assert all(r["status"] == "ok" for r in results.values()) and len(results) == len(paths)
+    assert all(results[r["name"]]["outputs"].keys() == r["outputs"].keys() for r in after[1])
+    assert tree_bytes(d / "early" / "tiles") == after[0]

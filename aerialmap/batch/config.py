@@ -8,7 +8,6 @@ Python form give the same :class:`JobConfig` (tested); see ``docs/batch.md`` for
 
 from __future__ import annotations
 
-import glob
 from pathlib import Path
 from typing import Literal
 
@@ -18,8 +17,7 @@ from ..config import StrictModel, load_yaml, read_yaml, validate
 from ..errors import ConfigError
 from ..io import remote
 from ..pipeline import PipelineConfig
-
-LAS_SUFFIXES = (".las", ".laz")
+from .jobfile import LAS_SUFFIXES, find_tiles  # noqa: F401 - names of this module
 
 
 class TrainSpec(StrictModel):
@@ -215,30 +213,6 @@ class JobConfig(StrictModel):
     def tile_paths(self) -> list[Path]:
         """The tile files, sorted and unique; raises :class:`ConfigError` when none is found."""
         return find_tiles(self.tiles)
-
-
-def find_tiles(spec: str | list[str]) -> list[Path]:
-    """Expand a folder, a glob or a list of files/globs to the sorted unique LAS/LAZ files it names."""
-    items = [spec] if isinstance(spec, str) else list(spec)
-    found: list[Path] = []
-    for item in items:
-        if remote.is_url(item):  # read by range requests or fetched into the cache when read
-            found.append(remote.as_source(item))
-            continue
-        p = Path(item)
-        if p.is_dir():
-            found += [q for q in p.iterdir() if q.is_file() and q.suffix.lower() in LAS_SUFFIXES]
-        elif glob.has_magic(item):
-            found += [Path(q) for q in glob.glob(item, recursive=True)
-                      if Path(q).is_file() and Path(q).suffix.lower() in LAS_SUFFIXES]
-        elif p.exists():
-            found.append(p)
-        else:
-            raise ConfigError(f"tiles: {item} does not exist (give a folder, a glob or LAS/LAZ files)")
-    unique = sorted({q.resolve() for q in found}, key=str)
-    if not unique:
-        raise ConfigError(f"tiles: no .las/.laz file found in {spec!r}; check the folder or glob")
-    return unique
 
 
 def _resolve(base: Path, value):

@@ -20,38 +20,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..errors import ConfigError
+from .jobfile import AUTO_IN_PROCESS_CORES, SCHEDULER_ENV, default_scheduler, resolve_scheduler  # noqa: F401
 from .report import TileRecord
 from .tiles import store_status
-from .tilework import GroundTask, StoreTask, TileTask, UnitTask, process_unit, run_ground, run_store
+from .tilework import GroundTask, StoreTask, TileTask, UnitTask, process_unit, run_ground, run_store, start_unit
 
 TileFunction = Callable[[TileTask], dict]
-
-
-SCHEDULER_ENV = "AERIALMAP_SCHEDULER"
-
-
-# ``auto`` runs in this process up to this many cores: on 2 cores a LocalCluster of two workers cost 6.5 CPU s
-# more than the in-process run for a 5 M point survey (three processes' start, imports and kernel loads), and
-# was 1.3-1.5x slower (docs/batch.md, 2026-12-22, third round)
-AUTO_IN_PROCESS_CORES = 2
-
-
-def default_scheduler(configured: str | None = None) -> str:
-    """The scheduler when none is given on the command line.
-
-    ``$AERIALMAP_SCHEDULER`` (e.g. a cluster address), else ``configured`` (the job config's), else ``auto``.
-    """
-    return os.environ.get(SCHEDULER_ENV) or configured or "auto"
-
-
-def resolve_scheduler(scheduler: str, workers: int | None = None, cores: int | None = None) -> str:
-    """``auto``: ``sync`` (this process, its kernels on every core) on a machine of at most
-    :data:`AUTO_IN_PROCESS_CORES` cores when no worker count is asked for, else ``local`` (a LocalCluster);
-    any other scheduler is returned as it is."""
-    if scheduler != "auto":
-        return scheduler
-    cores = cores or os.cpu_count() or 1
-    return "sync" if workers is None and cores <= AUTO_IN_PROCESS_CORES else "local"
 
 
 def _error_record(task: TileTask, message: str) -> dict:
@@ -131,7 +105,7 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
             memory_limit: str | None = None, tile_function: TileFunction | None = None,
             on_result: Callable[[TileTask, dict], None], stores: list[StoreTask] | None = None,
             grounds: list[GroundTask] | None = None, block_of: dict[str, str] | None = None,
-            on_ground: Callable[[dict], None] | None = None) -> int:
+            on_ground: Callable[[dict], None] | None = None, early=None) -> int:
     """Run the point stores, the ground blocks, then the units of tiles, and call
     ``on_result(task, record_dict)`` as each tile finishes; returns the worker count.
 
@@ -139,15 +113,18 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
     (``block_of``: tile name -> ground block name). A unit whose worker died more often than the
     scheduler allows (``distributed.scheduler.allowed-failures``) is reported as failed with the reason;
     the others go on. ``tile_function`` (units of one tile only) runs each tile instead of
-    :func:`~aerialmap.batch.tilework.process_tile`.
+    :func:`~aerialmap.batch.tilework.process_tile`. ``early``: an :class:`~aerialmap.io.early.EarlyReads`
+    started before the run (in-process only; closed here in any case).
     """
     stores, grounds, block_of = stores or [], grounds or [], block_of or {}
     stores = sorted(stores, key=lambda st: -st.tile.count)
     grounds = sorted(grounds, key=lambda g: -g.points)
     units = sorted(units, key=lambda u: -u.points)
     if scheduler == "sync":
-        _execute_sync(units, tile_function, on_result, stores, grounds, block_of, on_ground)
+        _execute_sync(units, tile_function, on_result, stores, grounds, block_of, on_ground, early)
         return 1
+    if early is not None:
+        early.close()
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
@@ -207,7 +184,7 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
 
 
 def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, stores: list[StoreTask],
-                  grounds: list[GroundTask], block_of: dict[str, str], on_ground) -> None:
+                  grounds: list[GroundTask], block_of: dict[str, str], on_ground, early=None) -> None:
     """In this process: the point stores two at a time (a small file decodes on one core), in the order
     the first ground block, then the units in their run order, need them; each ground block in a thread,
     one after the other, as soon as its stores are written (beside the decoding of the others); the units
@@ -215,7 +192,9 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     are written: it reads, sorts and runs its PCA kernel while its block's ground may still run, and waits
     for the block's raster only then (the ground filter is mostly serial, the tiles' kernels use every
     core: as ``classify`` runs its ground model beside the PCA kernel). The next block's ground runs
-    beside the units of the blocks done."""
+    beside the units of the blocks done. A unit's tiles are written (rasters, then sidecars) in a writer
+    thread while the next unit computes (one unit written at a time). ``early`` (the files decoded since
+    the command started) is told which files the stores need, and closed with the store threads' helpers."""
     from concurrent.futures import ThreadPoolExecutor
 
     units = sorted(units, key=_spatial_order(units))
@@ -232,7 +211,7 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             need.setdefault(n, i)
     stores = sorted(stores, key=lambda st: (rank.get(st.tile.name, len(grounds)),
                                             need.get(st.tile.name, len(run_order))))
-    pool = _decode_pool(stores)
+    pool = _decode_pool(stores, early)
     with contextlib.ExitStack() as stack:
         if pool is not None:
             stack.callback(pool.close)
@@ -276,26 +255,49 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
                     if on_ground:
                         on_ground(doc)
 
+        writer = stack.enter_context(ThreadPoolExecutor(max_workers=1))
+        writing = None  # the unit being written (its tiles' rasters, in the writer thread) and its future
+
+        def written() -> None:
+            u, f = writing
+            for t, r in zip(u.written, f.result(), strict=True):
+                on_result(t, r)
+
         for u in run_order:
             wait_stores([n for t in u.tasks for n in (t.stores or {})])
             b = _block(u, block_of)
             ready = futures[b].result if b in futures else None
-            for t, r in zip(u.written, _after(fn, u, ground_ready=ready), strict=True):
-                on_result(t, r)
+            if fn is None:  # computed here; written in the writer thread while the next one computes
+                finish = start_unit(u, ready)
+            else:
+                done = _after(fn, u, ground_ready=ready)
+                finish = lambda done=done: done  # noqa: E731
+            if writing is not None:
+                written()
+            writing = (u, writer.submit(finish))
             report_grounds(done_only=True)
+        if writing is not None:
+            written()
         report_grounds(done_only=False)
 
 
-def _decode_pool(stores: list[StoreTask]):
+def _decode_pool(stores: list[StoreTask], early=None):
     """Helper processes decoding the LAZ files of the stores to write (:class:`~aerialmap.io.pointcloud.
-    DecodePool`: two, one per store thread), or None when there is nothing for them."""
+    DecodePool`: two, one per store thread, for the small files; and ``early``, the files decoded since the
+    command started, told the order the stores need theirs in), or None when there is nothing for them."""
     from ..io.pointcloud import POOL_MAX_POINTS, DecodePool
 
-    todo = [st for st in stores if 0 < st.tile.count <= POOL_MAX_POINTS
-            and str(st.tile.path).lower().endswith(".laz") and store_status(Path(st.folder), st.key) is None]
-    if not todo:
+    laz = [st for st in stores if str(st.tile.path).lower().endswith(".laz")
+           and store_status(Path(st.folder), st.key) is None]
+    if early is not None:
+        early.prefer([st.tile.path for st in laz])  # the order of `stores`; the others dropped
+        if not early.size:
+            early.close()
+            early = None
+    small = [st for st in laz if 0 < st.tile.count <= POOL_MAX_POINTS]
+    if not small and early is None:
         return None
-    pool = DecodePool(min(2, len(todo)))
+    pool = DecodePool(min(2, len(small)), early=early)
     return pool if pool.size else None
 
 

@@ -67,7 +67,7 @@ SYNC_MAX_HALO_SHARE = 1.3
 
 def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progress: JobProgress, *,
               force: bool, scheduler: str, workers: int | None, memory_limit: str | None,
-              tile_function: TileFunction | None, unit_points: int = 0) -> list[TileRecord]:
+              tile_function: TileFunction | None, unit_points: int = 0, early=None) -> list[TileRecord]:
     """Skip complete tiles, run the others (in units of up to ``unit_points`` points of neighbouring small
     tiles, :func:`make_units`), fill the report; returns the records in tile order."""
     records: dict[str, TileRecord] = {}
@@ -117,12 +117,15 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
         units = make_units([[by_name[t.tile.name] for t in g] for g in groups], pending)
         report.workers = execute(units, scheduler=scheduler, workers=workers, memory_limit=memory_limit,
                                  tile_function=tile_function, on_result=on_result, stores=stores,
-                                 grounds=grounds, block_of=block_of, on_ground=lambda d: report.blocks.append(
+                                 grounds=grounds, block_of=block_of, early=early,
+                                 on_ground=lambda d: report.blocks.append(
                                      {k: d.get(k) for k in ("name", "ok", "points", "seconds", "peak_rss",
                                                             "error", "started", "ended")}))
         remove_later(store_root)  # the stores and blocks are not outputs
     else:
         report.workers = 0
+        if early is not None:
+            early.close()
     report.stages["tiles"] = time.perf_counter() - t0
     order = [t.tile.name for t in tasks] + [b.name for b in index.bad]
     report.tiles = [records[n] for n in order]
@@ -130,8 +133,8 @@ def run_tiles(index: TileIndex, tasks: list[TileTask], report: RunReport, progre
 
 
 def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None = None, force: bool = False,
-            write_las: bool | None = None, progress=None, tile_function: TileFunction | None = None
-            ) -> RunReport:
+            write_las: bool | None = None, progress=None, tile_function: TileFunction | None = None,
+            early=None) -> RunReport:
     """Run a batch job: index, model, tiles, mosaics, routes; writes ``report.json`` and returns the report.
 
     Parameters
@@ -152,12 +155,25 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     tile_function : callable, optional
         Runs each task instead of :func:`~aerialmap.batch.tilework.process_tile` (a wrapper around it, for
         instrumentation or fault injection in tests).
+    early : EarlyReads, optional
+        LAZ files being decoded since before the job started (:mod:`aerialmap.io.early`; the command's,
+        for a run in this process); the job closes it.
 
     Returns
     -------
     RunReport
         Check ``report.ok``; failed tiles are in ``report.failed`` and the summary.
     """
+    try:
+        return _run_job(cfg, scheduler=scheduler, workers=workers, force=force, write_las=write_las,
+                        progress=progress, tile_function=tile_function, early=early)
+    finally:
+        if early is not None:
+            early.close()
+
+
+def _run_job(cfg: JobConfig, *, scheduler, workers, force, write_las, progress, tile_function, early
+             ) -> RunReport:
     from ..cost import load_vehicle
 
     prog = as_progress(progress)
@@ -213,7 +229,7 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
                              dtm=cfg.output.dtm, geometry=cfg.output.geometry)
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
                             memory_limit=cfg.run.memory_limit, tile_function=tile_function,
-                            unit_points=cfg.run.unit_points)
+                            unit_points=cfg.run.unit_points, early=early)
         prog.stage("mosaics")
         t0 = time.perf_counter()
         try:

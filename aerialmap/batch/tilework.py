@@ -288,23 +288,42 @@ def process_unit(unit: UnitTask, ground_ready: Callable[[], object] | None = Non
     PCA kernel meanwhile, and takes its DTM from the block's raster in the classification's ground thread
     (:func:`~aerialmap.pipeline.classify_cloud_strips` with a callable ``dtm``). The outputs are the same:
     only the moment the block's raster is read changes."""
+    return start_unit(unit, ground_ready)()
+
+
+def start_unit(unit: UnitTask, ground_ready: Callable[[], object] | None = None) -> Callable[[], list[dict]]:
+    """:func:`process_unit` in two steps: computes the unit here (read, ground, features, classes) and
+    returns the function that writes its tiles (each tile's rasters, then its sidecar) and returns the
+    records; call it once, in any thread (the in-process scheduler writes a unit while it computes the
+    next one). The outputs are those of :func:`process_unit`."""
     t_start = time.perf_counter()
     started = time.time()
     _worker_setup()
     recs = [TileRecord(name=t.tile.name, path=str(t.tile.path), status="ok", points=t.tile.count,
                        unit=unit.name) for t in unit.tasks]
+    what = unit.name or unit.tasks[0].tile.name
+    write = None
     try:
-        _run_unit(unit, recs, ground_ready)
+        write = _run_unit(unit, recs, ground_ready)
     except Exception as err:  # noqa: BLE001 - a failing tile must never stop the batch
-        _fail(recs, err, unit.name or unit.tasks[0].tile.name)
-    seconds = time.perf_counter() - t_start
-    ended = time.time()
-    n = max(1, sum(r.cells for r in recs))
-    for r in recs:  # the unit's time shared by cells
-        r.seconds = round(seconds * (r.cells / n if r.cells else 1.0 / len(recs)), 3)
-        r.peak_rss = peak_rss()
-        r.started, r.ended = round(started, 3), round(ended, 3)
-    return [r.to_dict() for t, r in zip(unit.tasks, recs, strict=True) if t.tile.name not in unit.skip]
+        _fail(recs, err, what)
+
+    def finish() -> list[dict]:
+        if write is not None:
+            try:
+                write()
+            except Exception as err:  # noqa: BLE001 - as above
+                _fail(recs, err, what)
+        seconds = time.perf_counter() - t_start
+        ended = time.time()
+        n = max(1, sum(r.cells for r in recs))
+        for r in recs:  # the unit's time shared by cells
+            r.seconds = round(seconds * (r.cells / n if r.cells else 1.0 / len(recs)), 3)
+            r.peak_rss = peak_rss()
+            r.started, r.ended = round(started, 3), round(ended, 3)
+        return [r.to_dict() for t, r in zip(unit.tasks, recs, strict=True) if t.tile.name not in unit.skip]
+
+    return finish
 
 
 def _fail(recs: list[TileRecord], err: BaseException, what: str) -> None:
@@ -319,7 +338,9 @@ def _fail(recs: list[TileRecord], err: BaseException, what: str) -> None:
             r.status, r.error = "error", msg
 
 
-def _run_unit(unit: UnitTask, recs: list[TileRecord], ground_ready: Callable[[], object] | None) -> None:
+def _run_unit(unit: UnitTask, recs: list[TileRecord], ground_ready: Callable[[], object] | None
+              ) -> Callable[[], None] | None:
+    """Compute the unit into ``recs``; returns the function writing its tiles (None: written already)."""
     timings = Timings()
     t0 = time.perf_counter()
     first = unit.tasks[0]
@@ -344,7 +365,7 @@ def _run_unit(unit: UnitTask, recs: list[TileRecord], ground_ready: Callable[[],
         for t, r in rest:
             done = process_tile(t, ground_ready)
             r.__dict__.update(TileRecord.from_dict({**done, "unit": r.unit}).__dict__)
-        return
+        return None
     dtm = None
     ground_problems: dict[str, str] = {}
     if unit.ground is not None:
@@ -379,26 +400,30 @@ def _run_unit(unit: UnitTask, recs: list[TileRecord], ground_ready: Callable[[],
     problems = {**ground_problems, **problems}
     shared = dict(timings.stages)
     cells = sum(Grid.from_dict(t.tile_grid).size for t in unit.tasks)
-    # the tiles' rasters are written two at a time (GDAL compresses without the GIL)
-    from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        for t, r, cg in zip(unit.tasks, recs, cost_grids, strict=True):
-            if r.status != "ok" or t.tile.name in unit.skip:
-                continue
-            r.warnings += [f"halo from tile {n} missing ({e.splitlines()[0][:120]}); cells near it may differ"
-                           for n, e in problems.items()]
-            r.halo_points = halo_points
-            share = Grid.from_dict(t.tile_grid).size / max(1, cells)
-            r.stages = {k: v * share for k, v in shared.items()}
-            rs, cs = cg.window_in(out_grid)
-            crop = (classes[rs, cs], None if probs is None else probs[rs, cs], dtm[rs, cs],
-                    None if layer is None else layer.crop(cg))
-            try:
-                _write_tile(t, r, cg, *crop, names, colors, pool)
-            except Exception as err:  # noqa: BLE001 - this tile only
-                r.outputs = {}
-                _fail([r], err, t.tile.name)
+    def write() -> None:
+        # the tiles' rasters are written two at a time (GDAL compresses without the GIL)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            for t, r, cg in zip(unit.tasks, recs, cost_grids, strict=True):
+                if r.status != "ok" or t.tile.name in unit.skip:
+                    continue
+                r.warnings += [f"halo from tile {n} missing ({e.splitlines()[0][:120]}); cells near it may "
+                               f"differ" for n, e in problems.items()]
+                r.halo_points = halo_points
+                share = Grid.from_dict(t.tile_grid).size / max(1, cells)
+                r.stages = {k: v * share for k, v in shared.items()}
+                rs, cs = cg.window_in(out_grid)
+                crop = (classes[rs, cs], None if probs is None else probs[rs, cs], dtm[rs, cs],
+                        None if layer is None else layer.crop(cg))
+                try:
+                    _write_tile(t, r, cg, *crop, names, colors, pool)
+                except Exception as err:  # noqa: BLE001 - this tile only
+                    r.outputs = {}
+                    _fail([r], err, t.tile.name)
+
+    return write
 
 
 def _write_tile(task: TileTask, rec: TileRecord, cost_grid: Grid, classes: np.ndarray, probs, dtm: np.ndarray,

@@ -92,13 +92,18 @@ def run(
     When tiles (or routes) failed, the others are finished first, then the command fails with a one-line
     error naming them (exit status 2); the run report lists every tile with its error.
     """
-    from ..batch.config import load_job
-    from ..batch.runner import run_job
+    from ..batch.jobfile import early_tiles
+    from ..io.early import EarlyReads
 
-    cfg = load_job(config)
-    with job_progress(quiet) as prog:
-        report = run_job(cfg, scheduler=scheduler, workers=workers, force=force, write_las=write_las,
-                         progress=prog)
+    # a run in this process: a helper decodes the first tiles while the job's modules load (io.early)
+    with EarlyReads(early_tiles(config, scheduler=scheduler, workers=workers, force=force)) as early:
+        from ..batch.config import load_job
+        from ..batch.runner import run_job
+
+        cfg = load_job(config)
+        with job_progress(quiet) as prog:
+            report = run_job(cfg, scheduler=scheduler, workers=workers, force=force, write_las=write_las,
+                             progress=prog, early=early)
     typer.echo(report.summary())
     for w in report.warnings:
         typer.echo(f"warning: {w}")

@@ -1037,13 +1037,14 @@ class DecodePool:
     that fails to start or dies is not used again. ``AERIALMAP_READ_HELPER=0`` turns the helpers off.
     """
 
-    def __init__(self, size: int = 2):
+    def __init__(self, size: int = 2, *, early=None):
         import os
         import queue
 
         self._free: queue.Queue = queue.Queue()
         self._all: list[_PoolHelper] = []
-        self.helped = 0  # files decoded by a helper
+        self._early = early  # an aerialmap.io.early.EarlyReads (closed with the pool)
+        self.helped = 0  # files decoded by a helper (of the pool or the early one)
         if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":
             return
         if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
@@ -1059,8 +1060,8 @@ class DecodePool:
 
     @property
     def size(self) -> int:
-        """Helpers running (0: every file is read in this process)."""
-        return len(self._all)
+        """Helpers running, the early reads' included (0: every file is read in this process)."""
+        return len(self._all) + (self._early.size if self._early is not None else 0)
 
     def __enter__(self) -> DecodePool:
         return self
@@ -1072,6 +1073,10 @@ class DecodePool:
         """All points of a LAS/LAZ file, as ``PointCloud.concat(list(iter_points(path, crs=crs)))``
         (an empty file: a cloud of no points); raises what :func:`iter_points` raises."""
         remote = isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))
+        if self._early is not None and not remote:  # decoded before the run needed it
+            cloud = self._read_early(_check_path(path), crs)
+            if cloud is not None:
+                return cloud
         if self._all and not remote:  # a URL is read (ranged or cached) by iter_points, in this process
             cloud = self._read_helped(_check_path(path), crs)
             if cloud is not None:
@@ -1081,8 +1086,10 @@ class DecodePool:
             return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=None)
         return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
 
-    def _read_helped(self, p: Path, crs) -> PointCloud | None:
-        """The cloud decoded by a helper, or None to read the file in this process."""
+    @staticmethod
+    def _header(p: Path, crs, max_points: int | None):
+        """``(header, crs)`` of a LAZ file a helper may decode (a local LAZ file, not COPC, of 1 to
+        ``max_points`` points, in metres), or None to read it in this process."""
         from . import copc
 
         if copc.handles(p):
@@ -1090,13 +1097,58 @@ class DecodePool:
         try:  # (no warnings.catch_warnings: not thread-safe; the header warns as iter_points' would)
             with laspy.open(p) as reader:
                 h = reader.header
-            if not h.are_points_compressed or not 0 < int(h.point_count) <= POOL_MAX_POINTS:
+            n = int(h.point_count)
+            if not h.are_points_compressed or n <= 0 or (max_points is not None and n > max_points):
                 return None
             file_crs, f = coordinate_frame(_file_crs(h, p, normalise_crs(crs), warn_replaced=False), p)
         except Exception:  # noqa: BLE001 - iter_points reads (and reports) it
             return None
-        if f != (1.0, 1.0, 1.0):
+        return (h, file_crs) if f == (1.0, 1.0, 1.0) else None
+
+    @staticmethod
+    def _cloud(rec: np.ndarray, h, file_crs) -> PointCloud:
+        cloud = _empty_cloud(int(h.point_count), set(h.point_format.dimension_names), file_crs)
+        _fill_from_records(rec, h, cloud, slice(0, len(cloud)))
+        return cloud
+
+    def _read_early(self, p: Path, crs) -> PointCloud | None:
+        """The cloud of the records the early helper decoded (:mod:`aerialmap.io.early`), when they are
+        those of the file's header as laspy reads it; else None (the file is read otherwise)."""
+        from .early import SELECTION
+
+        got = self._early.take(p)
+        if got is None:
             return None
+        try:
+            found = self._header(p, crs, None)
+            if found is None:
+                return None
+            h, file_crs = found
+            vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
+            import lazrs
+
+            bits = 0
+            for name in SELECTION:
+                bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
+            if (got.count != int(h.point_count) or got.offset != int(h.offset_to_point_data)
+                    or got.size != h.point_format.dtype().itemsize or got.vlr != bytes(vlr)
+                    or bits != _lazrs_bits(_selection(True))):
+                log.debug("early records of %s do not match its header: reading it here", p)
+                return None
+            rec = got.records(h.point_format.dtype())
+            cloud = self._cloud(rec, h, file_crs)
+            del rec
+            self.helped += 1
+            return cloud
+        finally:
+            got.close()
+
+    def _read_helped(self, p: Path, crs) -> PointCloud | None:
+        """The cloud decoded by a helper, or None to read the file in this process."""
+        found = self._header(p, crs, POOL_MAX_POINTS)
+        if found is None:
+            return None
+        h, file_crs = found
         helper = self._free.get()
         try:
             if not helper.alive:
@@ -1106,8 +1158,7 @@ class DecodePool:
             except _HelperFailed as err:  # a bad file (iter_points gives its error) or a dead helper
                 log.debug("decode helper failed on %s (%s): reading it here", p, err)
                 return None
-            cloud = _empty_cloud(int(h.point_count), set(h.point_format.dimension_names), file_crs)
-            _fill_from_records(rec, h, cloud, slice(0, len(cloud)))
+            cloud = self._cloud(rec, h, file_crs)
             del rec
             self.helped += 1
             return cloud
@@ -1115,7 +1166,9 @@ class DecodePool:
             self._free.put(helper)
 
     def close(self) -> None:
-        """Stop the helpers."""
+        """Stop the helpers (the early reads' too)."""
         for h in self._all:
             h.close()
         self._all = []
+        if self._early is not None:
+            self._early.close()

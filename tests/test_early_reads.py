@@ -1,0 +1,161 @@
+"""EarlyReads: a helper process decodes a job's LAZ files while ``aerialmap run`` imports its modules; the
+point stores then take the records. The cloud must be the one iter_points gives, bit for bit, with its
+errors; files the run does not need are freed; a file not started is read in the process; the helper
+never changes what a run writes."""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+import yaml
+from conftest import assert_same_cloud, random_las
+
+from aerialmap.batch.jobfile import early_tiles
+from aerialmap.errors import PointCloudError
+from aerialmap.io.early import SELECTION, EarlyReads
+from aerialmap.io.pointcloud import DecodePool, PointCloud, _lazrs_bits, _selection, iter_points
+
+
+def _write(path, fmt=7, n=30_000, seed=0, crs=2154):
+    return random_las(path, fmt=fmt, n=n, seed=seed, crs=crs, scan_flags=False)
+
+
+def _in_process(path, crs=None):
+    parts = list(iter_points(path, crs=crs))
+    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+
+
+def test_selection_is_the_one_the_process_reads():
+    import lazrs
+
+    bits = 0
+    for name in SELECTION:
+        bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
+    assert bits == _lazrs_bits(_selection(True))
+
+
+def test_early_records_give_the_clouds_of_iter_points(tmp_path):
+    # formats 3 (LAS 1.2), 7 and 8 (LAS 1.4), files of one and of several LAZ chunks (50 k points each)
+    files = [_write(tmp_path / f"f{i}.laz", fmt=fmt, n=n, seed=i)
+             for i, (fmt, n) in enumerate([(3, 5_000), (7, 120_000), (8, 90_000), (7, 70_000)])]
+    with EarlyReads(files) as early:
+        assert early.size == 1  # memfd, SCM_RIGHTS and the lazrs wheel are there on Linux
+        assert early.wait_idle(60)
+        assert early.decoded == len(files)
+        pool = DecodePool(0, early=early)
+        for p in files:
+            assert_same_cloud(pool.read(p), _in_process(p))
+        assert pool.helped == early.taken == len(files)
+        assert early._held == 0  # every record taken was freed
+        # taken once: a second read is the process's own, the same cloud
+        assert_same_cloud(pool.read(files[1], crs="EPSG:2154"), _in_process(files[1], crs="EPSG:2154"))
+        assert pool.helped == len(files)
+
+
+def test_prefer_frees_what_the_run_does_not_need_and_starts_nothing_new(tmp_path):
+    files = [_write(tmp_path / f"f{i}.laz", n=20_000, seed=i) for i in range(4)]
+    # room for two files' records ahead: the helper decodes two, then waits
+    with EarlyReads(files, max_ahead=2 * 20_000 * 36 - 1) as early:
+        assert early.wait_idle(60)
+        assert early.decoded == 2 and len(early._done) == 2
+        early.prefer([files[1], files[3]])  # files[0] is not needed, files[3] not decoded yet
+        assert list(early._done) == [os.path.realpath(files[1])] and early._pending == []
+        assert early.take(files[0]) is None and early.take(files[3]) is None and early.take(files[2]) is None
+        got = early.take(files[1])
+        assert got is not None and got.count == 20_000
+        got.close()
+        assert early._held == 0 and early.decoded == 2
+
+
+def test_a_file_not_started_is_read_in_the_process(tmp_path):
+    files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
+    with EarlyReads(files, max_ahead=1) as early:  # one file, then the helper waits
+        assert early.wait_idle(60)
+        pool = DecodePool(0, early=early)
+        assert_same_cloud(pool.read(files[2]), _in_process(files[2]))  # struck off the list, read here
+        assert pool.helped == 0
+        assert_same_cloud(pool.read(files[0]), _in_process(files[0]))
+        assert pool.helped == 1
+        assert early.wait_idle(60) and early.decoded == 2  # files[1], once there was room
+
+
+def test_bad_files_give_the_errors_of_iter_points(tmp_path):
+    good = _write(tmp_path / "good.laz", n=60_000)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(data[:len(data) // 2])  # points cut short: the helper fails, iter_points' error
+    garbage = tmp_path / "garbage.laz"  # random bytes after the header: lazrs may abort the helper
+    garbage.write_bytes(data[:2000] + bytes(np.random.default_rng(1).integers(0, 256, len(data) - 2000,
+                                                                              dtype=np.uint8)))
+    notlas = tmp_path / "notlas.laz"
+    notlas.write_bytes(b"hello" * 100)
+    after = _write(tmp_path / "after.laz", n=20_000, seed=5)
+    with EarlyReads([cut, notlas, garbage, after]) as early:
+        assert early.wait_idle(60)
+        pool = DecodePool(0, early=early)
+        for bad in (cut, notlas, garbage):
+            with pytest.raises(PointCloudError) as want:
+                _in_process(bad)
+            with pytest.raises(PointCloudError) as got:
+                pool.read(bad)
+            assert str(got.value) == str(want.value) and "\n" not in str(got.value)
+        # decoded by the helper, or read here if the garbage killed it: the same cloud
+        assert_same_cloud(pool.read(after), _in_process(after))
+        assert early._held == 0
+
+
+def test_a_killed_helper_leaves_the_files_to_the_process(tmp_path):
+    files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
+    with EarlyReads(files, max_ahead=1) as early:
+        assert early.wait_idle(60)
+        for _sock, proc in early._helpers:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        pool = DecodePool(0, early=early)
+        for p in files:
+            assert_same_cloud(pool.read(p), _in_process(p))
+        assert early.wait_idle(10)
+
+
+def test_helper_off_by_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
+    p = _write(tmp_path / "a.laz")
+    with EarlyReads([p]) as early:
+        assert early.size == 0 and early.take(p) is None
+
+
+def _job(tmp_path, **extra):
+    tiles = tmp_path / "tiles"
+    tiles.mkdir(exist_ok=True)
+    for i in range(2):
+        _write(tiles / f"t{i}.laz", n=2_000, seed=i)
+    (tiles / "plain.las").write_bytes((tiles / "t0.laz").read_bytes()[:0])  # not LAZ: never early
+    job = tmp_path / "job.yaml"
+    job.write_text(yaml.safe_dump({"tiles": "tiles/*.la[sz]", "output": {"dir": "out"}, **extra}))
+    return job, sorted(tiles.glob("*.laz"))
+
+
+def test_early_tiles_of_a_job(tmp_path, monkeypatch):
+    monkeypatch.delenv("AERIALMAP_SCHEDULER", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    job, laz = _job(tmp_path)
+    assert early_tiles(job) == [p.resolve() for p in laz]  # auto on 2 cores: in this process
+    assert early_tiles(job, scheduler="local") == [] and early_tiles(job, workers=2) == []
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert early_tiles(job) == [] and early_tiles(job, scheduler="sync") == [p.resolve() for p in laz]
+    monkeypatch.setenv("AERIALMAP_SCHEDULER", "tcp://10.0.0.1:8786")
+    assert early_tiles(job) == []
+    monkeypatch.delenv("AERIALMAP_SCHEDULER")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "report.json").write_text("{}")  # a rerun: few tiles to read, none decoded early
+    assert early_tiles(job, scheduler="sync") == []
+    assert early_tiles(job, scheduler="sync", force=True) == [p.resolve() for p in laz]
+    job2, _ = _job(tmp_path, run={"scheduler": "local"})
+    assert early_tiles(job2) == [] and early_tiles(job2, scheduler="sync", force=True)
+    url = tmp_path / "url.yaml"
+    url.write_text(yaml.safe_dump({"tiles": ["https://example.org/a.laz"], "output": {"dir": "o"}}))
+    assert early_tiles(url, scheduler="sync") == []
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("tiles: [unclosed")
+    assert early_tiles(broken, scheduler="sync") == [] and early_tiles(tmp_path / "missing.yaml") == []
