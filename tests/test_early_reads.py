@@ -55,8 +55,8 @@ def test_early_records_give_the_clouds_of_iter_points(tmp_path):
 
 def test_prefer_frees_what_the_run_does_not_need_and_starts_nothing_new(tmp_path):
     files = [_write(tmp_path / f"f{i}.laz", n=20_000, seed=i) for i in range(4)]
-    # room for two files' records ahead: the helper decodes two, then waits
-    with EarlyReads(files, max_ahead=2 * 20_000 * 36 - 1) as early:
+    # room for two files' records ahead (36-byte records of format 7): the helper decodes two, then waits
+    with EarlyReads(files, max_ahead=2 * 20_000 * 36) as early:
         assert early.wait_idle(60)
         assert early.decoded == 2 and len(early._done) == 2
         early.prefer([files[1], files[3]])  # files[0] is not needed, files[3] not decoded yet
@@ -70,7 +70,7 @@ def test_prefer_frees_what_the_run_does_not_need_and_starts_nothing_new(tmp_path
 
 def test_a_file_not_started_is_read_in_the_process(tmp_path):
     files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
-    with EarlyReads(files, max_ahead=1) as early:  # one file, then the helper waits
+    with EarlyReads(files, max_ahead=10_000 * 36) as early:  # one file, then the helper waits
         assert early.wait_idle(60)
         pool = DecodePool(0, early=early)
         assert_same_cloud(pool.read(files[2]), _in_process(files[2]))  # struck off the list, read here
@@ -78,6 +78,18 @@ def test_a_file_not_started_is_read_in_the_process(tmp_path):
         assert_same_cloud(pool.read(files[0]), _in_process(files[0]))
         assert pool.helped == 1
         assert early.wait_idle(60) and early.decoded == 2  # files[1], once there was room
+
+
+def test_a_file_larger_than_the_records_allowed_is_left_to_the_process(tmp_path):
+    big = _write(tmp_path / "big.laz", n=120_000, seed=1)
+    small = _write(tmp_path / "small.laz", n=10_000, seed=2)
+    with EarlyReads([big, small], max_ahead=110_000 * 36) as early:
+        assert early.wait_idle(60)
+        assert early.decoded == 1 and early.take(big) is None  # refused by the helper, not decoded
+        pool = DecodePool(0, early=early)
+        assert_same_cloud(pool.read(big), _in_process(big))
+        assert_same_cloud(pool.read(small), _in_process(small))
+        assert pool.helped == 1
 
 
 def test_bad_files_give_the_errors_of_iter_points(tmp_path):
@@ -107,7 +119,7 @@ def test_bad_files_give_the_errors_of_iter_points(tmp_path):
 
 def test_a_killed_helper_leaves_the_files_to_the_process(tmp_path):
     files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
-    with EarlyReads(files, max_ahead=1) as early:
+    with EarlyReads(files, max_ahead=10_000 * 36) as early:
         assert early.wait_idle(60)
         for _sock, proc in early._helpers:
             os.kill(proc.pid, signal.SIGKILL)

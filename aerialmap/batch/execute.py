@@ -193,11 +193,15 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     for the block's raster only then (the ground filter is mostly serial, the tiles' kernels use every
     core: as ``classify`` runs its ground model beside the PCA kernel). The next block's ground runs
     beside the units of the blocks done. A unit's tiles are written (rasters, then sidecars) in a writer
-    thread while the next unit computes (one unit written at a time). ``early`` (the files decoded since
+    thread while the next unit computes (one unit written at a time; units of up to
+    :data:`WRITE_BEHIND_POINTS` points). ``early`` (the files decoded since
     the command started) is told which files the stores need, and closed with the store threads' helpers."""
     from concurrent.futures import ThreadPoolExecutor
 
     units = sorted(units, key=_spatial_order(units))
+    # the smallest block first: its stores and ground are done soonest, so the first units wait least;
+    # the larger block's ground then runs beside the first block's units (reported in the plan's order)
+    planned, grounds = grounds, sorted(grounds, key=lambda g: g.points)
     order = [g.name for g in grounds]
     run_order = sorted(units, key=lambda u: order.index(_block(u, block_of)) if _block(u, block_of) in order
                        else len(order))  # stable: each block's units stay in spatial order
@@ -244,11 +248,13 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
         futures = {g.name: ground_pool.submit(ground, g) for g in grounds}
         reported: set[str] = set()
 
-        def report_grounds(done_only: bool) -> None:  # in block order, each once, as they finish
-            for g in grounds:
+        def report_grounds(done_only: bool) -> None:  # in the plan's order, each once, as they finish
+            for g in planned:
                 f = futures[g.name]
-                if g.name in reported or (done_only and not f.done()):
+                if g.name in reported:
                     continue
+                if done_only and not f.done():
+                    return
                 reported.add(g.name)
                 with contextlib.suppress(Exception):  # a block that raised is reported by its tiles
                     doc = f.result()
@@ -267,7 +273,11 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             wait_stores([n for t in u.tasks for n in (t.stores or {})])
             b = _block(u, block_of)
             ready = futures[b].result if b in futures else None
-            if fn is None:  # computed here; written in the writer thread while the next one computes
+            behind = fn is None and u.points <= WRITE_BEHIND_POINTS
+            if not behind and writing is not None:  # a large unit computes with nothing else held
+                written()
+                writing = None
+            if fn is None:  # computed here; a small one written in the writer thread while the next computes
                 finish = start_unit(u, ready)
             else:
                 done = _after(fn, u, ground_ready=ready)
@@ -275,10 +285,20 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             if writing is not None:
                 written()
             writing = (u, writer.submit(finish))
+            if not behind:
+                written()
+                writing = None
             report_grounds(done_only=True)
         if writing is not None:
             written()
         report_grounds(done_only=False)
+
+
+# the in-process scheduler writes a unit of up to this many points in its writer thread while it computes the
+# next one (a 200 m tile's writes took 0.10 s of its unit's 0.26 s, on fewer cores than the compute); a larger
+# unit's outputs (e.g. 90 MB of geometry layer for a 1 km tile) would be held beside the next unit's peak, so
+# it is written before the next starts
+WRITE_BEHIND_POINTS = 1_000_000
 
 
 def _decode_pool(stores: list[StoreTask], early=None):

@@ -30,17 +30,20 @@ import threading
 
 log = logging.getLogger(__name__)
 
-#: decoded records held at most (bytes) ahead of the stores that take them; the helper waits beyond
-MAX_AHEAD_BYTES = 384 << 20
+#: decoded records held at most (bytes) ahead of the stores that take them; the helper waits beyond, and a
+#: file whose records would pass it is read by the process (a 200 m tile of 500 k points holds 18 MB; the
+#: imports leave time for about four; a 1 km tile of 2.5 M points, 90 MB, is decoded alone)
+MAX_AHEAD_BYTES = 128 << 20
 
 #: the layers decoded (lazrs selection names), as :func:`aerialmap.io.pointcloud._selection` with classes
 SELECTION = ("XY_RETURNS_CHANNEL", "Z", "INTENSITY", "RGB", "CLASSIFICATION")
 
 _REPLY = struct.Struct("<qqq")  # point count (-1: an error follows as text), record size, offset to points
 
-# the helper (``python -S -c``; imports lazrs only): reads one request per packet (a path in hex), decodes
-# the file's records (the LASzip VLR and the point offset from its own header) into a new memfd and sends
-# (count, record size, offset) + the VLR with the memfd; an error is (-1, 0, 0) + its text
+# the helper (``python -S -c``; imports lazrs only): reads one request per packet (a path in hex and the
+# bytes of records it may make), decodes the file's records (the LASzip VLR and the point offset from its
+# own header) into a new memfd and sends (count, record size, offset) + the VLR with the memfd; an error (a
+# file larger than allowed included: it is read in the process) is (-1, 0, 0) + its text
 _HELPER_CODE = r"""
 import mmap, os, signal, socket, struct, sys
 signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the owner's: it stops this process
@@ -83,12 +86,15 @@ while True:
         break  # the owner closed its end
     fd = -1
     try:
-        path = bytes.fromhex(req.decode()).decode("utf-8", "surrogateescape")
+        path_hex, budget = req.decode().split()
+        path = bytes.fromhex(path_hex).decode("utf-8", "surrogateescape")
         with open(path, "rb") as f:
             offset, count, vlr = layout(f)
             size = lazrs.LazVlr(vlr).item_size()
             if count <= 0 or count * size > os.fstat(f.fileno()).st_size * 1024:
                 raise ValueError("no points, or more than the file can hold")
+            if count * size > int(budget):
+                raise ValueError("larger than the records the owner holds at most")
             fd = os.memfd_create("aerialmap-early")
             os.ftruncate(fd, count * size)
             with mmap.mmap(fd, count * size) as mem, memoryview(mem) as view:
@@ -154,7 +160,8 @@ class EarlyReads:
     helpers : int
         Helper processes (one: the imports hold the other core; each decodes on one core).
     max_ahead : int
-        Decoded bytes held at most before the helpers wait for :meth:`take`.
+        Decoded bytes held at most: the helpers wait for :meth:`take` beyond, and leave a file whose
+        records would pass it to the process (a large tile is read there chunk by chunk, as without them).
     """
 
     def __init__(self, paths, *, helpers: int = 1, max_ahead: int = MAX_AHEAD_BYTES):
@@ -215,7 +222,9 @@ class EarlyReads:
                         return
                     current = self._pending.pop(0)
                     self._busy.add(current)
-                sock.send(os.fsencode(current).hex().encode())
+                with self._cond:
+                    budget = max(0, self._max - self._held)
+                sock.send(f"{os.fsencode(current).hex()} {budget}".encode())
                 msg, fds, _flags, _addr = socket.recv_fds(sock, 1 << 16, 1)
                 if len(msg) < _REPLY.size:
                     raise EOFError("the helper ended")
