@@ -26,7 +26,6 @@ from typing import Literal
 
 import numpy as np
 from pydantic import Field, PrivateAttr, field_validator, model_validator
-from scipy import ndimage
 
 from .config import StrictModel, find_named_config, load_yaml
 from .errors import ConfigError, InputError
@@ -230,6 +229,8 @@ def _inflate_in_place(out: np.ndarray, radius_cells: float) -> None:
     imp = np.isposinf(out)
     if not imp.any() or imp.all():
         return
+    from scipy import ndimage  # imported where used: importing this module costs no 0.3 s for it
+
     lim = radius_cells + 1e-9
     reach = int(math.floor(lim))
     if reach <= DILATE_MAX_RADIUS:
@@ -438,6 +439,8 @@ def large_unknown(unknown: np.ndarray, *, max_gap_cells: int) -> np.ndarray:
     if side == 1:
         return u.copy()
     if not _use_numba(u.size):
+        from scipy import ndimage
+
         return ndimage.binary_opening(u, structure=np.ones((side, side), dtype=bool))
     box = _box_kernel()
     lo, hi = -(side // 2), side - 1 - side // 2

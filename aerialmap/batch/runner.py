@@ -174,8 +174,6 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
 
 def _run_job(cfg: JobConfig, *, scheduler, workers, force, write_las, progress, tile_function, early
              ) -> RunReport:
-    from ..cost import load_vehicle
-
     prog = as_progress(progress)
     t_start = time.perf_counter()
     out_dir = Path(cfg.output.dir)
@@ -207,7 +205,11 @@ def _run_job(cfg: JobConfig, *, scheduler, workers, force, write_las, progress, 
         if model_path is not None and cfg.train.model is not None:
             check_model_classes(model_path, cfg)
         report.stages["train"] = time.perf_counter() - t0
-        vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle is not None else None
+        vehicle = None
+        if cfg.vehicle is not None:
+            from ..cost import load_vehicle
+
+            vehicle = load_vehicle(cfg.vehicle)
         las = None
         if write_las:
             from ..classes import load_class_list
