@@ -249,6 +249,21 @@ def test_deterministic():
     assert np.array_equal(ground_surface(x, y, z, grid), ground_surface(x, y, z, grid))
 
 
+@pytest.mark.parametrize("seed", [0, 6])
+def test_dtm_alone_is_the_dtm_of_the_classifying_run(seed):
+    # want_ground=False (the batch's ground blocks) skips the per-point flags and retests only the cells
+    # whose decisions may have changed in the last pass: the same DTM bit for bit, on a sloped scene with
+    # objects and noise
+    x, y, z, _ = box_and_tree_scene(seed=seed)
+    z = z + 0.05 * (x - 500.0) + np.random.default_rng(seed).normal(0.0, 0.03, z.size)
+    extent = Grid.from_bounds(490.0, 1990.0, 569.9, 2069.9, 0.3)
+    full = ground_model(x, y, z, extent=extent)
+    alone = ground_model(x, y, z, extent=extent, want_ground=False)
+    assert full.ground.size == x.size and full.ground.any() and alone.ground.size == 0
+    assert alone.grid == full.grid and np.array_equal(alone.dtm, full.dtm)
+    assert np.array_equal(alone.low_outlier, full.low_outlier)
+
+
 def test_points_just_below_the_refined_surface_are_ground_in_the_final_pass():
     # 0.45 m under a flat plane: beyond the 0.3 m tolerance but within 2x, and not a low outlier (2.5 m);
     # the fixed band (noise_band_k 0: with the measured-noise band, see below, 2x is 2x the noise band)

@@ -285,6 +285,7 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             if writing is not None:
                 written()
             writing = (u, writer.submit(finish))
+            finish = done = None  # the unit's outputs held by the writer's task only
             if not behind:
                 written()
                 writing = None

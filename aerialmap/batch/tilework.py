@@ -309,11 +309,14 @@ def start_unit(unit: UnitTask, ground_ready: Callable[[], object] | None = None)
         _fail(recs, err, what)
 
     def finish() -> list[dict]:
-        if write is not None:
+        nonlocal write
+        w, write = write, None  # the unit's outputs are freed once written
+        if w is not None:
             try:
-                write()
+                w()
             except Exception as err:  # noqa: BLE001 - as above
                 _fail(recs, err, what)
+            del w
         seconds = time.perf_counter() - t_start
         ended = time.time()
         n = max(1, sum(r.cells for r in recs))
@@ -577,7 +580,8 @@ def _ground_block(task: GroundTask) -> dict:
     del idx, _start
     x, y, z = cloud.x[order], cloud.y[order], cloud.z[order]
     del cloud, order
-    model = ground_model(x, y, z, GroundConfig.model_validate(task.config), extent=extent)
+    # the DTM alone (as classify's ground_surface): the per-point flags would cost a last pass over every point
+    model = ground_model(x, y, z, GroundConfig.model_validate(task.config), extent=extent, want_ground=False)
     n = int(x.size)
     del x, y, z
     keep = Grid.from_dict(task.keep).clip(model.grid)

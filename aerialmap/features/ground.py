@@ -554,7 +554,8 @@ def _lowest(x, y, z, config: GroundConfig, extent: Grid | None,
 
 
 # ---------------------------------------------------------------------------------------------- public
-def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | None = None) -> GroundModel:
+def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | None = None,
+                 want_ground: bool = True) -> GroundModel:
     """Run the configured ground filter on points; returns its raster, DTM and per-point ground flags.
 
     Parameters
@@ -565,6 +566,9 @@ def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | 
         Method and options; defaults to ``GroundConfig()``.
     extent : Grid, optional
         A grid the filter's raster must also cover (the raster always covers the points).
+    want_ground : bool
+        False: the DTM alone is wanted (``smrf``: ``ground`` left empty, and its last pass does not
+        classify every point again, only the cells whose decisions may have changed; the same DTM).
 
     Returns
     -------
@@ -574,7 +578,7 @@ def ground_model(x, y, z, config: GroundConfig | None = None, *, extent: Grid | 
     x, y, z, bounds = _checked_points(x, y, z)
     if config.method == "lowest":
         return _lowest(x, y, z, config, extent, bounds)
-    return _smrf(x, y, z, config, extent, bounds=bounds)
+    return _smrf(x, y, z, config, extent, want_ground=want_ground, bounds=bounds)
 
 
 def classify_ground(x, y, z, config: GroundConfig | None = None) -> np.ndarray:
