@@ -199,9 +199,9 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     from concurrent.futures import ThreadPoolExecutor
 
     units = sorted(units, key=_spatial_order(units))
-    # the smallest block first: its stores and ground are done soonest, so the first units wait least;
-    # the larger block's ground then runs beside the first block's units (reported in the plan's order)
-    planned, grounds = grounds, sorted(grounds, key=lambda g: g.points)
+    # the largest block first (as given): the smallest first gave no time measurably (200 m and 50 m tiles)
+    # and 50-115 MB more peak memory, the large block's ground then running beside whole units
+    planned = grounds
     order = [g.name for g in grounds]
     run_order = sorted(units, key=lambda u: order.index(_block(u, block_of)) if _block(u, block_of) in order
                        else len(order))  # stable: each block's units stay in spatial order
@@ -216,6 +216,9 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     stores = sorted(stores, key=lambda st: (rank.get(st.tile.name, len(grounds)),
                                             need.get(st.tile.name, len(run_order))))
     pool = _decode_pool(stores, early)
+    if early is not None:  # the files decoded early first: their records are freed soonest (a store of
+        # them only fills, sorts and writes), whichever block needs them
+        stores = sorted(stores, key=lambda st: not early.holds(st.tile.path))
     with contextlib.ExitStack() as stack:
         if pool is not None:
             stack.callback(pool.close)

@@ -271,6 +271,12 @@ class EarlyReads:
                     got.close()
             self._cond.notify_all()
 
+    def holds(self, path) -> bool:
+        """Whether the records of ``path`` are decoded (or being decoded) and not taken yet."""
+        k = _key(path)
+        with self._cond:
+            return k in self._busy or self._done.get(k) is not None
+
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Wait until the helpers have nothing left to start or finish (or cannot go on: closed, dead,
         or the records held reached ``max_ahead``); returns whether that happened within ``timeout``."""
