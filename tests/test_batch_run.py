@@ -393,6 +393,25 @@ def _rasters_and_las(root):
     return out
 
 
+def test_cli_run_decodes_tiles_while_it_imports_and_writes_the_reference_bytes(data, reference_run, tmp_path,
+                                                                              caplog):
+    import logging
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                   extra={"output": {"dtm": True, "write_las": True}})
+    with caplog.at_level(logging.DEBUG, logger="aerialmap.io.early"):
+        assert main(["run", str(cfg), "-q"]) == 0  # the job's scheduler: sync, the tiles' LAZ early
+    found = [r.getMessage() for r in caplog.records if r.name == "aerialmap.io.early" and "decoded" in r.message]
+    assert found, "the command started no early reads"
+    decoded, taken = (int(w) for w in found[0].split() if w.isdigit())
+    # whatever the helper decoded before the job knew its stores (here, with the modules imported already,
+    # maybe nothing), the stores took
+    assert taken == decoded <= len(paths)
+    assert _rasters_and_las(out) == _rasters_and_las(d / "out")
+
+
 def test_killed_run_resumes_to_identical_outputs(data, reference_run, tmp_path):
     import subprocess
     import sys

@@ -171,3 +171,60 @@ def test_early_tiles_of_a_job(tmp_path, monkeypatch):
     broken = tmp_path / "broken.yaml"
     broken.write_text("tiles: [unclosed")
     assert early_tiles(broken, scheduler="sync") == [] and early_tiles(tmp_path / "missing.yaml") == []
+
+
+def _script_with_helper(files, tail: str) -> str:
+    return f"""
+import os, signal, sys, time
+from aerialmap.io.early import EarlyReads
+early = EarlyReads({[str(f) for f in files]!r}, max_ahead=10_000 * 36)  # one file, then the helper waits
+assert early.wait_idle(60) and early.decoded == 1
+proc = early._helpers[0][1]
+print(proc.pid, flush=True)
+{tail}
+"""
+
+
+def test_ctrl_c_reaches_the_helper_which_leaves_it_to_the_owner(tmp_path):
+    import subprocess
+    import sys
+
+    files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
+    tail = """try:
+    os.killpg(os.getpgid(0), signal.SIGINT)
+    time.sleep(10)
+except KeyboardInterrupt:
+    time.sleep(0.5)  # the helper got the SIGINT too: it must still be there, for the owner to stop it
+    alive = proc.poll() is None
+    early.close()
+    print("interrupted", alive, proc.poll() is not None)
+"""
+    r = subprocess.run([sys.executable, "-c", _script_with_helper(files, tail)], capture_output=True, text=True,
+                       timeout=60, start_new_session=True)
+    assert r.stdout.split()[1:] == ["interrupted", "True", "True"], r.stdout + r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_killed_owner_leaves_no_helper_behind(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
+    owner = subprocess.Popen([sys.executable, "-c", _script_with_helper(files, "time.sleep(60)")],
+                             stdout=subprocess.PIPE, text=True, start_new_session=True)
+    helper = int(owner.stdout.readline())
+    os.kill(owner.pid, signal.SIGKILL)
+    owner.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:  # the helper reads the end of its socket and exits
+        try:
+            with open(f"/proc/{helper}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    break  # exited (a zombie until init reaps it)
+        except FileNotFoundError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(helper, signal.SIGKILL)
+        raise AssertionError("the helper outlived its owner")
