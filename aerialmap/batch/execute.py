@@ -199,9 +199,8 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     from concurrent.futures import ThreadPoolExecutor
 
     units = sorted(units, key=_spatial_order(units))
-    # the largest block first (as given): the smallest first gave no time measurably (200 m and 50 m tiles)
-    # and 50-115 MB more peak memory, the large block's ground then running beside whole units
-    planned = grounds
+    # the blocks largest first, as given (the smallest first saved no measurable time on 200 m and 50 m
+    # tiles and cost 50-115 MB of peak memory, the large block's ground then running beside whole units)
     order = [g.name for g in grounds]
     run_order = sorted(units, key=lambda u: order.index(_block(u, block_of)) if _block(u, block_of) in order
                        else len(order))  # stable: each block's units stay in spatial order
@@ -251,8 +250,8 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
         futures = {g.name: ground_pool.submit(ground, g) for g in grounds}
         reported: set[str] = set()
 
-        def report_grounds(done_only: bool) -> None:  # in the plan's order, each once, as they finish
-            for g in planned:
+        def report_grounds(done_only: bool) -> None:  # in block order, each once, as they finish
+            for g in grounds:
                 f = futures[g.name]
                 if g.name in reported:
                     continue
@@ -308,13 +307,13 @@ WRITE_BEHIND_POINTS = 1_000_000
 def _decode_pool(stores: list[StoreTask], early=None):
     """Helper processes decoding the LAZ files of the stores to write (:class:`~aerialmap.io.pointcloud.
     DecodePool`: two, one per store thread, for the small files; and ``early``, the files decoded since the
-    command started, told the order the stores need theirs in), or None when there is nothing for them."""
+    command started, told which files the stores need), or None when there is nothing for them."""
     from ..io.pointcloud import POOL_MAX_POINTS, DecodePool
 
     laz = [st for st in stores if str(st.tile.path).lower().endswith(".laz")
            and store_status(Path(st.folder), st.key) is None]
     if early is not None:
-        early.prefer([st.tile.path for st in laz])  # the order of `stores`; the others dropped
+        early.prefer([st.tile.path for st in laz])  # the files not needed are dropped
         if not early.size:
             early.close()
             early = None
