@@ -51,6 +51,63 @@ def random_las(path, *, fmt: int = 7, n: int = 30_000, seed: int = 0, crs: int |
     return Path(path)
 
 
+def iter_points_cloud(path, crs=None):
+    """The whole cloud :func:`aerialmap.io.pointcloud.iter_points` reads (its chunks concatenated): what a
+    helper-decoded read must equal bit for bit."""
+    from aerialmap.io.pointcloud import PointCloud, iter_points
+
+    parts = list(iter_points(path, crs=crs))
+    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+
+
+def bad_laz_copies(good: Path) -> tuple[Path, Path, Path]:
+    """Three broken files beside the LAZ file ``good``: its points cut short (``cut.laz``), random bytes
+    after its first 2000 (``garbage.laz``: lazrs may abort on its chunk table) and no LAS file at all
+    (``notlas.laz``)."""
+    import numpy as np
+
+    data = good.read_bytes()
+    cut, garbage, notlas = (good.parent / f"{n}.laz" for n in ("cut", "garbage", "notlas"))
+    cut.write_bytes(data[:len(data) // 2])
+    rng = np.random.default_rng(1)
+    garbage.write_bytes(data[:2000] + bytes(rng.integers(0, 256, len(data) - 2000, dtype=np.uint8)))
+    notlas.write_bytes(b"hello" * 100)
+    return cut, garbage, notlas
+
+
+def assert_errors_of_iter_points(read, paths) -> None:
+    """``read(path)`` raises, for each path, the one-line error :func:`iter_points_cloud` raises."""
+    from aerialmap.errors import PointCloudError
+
+    for bad in paths:
+        with pytest.raises(PointCloudError) as want:
+            iter_points_cloud(bad)
+        with pytest.raises(PointCloudError) as got:
+            read(bad)
+        assert str(got.value) == str(want.value) and "\n" not in str(got.value)
+
+
+def interrupt_script(setup: str, helper: str, stop: str) -> str:
+    """A Python script that runs ``setup``, sends Ctrl-C (SIGINT) to its whole process group, and on the
+    KeyboardInterrupt checks that the helper process ``helper`` (an expression) outlived the signal, runs
+    ``stop`` and prints ``interrupted <helper was alive> <helper stopped>``: run it with
+    ``start_new_session=True``."""
+    return f"""
+import os, signal, sys, time
+{setup}
+proc = {helper}
+time.sleep(0.5)
+try:
+    os.killpg(os.getpgid(0), signal.SIGINT)
+    time.sleep(10)
+except KeyboardInterrupt:
+    time.sleep(0.5)  # the helper got the SIGINT too: it must still be there, for its owner to stop it
+    alive = proc.poll() is None
+    {stop}
+    print("interrupted", alive, proc.poll() is not None)
+"""
+
+
 def assert_same_cloud(a, b) -> None:
     """Two point clouds hold the same fields, dtypes, values (bit for bit) and CRS."""
     import numpy as np

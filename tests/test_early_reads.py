@@ -6,24 +6,23 @@ never changes what a run writes."""
 import os
 import signal
 
-import numpy as np
-import pytest
 import yaml
-from conftest import assert_same_cloud, random_las
+from conftest import (
+    assert_errors_of_iter_points,
+    assert_same_cloud,
+    bad_laz_copies,
+    interrupt_script,
+    iter_points_cloud,
+    random_las,
+)
 
 from aerialmap.batch.jobfile import early_tiles
-from aerialmap.errors import PointCloudError
 from aerialmap.io.early import SELECTION, EarlyReads
-from aerialmap.io.pointcloud import DecodePool, PointCloud, _lazrs_bits, _selection, iter_points
+from aerialmap.io.pointcloud import DecodePool, _lazrs_bits, _selection
 
 
-def _write(path, fmt=7, n=30_000, seed=0, crs=2154):
-    return random_las(path, fmt=fmt, n=n, seed=seed, crs=crs, scan_flags=False)
-
-
-def _in_process(path, crs=None):
-    parts = list(iter_points(path, crs=crs))
-    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+def _write(path, fmt=7, n=30_000, seed=0):
+    return random_las(path, fmt=fmt, n=n, seed=seed, scan_flags=False)
 
 
 def test_selection_is_the_one_the_process_reads():
@@ -45,11 +44,11 @@ def test_early_records_give_the_clouds_of_iter_points(tmp_path):
         assert early.decoded == len(files)
         pool = DecodePool(0, early=early)
         for p in files:
-            assert_same_cloud(pool.read(p), _in_process(p))
+            assert_same_cloud(pool.read(p), iter_points_cloud(p))
         assert pool.helped == early.taken == len(files)
         assert early._held == 0  # every record taken was freed
         # taken once: a second read is the process's own, the same cloud
-        assert_same_cloud(pool.read(files[1], crs="EPSG:2154"), _in_process(files[1], crs="EPSG:2154"))
+        assert_same_cloud(pool.read(files[1], crs="EPSG:2154"), iter_points_cloud(files[1], crs="EPSG:2154"))
         assert pool.helped == len(files)
 
 
@@ -73,9 +72,9 @@ def test_a_file_not_started_is_read_in_the_process(tmp_path):
     with EarlyReads(files, max_ahead=10_000 * 36) as early:  # one file, then the helper waits
         assert early.wait_idle(60)
         pool = DecodePool(0, early=early)
-        assert_same_cloud(pool.read(files[2]), _in_process(files[2]))  # struck off the list, read here
+        assert_same_cloud(pool.read(files[2]), iter_points_cloud(files[2]))  # struck off the list, read here
         assert pool.helped == 0
-        assert_same_cloud(pool.read(files[0]), _in_process(files[0]))
+        assert_same_cloud(pool.read(files[0]), iter_points_cloud(files[0]))
         assert pool.helped == 1
         assert early.wait_idle(60) and early.decoded == 2  # files[1], once there was room
 
@@ -87,33 +86,20 @@ def test_a_file_larger_than_the_records_allowed_is_left_to_the_process(tmp_path)
         assert early.wait_idle(60)
         assert early.decoded == 1 and early.take(big) is None  # refused by the helper, not decoded
         pool = DecodePool(0, early=early)
-        assert_same_cloud(pool.read(big), _in_process(big))
-        assert_same_cloud(pool.read(small), _in_process(small))
+        assert_same_cloud(pool.read(big), iter_points_cloud(big))
+        assert_same_cloud(pool.read(small), iter_points_cloud(small))
         assert pool.helped == 1
 
 
 def test_bad_files_give_the_errors_of_iter_points(tmp_path):
-    good = _write(tmp_path / "good.laz", n=60_000)
-    data = good.read_bytes()
-    cut = tmp_path / "cut.laz"
-    cut.write_bytes(data[:len(data) // 2])  # points cut short: the helper fails, iter_points' error
-    garbage = tmp_path / "garbage.laz"  # random bytes after the header: lazrs may abort the helper
-    garbage.write_bytes(data[:2000] + bytes(np.random.default_rng(1).integers(0, 256, len(data) - 2000,
-                                                                              dtype=np.uint8)))
-    notlas = tmp_path / "notlas.laz"
-    notlas.write_bytes(b"hello" * 100)
+    cut, garbage, notlas = bad_laz_copies(_write(tmp_path / "good.laz", n=60_000))
     after = _write(tmp_path / "after.laz", n=20_000, seed=5)
     with EarlyReads([cut, notlas, garbage, after]) as early:
         assert early.wait_idle(60)
         pool = DecodePool(0, early=early)
-        for bad in (cut, notlas, garbage):
-            with pytest.raises(PointCloudError) as want:
-                _in_process(bad)
-            with pytest.raises(PointCloudError) as got:
-                pool.read(bad)
-            assert str(got.value) == str(want.value) and "\n" not in str(got.value)
+        assert_errors_of_iter_points(pool.read, (cut, notlas, garbage))
         # decoded by the helper, or read here if the garbage killed it: the same cloud
-        assert_same_cloud(pool.read(after), _in_process(after))
+        assert_same_cloud(pool.read(after), iter_points_cloud(after))
         assert early._held == 0
 
 
@@ -126,7 +112,7 @@ def test_a_killed_helper_leaves_the_files_to_the_process(tmp_path):
             proc.wait()
         pool = DecodePool(0, early=early)
         for p in files:
-            assert_same_cloud(pool.read(p), _in_process(p))
+            assert_same_cloud(pool.read(p), iter_points_cloud(p))
         assert early.wait_idle(10)
 
 
@@ -173,16 +159,12 @@ def test_early_tiles_of_a_job(tmp_path, monkeypatch):
     assert early_tiles(broken, scheduler="sync") == [] and early_tiles(tmp_path / "missing.yaml") == []
 
 
-def _script_with_helper(files, tail: str) -> str:
-    return f"""
-import os, signal, sys, time
-from aerialmap.io.early import EarlyReads
+def _with_helper(files) -> str:
+    """Python lines starting early reads of ``files`` whose helper decoded one and waits."""
+    return f"""from aerialmap.io.early import EarlyReads
 early = EarlyReads({[str(f) for f in files]!r}, max_ahead=10_000 * 36)  # one file, then the helper waits
 assert early.wait_idle(60) and early.decoded == 1
-proc = early._helpers[0][1]
-print(proc.pid, flush=True)
-{tail}
-"""
+print(early._helpers[0][1].pid, flush=True)"""
 
 
 def test_ctrl_c_reaches_the_helper_which_leaves_it_to_the_owner(tmp_path):
@@ -190,17 +172,9 @@ def test_ctrl_c_reaches_the_helper_which_leaves_it_to_the_owner(tmp_path):
     import sys
 
     files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
-    tail = """try:
-    os.killpg(os.getpgid(0), signal.SIGINT)
-    time.sleep(10)
-except KeyboardInterrupt:
-    time.sleep(0.5)  # the helper got the SIGINT too: it must still be there, for the owner to stop it
-    alive = proc.poll() is None
-    early.close()
-    print("interrupted", alive, proc.poll() is not None)
-"""
-    r = subprocess.run([sys.executable, "-c", _script_with_helper(files, tail)], capture_output=True, text=True,
-                       timeout=60, start_new_session=True)
+    script = interrupt_script(_with_helper(files), "early._helpers[0][1]", "early.close()")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                       start_new_session=True)
     assert r.stdout.split()[1:] == ["interrupted", "True", "True"], r.stdout + r.stderr
     assert "Traceback" not in r.stderr, r.stderr
 
@@ -211,7 +185,7 @@ def test_a_killed_owner_leaves_no_helper_behind(tmp_path):
     import time
 
     files = [_write(tmp_path / f"f{i}.laz", n=10_000, seed=i) for i in range(3)]
-    owner = subprocess.Popen([sys.executable, "-c", _script_with_helper(files, "time.sleep(60)")],
+    owner = subprocess.Popen([sys.executable, "-c", _with_helper(files) + "\nimport time\ntime.sleep(60)"],
                              stdout=subprocess.PIPE, text=True, start_new_session=True)
     helper = int(owner.stdout.readline())
     os.kill(owner.pid, signal.SIGKILL)

@@ -4,7 +4,7 @@ the cloud must be the one read_points returns, bit for bit, and its errors the s
 import warnings
 
 import pytest
-from conftest import assert_same_cloud, random_las
+from conftest import assert_same_cloud, interrupt_script, random_las
 
 from aerialmap.errors import PointCloudError
 from aerialmap.io import pointcloud
@@ -109,22 +109,10 @@ def test_ctrl_c_during_the_read_prints_no_traceback_from_the_helper(tmp_path):
     import sys
 
     p = _write(tmp_path / "f.laz")
-    script = f"""
-import os, signal, sys, time
-from aerialmap.io import pointcloud
+    setup = f"""from aerialmap.io import pointcloud
 pointcloud.HELPER_MIN_POINTS, pointcloud._HELPER_SLOTS = 1000, 3
-pending = pointcloud.start_read({str(p)!r}, chunk_size=2000)  # 30 chunks, 3 slots: the helper waits
-proc = pending._helper.proc
-time.sleep(0.5)
-try:
-    os.killpg(os.getpgid(0), signal.SIGINT)
-    time.sleep(10)
-except KeyboardInterrupt:
-    time.sleep(0.5)  # the helper got the SIGINT too: it must still be waiting, for the reader to stop it
-    helper_alive = proc.poll() is None
-    pending.close()
-    print("interrupted", helper_alive, proc.poll() is not None)
-"""
+pending = pointcloud.start_read({str(p)!r}, chunk_size=2000)  # 30 chunks, 3 slots: the helper waits"""
+    script = interrupt_script(setup, "pending._helper.proc", "pending.close()")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                        start_new_session=True)
     assert r.stdout.split() == ["interrupted", "True", "True"], r.stdout + r.stderr

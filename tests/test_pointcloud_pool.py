@@ -5,23 +5,16 @@ same bytes as one written without."""
 import os
 import signal
 
-import numpy as np
 import pytest
-from conftest import assert_same_cloud, random_las
+from conftest import assert_errors_of_iter_points, assert_same_cloud, bad_laz_copies, iter_points_cloud, random_las
 
 from aerialmap.batch.tiles import STORE_FILE, STORE_SIDECAR, Tile, write_store
-from aerialmap.errors import PointCloudError
 from aerialmap.io import pointcloud
-from aerialmap.io.pointcloud import DecodePool, PointCloud, iter_points
+from aerialmap.io.pointcloud import DecodePool
 
 
 def _write(path, fmt=7, n=30_000, seed=0, crs=2154):
     return random_las(path, fmt=fmt, n=n, seed=seed, crs=crs, scan_flags=False)
-
-
-def _in_process(path, crs=None):
-    parts = list(iter_points(path, crs=crs))
-    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
 
 
 @pytest.fixture
@@ -35,28 +28,15 @@ def test_pool_read_equals_iter_points(tmp_path, pool):
     # formats 3 (LAS 1.2), 7 and 8 (layered LAS 1.4); sizes growing, so the shared memory grows; a CRS given
     for i, (fmt, n) in enumerate([(3, 5_000), (7, 30_000), (8, 90_000), (7, 70_000)]):
         p = _write(tmp_path / f"f{i}.laz", fmt=fmt, n=n, seed=i)
-        assert_same_cloud(pool.read(p), _in_process(p))
-    assert_same_cloud(pool.read(p, crs="EPSG:2154"), _in_process(p, crs="EPSG:2154"))
+        assert_same_cloud(pool.read(p), iter_points_cloud(p))
+    assert_same_cloud(pool.read(p, crs="EPSG:2154"), iter_points_cloud(p, crs="EPSG:2154"))
     assert pool.helped == 5
 
 
 def test_pool_errors_are_iter_points_errors(tmp_path, pool):
     good = _write(tmp_path / "good.laz", n=60_000)
-    data = good.read_bytes()
-    cut = tmp_path / "cut.laz"
-    cut.write_bytes(data[:len(data) // 2])  # points cut short: the helper fails, the error is iter_points'
-    garbage = tmp_path / "garbage.laz"
-    garbage.write_bytes(data[:2000] + bytes(np.random.default_rng(1).integers(0, 256, len(data) - 2000,
-                                                                              dtype=np.uint8)))
-    notlas = tmp_path / "notlas.laz"
-    notlas.write_bytes(b"hello" * 100)
-    for bad in (cut, garbage, notlas):
-        with pytest.raises(PointCloudError) as want:
-            _in_process(bad)
-        with pytest.raises(PointCloudError) as got:
-            pool.read(bad)
-        assert str(got.value) == str(want.value) and "\n" not in str(got.value)
-    assert_same_cloud(pool.read(good), _in_process(good))  # the helpers still serve after a bad file
+    assert_errors_of_iter_points(pool.read, bad_laz_copies(good))  # the helper fails: iter_points' errors
+    assert_same_cloud(pool.read(good), iter_points_cloud(good))  # the helpers still serve after a bad file
     assert pool.helped >= 1
 
 
@@ -65,7 +45,7 @@ def test_dead_helper_falls_back(tmp_path, pool):
     for h in pool._all:
         os.kill(h.proc.pid, signal.SIGKILL)
         h.proc.wait()
-    assert_same_cloud(pool.read(p), _in_process(p))
+    assert_same_cloud(pool.read(p), iter_points_cloud(p))
     assert pool.helped == 0
 
 
@@ -74,15 +54,15 @@ def test_helpers_off_by_environment(tmp_path, monkeypatch):
     p = _write(tmp_path / "a.laz")
     with DecodePool(2) as off:
         assert off.size == 0
-        assert_same_cloud(off.read(p), _in_process(p))
+        assert_same_cloud(off.read(p), iter_points_cloud(p))
 
 
 def test_large_and_las_files_read_here(tmp_path, pool, monkeypatch):
     monkeypatch.setattr(pointcloud, "POOL_MAX_POINTS", 10_000)
     big = _write(tmp_path / "big.laz", n=20_000)
     las = _write(tmp_path / "plain.las", n=5_000)
-    assert_same_cloud(pool.read(big), _in_process(big))
-    assert_same_cloud(pool.read(las), _in_process(las))
+    assert_same_cloud(pool.read(big), iter_points_cloud(big))
+    assert_same_cloud(pool.read(las), iter_points_cloud(las))
     assert pool.helped == 0
 
 
