@@ -16,7 +16,7 @@ from conftest import (
     random_las,
 )
 
-from aerialmap.batch.jobfile import early_tiles
+from aerialmap.batch.jobfile import early_laz, early_tiles
 from aerialmap.io.early import SELECTION, EarlyReads
 from aerialmap.io.pointcloud import DecodePool, _lazrs_bits, _selection
 
@@ -202,3 +202,17 @@ def test_a_killed_owner_leaves_no_helper_behind(tmp_path):
     else:
         os.kill(helper, signal.SIGKILL)
         raise AssertionError("the helper outlived its owner")
+
+
+def test_early_laz_of_a_list_of_tiles(tmp_path, monkeypatch):
+    monkeypatch.delenv("AERIALMAP_SCHEDULER", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    _job(tmp_path)
+    tiles = tmp_path / "tiles"
+    laz = [p.resolve() for p in sorted(tiles.glob("*.laz"))]
+    assert early_laz([tiles], first_run=True) == laz  # a folder: its LAZ files, not its LAS file
+    assert early_laz([str(tiles / "*.la[sz]")], first_run=True) == laz
+    assert early_laz([tiles], first_run=False) == []  # a rerun
+    assert early_laz([tiles], first_run=True, scheduler="local") == []
+    assert early_laz([tiles, "https://example.org/a.laz"], first_run=True) == []
+    assert early_laz([tmp_path / "missing.laz"], first_run=True) == []

@@ -71,6 +71,20 @@ def find_tiles(spec: str | list[str]) -> list[Path]:
     return unique
 
 
+def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None) -> list[Path]:
+    """The local LAZ files among ``items`` (files, folders, globs; URLs are left out) worth decoding before
+    a batch over them starts (:func:`early_tiles`' rule): a run in this process and ``first_run``."""
+    try:
+        if not first_run or resolve_scheduler(scheduler or default_scheduler(), workers) != "sync":
+            return []
+        local = [str(s) for s in items if not _is_url(s)]
+        if not local or len(local) != len(items):
+            return []
+        return [t for t in find_tiles(local) if t.suffix.lower() == ".laz"]
+    except Exception:  # noqa: BLE001 - the batch reports its own errors
+        return []
+
+
 def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
                 force: bool = False) -> list[Path]:
     """The local LAZ tiles of the job file ``config`` worth decoding before the job starts: those of a run
@@ -94,9 +108,9 @@ def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: in
             return []
         spec = data.get("tiles")
         items = [spec] if isinstance(spec, str) else spec if isinstance(spec, list) else []
-        local = [str(base / Path(s).expanduser()) for s in items if isinstance(s, str) and not _is_url(s)]
-        if not local or len(local) != len(items):
+        if not all(isinstance(s, str) for s in items):
             return []
-        return [t for t in find_tiles(local) if t.suffix.lower() == ".laz"]
+        return early_laz([s if _is_url(s) else str(base / Path(s).expanduser()) for s in items],
+                         first_run=True, scheduler=want, workers=workers or run.get("workers"))
     except Exception:  # noqa: BLE001 - the job reports its own errors
         return []

@@ -266,7 +266,8 @@ def _run_job(cfg: JobConfig, *, scheduler, workers, force, write_las, progress, 
 def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, probabilities: bool = False,
                         geometry: bool = True, classes_from_file: bool = False, class_list: str = "asprs",
                         preview: bool = True, progress=None, scheduler: str | None = None,
-                        workers: int | None = None, force: bool = False, raise_on_failure: bool = True) -> dict:
+                        workers: int | None = None, force: bool = False, raise_on_failure: bool = True,
+                        early=None) -> dict:
     """Apply a trained model to many tiles with halos: per tile and as mosaics, the products of one tile.
 
     What :func:`aerialmap.jobs.classify.classify_tool` writes for one tile (classes, DTM, probabilities when
@@ -303,6 +304,8 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     raise_on_failure : bool
         Raise :class:`~aerialmap.batch.report.BatchError` after writing the mosaic and report when a tile
         failed (the CLI then exits non-zero).
+    early : EarlyReads, optional
+        As for :func:`run_job` (closed here).
 
     Returns
     -------
@@ -310,6 +313,18 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
     (DIR/probabilities.tif or None), ``preview`` (DIR/classes.png or None), ``tiles`` (tiles in the
     mosaic), ``failed`` and ``report``.
     """
+    try:
+        return _classify_tiles(las_paths, model_path, out_dir, crs=crs, probabilities=probabilities,
+                               geometry=geometry, classes_from_file=classes_from_file, class_list=class_list,
+                               preview=preview, progress=progress, scheduler=scheduler, workers=workers,
+                               force=force, raise_on_failure=raise_on_failure, early=early)
+    finally:
+        if early is not None:
+            early.close()
+
+
+def _classify_tiles(las_paths, model_path, out_dir, *, crs, probabilities, geometry, classes_from_file, class_list,
+                    preview, progress, scheduler, workers, force, raise_on_failure, early) -> dict:
     from ..classes import load_class_list
     from ..pipeline import PipelineConfig, load_model
 
@@ -346,7 +361,7 @@ def classify_tiles_tool(las_paths: list, model_path, out_dir, *, crs=None, proba
         prog.stage(f"classifying {len(tasks)} tile(s)")
         kinds = mosaic_kinds(cost=False, probabilities=probabilities, dtm=True, geometry=geometry)
         records = run_tiles(index, tasks, report, prog, force=force, scheduler=scheduler, workers=workers,
-                            memory_limit=None, tile_function=None, unit_points=UNIT_POINTS)
+                            memory_limit=None, tile_function=None, unit_points=UNIT_POINTS, early=early)
         prog.stage("mosaics")
         t0 = time.perf_counter()
         kept: list[str] = []

@@ -54,6 +54,23 @@ def classify(
                           "own ASPRS classes")
     if model is not None:
         check_input_file(model, "model", "--model")
+    early = None
+    if len(las) > 1 and all(isinstance(p, Path) for p in las):
+        from ..batch.jobfile import early_laz
+        from ..io.early import EarlyReads
+
+        # many local tiles in this process: a helper decodes the first ones while the batch's modules load
+        early = EarlyReads(early_laz(las, first_run=not (out / "report.json").exists()))
+    try:
+        _classify(las, model, out, classes_from_file, classes, crs, probabilities, geometry, overwrite, quiet,
+                  early)
+    finally:
+        if early is not None:
+            early.close()
+
+
+def _classify(las, model, out, classes_from_file, classes, crs, probabilities, geometry, overwrite, quiet,
+              early) -> None:
     if len(las) == 1:
         names = ONE_TILE_OUTPUTS
     else:
@@ -84,7 +101,8 @@ def classify(
         from ..batch.runner import classify_tiles_tool
 
         r = classify_tiles_tool(list(las), model, out, crs=crs, probabilities=probabilities, geometry=geometry,
-                                classes_from_file=classes_from_file, class_list=classes, progress=show)
+                                classes_from_file=classes_from_file, class_list=classes, progress=show,
+                                early=early)
         typer.echo(f"wrote {r['mosaic']}: {r['tiles']} tiles")
         for key in ("dtm", "geometry", "probabilities", "preview"):
             if r.get(key):
