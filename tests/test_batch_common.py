@@ -52,6 +52,20 @@ def train_model(paths: list[Path], out: Path) -> Path:
     return out
 
 
+def survey_with_model(d: Path) -> tuple[list[Path], Path, Path]:
+    """The synthetic survey's tiles in ``d/tiles``, a model trained on them (``d/model.pt``, its training
+    warnings silenced) and the test vehicle (``d/vehicle.yaml``): what the batch test modules share."""
+    import warnings
+
+    paths = write_tiles(d / "tiles")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = train_model(paths, d / "model.pt")
+    vehicle = d / "vehicle.yaml"
+    vehicle.write_text(VEHICLE_YAML)
+    return paths, model, vehicle
+
+
 def merged_cloud(paths: list[Path]) -> PointCloud:
     return PointCloud.concat([read_points(p) for p in paths])
 

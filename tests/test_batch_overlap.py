@@ -4,11 +4,10 @@ for byte those of the unit run after its block."""
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import pytest
-from test_batch_common import train_model, tree_bytes, write_tiles
+from test_batch_common import survey_with_model, tree_bytes
 
 from aerialmap.batch.execute import _execute_sync
 from aerialmap.batch.tiles import build_index
@@ -19,10 +18,7 @@ from aerialmap.batch.work import make_tasks, make_units, plan_ground_pass, unit_
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("overlap")
-    paths = write_tiles(d / "tiles")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = train_model(paths, d / "model.pt")
+    paths, model, _vehicle = survey_with_model(d)
     return d, paths, model
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import warnings
 from pathlib import Path
 
 import laspy
@@ -13,14 +12,12 @@ import numpy as np
 import pytest
 import rasterio
 from test_batch_common import (
-    VEHICLE_YAML,
     job_yaml,
     merged_cloud,
     partial_files,
+    survey_with_model,
     tile_against_merged,
-    train_model,
     tree_bytes,
-    write_tiles,
 )
 
 from aerialmap.batch.config import load_job
@@ -37,13 +34,7 @@ from aerialmap.pipeline import classify_cloud, grid_for, load_model, model_halo_
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("batch")
-    paths = write_tiles(d / "tiles")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = train_model(paths, d / "model.pt")
-    vehicle = d / "vehicle.yaml"
-    vehicle.write_text(VEHICLE_YAML)
-    return d, paths, model, vehicle
+    return (d, *survey_with_model(d))
 
 
 @pytest.fixture(scope="module")
