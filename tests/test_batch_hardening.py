@@ -9,7 +9,7 @@ import warnings
 
 import pytest
 import yaml
-from test_batch_common import VEHICLE_YAML, job_yaml, train_model, write_tiles
+from test_batch_common import job_yaml, survey_with_model
 
 from aerialmap.cli import main
 from aerialmap.io.pointcloud import read_points, write_las
@@ -18,13 +18,7 @@ from aerialmap.io.pointcloud import read_points, write_las
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("hardening")
-    paths = write_tiles(d / "tiles")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = train_model(paths, d / "model.pt")
-    vehicle = d / "vehicle.yaml"
-    vehicle.write_text(VEHICLE_YAML)
-    return d, paths, model, vehicle
+    return (d, *survey_with_model(d))
 
 
 def _one_error_line(capsys) -> str:
@@ -178,3 +172,13 @@ def test_index_of_a_crs_less_tile_given_a_crs_in_feet_is_in_metres(tmp_path):
     (tile,) = idx.tiles
     assert tile.bounds == pytest.approx((pts.x.min(), pts.y.min(), pts.x.max(), pts.y.max()), abs=1e-3)
     assert tile.bounds[2] - tile.bounds[0] == pytest.approx((x.max() - x.min()) * 0.3048, rel=1e-3)
+
+
+def test_classify_of_tiles_with_a_missing_one_makes_no_output_folder(data, tmp_path, capsys):
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    missing = tmp_path / "nope.laz"
+    assert main(["classify", str(paths[0]), str(missing), "--model", str(model), "-o", str(out), "-q"]) == 2
+    line = _one_error_line(capsys)
+    assert str(missing) in line and "does not exist" in line
+    assert not out.exists()  # nothing made before the error

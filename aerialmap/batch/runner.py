@@ -349,9 +349,10 @@ def _classify_tiles(las_paths, model_path, out_dir, *, crs, probabilities, geome
         model_path = resolve_model(model_path)  # a file, or a built-in model's name
         model = load_model(model_path)  # a clear error for a bad model before any work
         class_names, class_colors = model.class_names, model.class_colors
+    tiles = find_tiles([str(p) for p in las_paths])  # a missing tile: its error before the folder is made
     with run_lock(out):
         remove_partial_files(out)
-        index = build_index(find_tiles([str(p) for p in las_paths]), crs=crs, crs_fix=CRS_FIX_CLI)
+        index = build_index(tiles, crs=crs, crs_fix=CRS_FIX_CLI)
         if not index.tiles:
             raise AerialmapError(f"no usable tile among {len(las_paths)}: {index.bad[0].error}")
         check_crs(index, "pass --crs EPSG:XXXX")
