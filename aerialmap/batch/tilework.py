@@ -640,9 +640,13 @@ def tile_codes(class_names: list[str], class_lists: list) -> tuple[int, ...]:
 
 def dask_setup(worker=None) -> None:
     """Dask's preload hook: ``dask worker --preload aerialmap.batch.tilework`` (and every local worker)
-    imports what a unit of tiles imports on its first call (numba and the kernels' modules, GDAL, laspy) when
-    the worker starts, not inside its first task, whose start it delayed by 2-3 s on a loaded machine."""
+    imports what a unit of tiles imports on its first call (numba and the kernels' modules, GDAL, laspy) and
+    loads the compiled kernels (:func:`~aerialmap.batch.warmup.warm_up_worker`: a tiny job) when the worker
+    starts, not inside its first tasks, whose start they delayed by 2-3 s on a loaded machine."""
     from .. import cost  # noqa: F401
     from ..features import _pca_kernels, ground  # noqa: F401
     from ..io import lasout, raster  # noqa: F401
     from ..jobs import products  # noqa: F401
+    from .warmup import warm_up_worker
+
+    warm_up_worker()
