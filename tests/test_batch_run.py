@@ -466,6 +466,48 @@ def test_dask_worker_death_is_retried_elsewhere(data, reference_run, tmp_path):
         assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
 
 
+def test_cluster_early_reads_feed_the_stores(data, reference_run, tmp_path):
+    """On a Dask scheduler given by its address (a real LocalCluster of two worker processes), the
+    workers decode the tiles before the job is even loaded (ClusterEarlyReads, as ``aerialmap run
+    --scheduler ADDRESS`` starts them); every point store takes its records where they are, the job
+    closes the early reads, and the outputs are the reference run's bytes."""
+    import logging
+
+    from distributed import LocalCluster
+
+    from aerialmap.batch.early_dask import ClusterEarlyReads
+    from aerialmap.batch.jobfile import early_tiles
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                   extra={"output": {"dtm": True}})
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, memory_limit="1.5GiB",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        address = cluster.scheduler_address
+        tiles = early_tiles(cfg, scheduler=address, on="cluster")
+        assert sorted(tiles) == sorted(p.resolve() for p in paths)
+        with ClusterEarlyReads(address, tiles) as early:
+            assert early.client is not None and len(early._futures) == len(paths)
+            report = run_job(load_job(cfg), scheduler=address, early=early)
+            assert early.client is None  # closed by the job
+        assert early.used == len(paths)
+    assert report.ok, report.summary()
+    for name in ("classes.tif", "cost.tif", "dtm.tif"):
+        assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
+
+
+def test_cluster_early_reads_without_a_scheduler_do_nothing(data, monkeypatch):
+    from aerialmap.batch.early_dask import ClusterEarlyReads
+
+    d, paths, *_ = data
+    with ClusterEarlyReads("tcp://127.0.0.1:9", paths, timeout="1s") as early:  # nothing listens there
+        assert early.client is None and early.take(paths[0]) is None
+    monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
+    with ClusterEarlyReads("tcp://127.0.0.1:9", paths) as early:  # off: not even a connection tried
+        assert early.client is None
+
+
 def _route(name, *points, margin_m=10.0):
     return {"name": name, "waypoints": [list(map(float, p)) for p in points], "margin_m": margin_m}
 

@@ -16,9 +16,9 @@ from conftest import (
     random_las,
 )
 
-from aerialmap.batch.jobfile import early_laz, early_tiles
-from aerialmap.io.early import SELECTION, EarlyReads
-from aerialmap.io.pointcloud import DecodePool, _lazrs_bits, _selection
+from aerialmap.batch.jobfile import early_laz, early_tiles, job_scheduler
+from aerialmap.io.early import SELECTION, EarlyReads, decode_laz_records
+from aerialmap.io.pointcloud import DecodePool, RecordsReader, _lazrs_bits, _selection
 
 
 def _write(path, fmt=7, n=30_000, seed=0):
@@ -216,3 +216,37 @@ def test_early_laz_of_a_list_of_tiles(tmp_path, monkeypatch):
     assert early_laz([tiles], first_run=True, scheduler="local") == []
     assert early_laz([tiles, "https://example.org/a.laz"], first_run=True) == []
     assert early_laz([tmp_path / "missing.laz"], first_run=True) == []
+
+
+def test_records_decoded_in_the_process_give_the_clouds_of_iter_points(tmp_path):
+    # what a Dask worker's early task decodes (decode_laz_records) and its store fills (RecordsReader)
+    files = [_write(tmp_path / f"f{i}.laz", fmt=fmt, n=n, seed=i)
+             for i, (fmt, n) in enumerate([(3, 5_000), (7, 120_000), (8, 90_000)])]
+    for p in files:
+        for crs in (None, "EPSG:2154"):
+            reader = RecordsReader(decode_laz_records(p))
+            assert_same_cloud(reader.read(p, crs=crs), iter_points_cloud(p, crs=crs))
+            assert reader.used
+    # records of another file (a tile rewritten since): not taken, the file is read
+    reader = RecordsReader(decode_laz_records(files[1]))
+    assert_same_cloud(reader.read(files[2]), iter_points_cloud(files[2]))
+    assert not reader.used
+    # broken files decode to nothing (the corrupt chunk table is refused before lazrs could abort this
+    # process) and their store gives iter_points' errors
+    bad = bad_laz_copies(files[1])
+    assert [decode_laz_records(b) for b in bad] == [None, None, None]
+    assert_errors_of_iter_points(lambda b: RecordsReader(decode_laz_records(b)).read(b), bad)
+
+
+def test_early_tiles_of_a_job_on_a_cluster(tmp_path, monkeypatch):
+    monkeypatch.delenv("AERIALMAP_SCHEDULER", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    job, laz = _job(tmp_path)
+    address = "tcp://127.0.0.1:8786"
+    assert job_scheduler(job) == "sync" and job_scheduler(job, address) == address
+    assert early_tiles(job, scheduler=address, on="cluster") == [p.resolve() for p in laz]
+    assert early_tiles(job, scheduler=address) == [] and early_tiles(job, on="cluster") == []
+    assert early_tiles(job, scheduler="local", on="cluster") == []
+    monkeypatch.setenv("AERIALMAP_SCHEDULER", address)  # the address from the environment
+    assert job_scheduler(job) == address and early_tiles(job, on="cluster") == [p.resolve() for p in laz]
+    assert job_scheduler(tmp_path / "missing.yaml") is None

@@ -41,8 +41,9 @@ PRELOAD = "aerialmap.batch.tilework"
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str | None = None):
-    """A Dask client on a new LocalCluster (``scheduler == 'local'``) or on the scheduler at an address.
+def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str | None = None, client=None):
+    """A Dask client on a new LocalCluster (``scheduler == 'local'``) or on the scheduler at an address
+    (``client``: one already connected there, e.g. the early reads'; it stays open).
 
     A local worker's compiled kernels get ``cores / workers`` threads; a worker with two cores or more
     gets two task threads and the :data:`TILE_RESOURCE` (one unit at a time), so that the mostly serial
@@ -61,6 +62,9 @@ def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str
                                              env=env, preload=[PRELOAD], **extra) as cluster, \
                 Client(cluster) as client:
             yield client
+        return
+    if client is not None:
+        yield client
         return
     try:
         client = Client(scheduler, timeout="20s")
@@ -120,15 +124,28 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
     stores = sorted(stores, key=lambda st: -st.tile.count)
     grounds = sorted(grounds, key=lambda g: -g.points)
     units = sorted(units, key=lambda u: -u.points)
+    from .early_dask import ClusterEarlyReads
+
     if scheduler == "sync":
+        if isinstance(early, ClusterEarlyReads):  # (started for another scheduler)
+            early.close()
+            early = None
         _execute_sync(units, tile_function, on_result, stores, grounds, block_of, on_ground, early)
         return 1
-    if early is not None:
+
+    on_cluster = early if isinstance(early, ClusterEarlyReads) and early.client is not None \
+        and early.address == scheduler else None
+    if early is not None and on_cluster is None:
         early.close()
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
-    with dask_client(scheduler, workers=workers, memory_limit=memory_limit) as client:
+    with contextlib.ExitStack() as stack:
+        if on_cluster is not None:
+            stack.callback(on_cluster.close)
+            on_cluster.prefer([st.tile.path for st in stores])
+        client = stack.enter_context(dask_client(scheduler, workers=workers, memory_limit=memory_limit,
+                                                 client=on_cluster.client if on_cluster else None))
         info = client.scheduler_info().get("workers", {})
         n_workers = len(info)
         if not units:
@@ -143,8 +160,10 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
         for i, g in enumerate(grounds):
             for n in g.stores:
                 rank.setdefault(n, i)
+        # a store whose file a worker decoded early takes those records (the task runs where they are)
         sf = {st.tile.name: client.submit(
-            run_store, st, key=f"store-{st.tile.name}-{run_id}", pure=False,
+            run_store, st, *([rec] if (rec := on_cluster and on_cluster.take(st.tile.path)) else []),
+            key=f"store-{st.tile.name}-{run_id}", pure=False,
             priority=2 * 2**40 + (len(grounds) - rank.get(st.tile.name, len(grounds))) * 2**34 + st.tile.count)
             for st in stores}
         gf = {}
@@ -179,6 +198,9 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
             for f in gf.values():
                 with contextlib.suppress(Exception):  # a block whose worker died is reported by its tiles
                     on_ground(f.result())
+        if on_cluster is not None:
+            with contextlib.suppress(Exception):
+                on_cluster.used = sum(bool(d.get("early")) for d in client.gather(list(sf.values()), errors="skip"))
         del sf, gf
     return n_workers
 

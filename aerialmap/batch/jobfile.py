@@ -71,11 +71,19 @@ def find_tiles(spec: str | list[str]) -> list[Path]:
     return unique
 
 
-def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None) -> list[Path]:
+def is_address(scheduler: str) -> bool:
+    """A Dask scheduler's address (``tcp://host:8786``, ``tls://...``), not ``sync``, ``local`` or ``auto``."""
+    return "://" in scheduler
+
+
+def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None,
+              on: str = "sync") -> list[Path]:
     """The local LAZ files among ``items`` (files, folders, globs; URLs are left out) worth decoding before
-    a batch over them starts (:func:`early_tiles`' rule): a run in this process and ``first_run``."""
+    a batch over them starts (:func:`early_tiles`' rule): ``first_run`` and a run in this process (``on``
+    ``"cluster"``: on the workers of a Dask scheduler given by its address)."""
     try:
-        if not first_run or resolve_scheduler(scheduler or default_scheduler(), workers) != "sync":
+        resolved = resolve_scheduler(scheduler or default_scheduler(), workers)
+        if not first_run or (resolved != "sync" if on == "sync" else not is_address(resolved)):
             return []
         local = [str(s) for s in items if not _is_url(s)]
         if not local or len(local) != len(items):
@@ -86,11 +94,12 @@ def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: 
 
 
 def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
-                force: bool = False) -> list[Path]:
+                force: bool = False, on: str = "sync") -> list[Path]:
     """The local LAZ tiles of the job file ``config`` worth decoding before the job starts: those of a run
-    in this process (the scheduler resolves to ``sync``), when the output folder holds no run report yet
-    or ``force`` (a rerun over finished outputs reads few tiles, if any). Empty when that is not the case
-    or the file cannot be read: the job itself then reads (and reports) what it reads."""
+    in this process (the scheduler resolves to ``sync``; ``on="cluster"``: to a Dask scheduler's address),
+    when the output folder holds no run report yet or ``force`` (a rerun over finished outputs reads few
+    tiles, if any). Empty when that is not the case or the file cannot be read: the job itself then reads
+    (and reports) what it reads."""
     try:
         from ..config import read_yaml
 
@@ -100,7 +109,8 @@ def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: in
             return []
         run = data.get("run") if isinstance(data.get("run"), dict) else {}
         want = scheduler or default_scheduler(run.get("scheduler"))
-        if resolve_scheduler(want, workers or run.get("workers")) != "sync":
+        resolved = resolve_scheduler(want, workers or run.get("workers"))
+        if resolved != "sync" if on == "sync" else not is_address(resolved):
             return []
         base = p.resolve().parent
         out = (data.get("output") or {}).get("dir") if isinstance(data.get("output"), dict) else None
@@ -111,6 +121,19 @@ def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: in
         if not all(isinstance(s, str) for s in items):
             return []
         return early_laz([s if _is_url(s) else str(base / Path(s).expanduser()) for s in items],
-                         first_run=True, scheduler=want, workers=workers or run.get("workers"))
+                         first_run=True, scheduler=want, workers=workers or run.get("workers"), on=on)
     except Exception:  # noqa: BLE001 - the job reports its own errors
         return []
+
+
+def job_scheduler(config: str | Path, scheduler: str | None = None, workers: int | None = None) -> str | None:
+    """The scheduler the job file ``config`` runs on (resolved, as the job resolves it), or None when the
+    file cannot be read."""
+    try:
+        from ..config import read_yaml
+
+        data = read_yaml(Path(config))
+        run = data.get("run") if isinstance(data, dict) and isinstance(data.get("run"), dict) else {}
+        return resolve_scheduler(scheduler or default_scheduler(run.get("scheduler")), workers or run.get("workers"))
+    except Exception:  # noqa: BLE001 - the job reports its own errors
+        return None

@@ -497,13 +497,21 @@ class StoreTask:
 def run_store(task: StoreTask, pool=None) -> dict:
     """Write a tile's point store unless a complete one holds the key; returns its sidecar (never raises
     for a bad file: the sidecar then holds the error). ``pool``: a
-    :class:`~aerialmap.io.pointcloud.DecodePool` decoding the file in a helper process."""
+    :class:`~aerialmap.io.pointcloud.DecodePool` decoding the file in a helper process, or the file's
+    records decoded ahead on this Dask worker (:class:`~aerialmap.io.early.DecodedRecords`, or None when
+    that failed: the file is read here); the returned sidecar then says ``early: true`` when they were
+    used."""
+    from ..io.early import DecodedRecords
+    from ..io.pointcloud import RecordsReader
+
     _worker_setup()
+    reader = RecordsReader(pool) if isinstance(pool, DecodedRecords) else None
     done = store_status(Path(task.folder), task.key)
     if done is not None:
         return done
-    return write_store(task.tile, Path(task.folder), crs=task.crs, cell_size=task.cell_size, key=task.key,
-                       pool=pool)
+    doc = write_store(task.tile, Path(task.folder), crs=task.crs, cell_size=task.cell_size, key=task.key,
+                      pool=reader if reader is not None else pool)
+    return {**doc, "early": True} if reader is not None and reader.used else doc
 
 
 @dataclass(frozen=True)

@@ -92,11 +92,21 @@ def run(
     When tiles (or routes) failed, the others are finished first, then the command fails with a one-line
     error naming them (exit status 2); the run report lists every tile with its error.
     """
-    from ..batch.jobfile import early_tiles
-    from ..io.early import EarlyReads
+    from ..batch.jobfile import early_tiles, is_address, job_scheduler
 
-    # a run in this process: a helper decodes the first tiles while the job's modules load (io.early)
-    with EarlyReads(early_tiles(config, scheduler=scheduler, workers=workers, force=force)) as early:
+    target = job_scheduler(config, scheduler, workers)
+    if target is not None and is_address(target):
+        # on a Dask cluster: its workers decode the tiles while the job's modules load (batch.early_dask)
+        from ..batch.early_dask import ClusterEarlyReads
+
+        reads = ClusterEarlyReads(target, early_tiles(config, scheduler=scheduler, workers=workers, force=force,
+                                                      on="cluster"))
+    else:
+        # a run in this process: a helper decodes the first tiles while the job's modules load (io.early)
+        from ..io.early import EarlyReads
+
+        reads = EarlyReads(early_tiles(config, scheduler=scheduler, workers=workers, force=force))
+    with reads as early:
         from ..batch.config import load_job
         from ..batch.runner import run_job
 

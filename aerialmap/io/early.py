@@ -44,7 +44,7 @@ _REPLY = struct.Struct("<qqq")  # point count (-1: an error follows as text), re
 # bytes of records it may make), decodes the file's records (the LASzip VLR and the point offset from its
 # own header) into a new memfd and sends (count, record size, offset) + the VLR with the memfd; an error (a
 # file larger than allowed included: it is read in the process) is (-1, 0, 0) + its text
-_HELPER_CODE = r"""
+_HELPER_HEAD = r"""
 import mmap, os, signal, socket, struct, sys
 signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the owner's: it stops this process
 sys.path.insert(0, sys.argv.pop(1))
@@ -56,6 +56,11 @@ for name in sys.argv[2].split(","):
 sel = lazrs.DecompressionSelection(sel)
 reply = struct.Struct("<qqq")
 
+"""
+
+# where a LAZ file's records start, how many there are and its LASzip VLR, from its header (the
+# standard library only): part of the helper's code, and :func:`laz_layout` here
+_LAYOUT_CODE = r"""
 def layout(f):
     head = f.read(375)
     if len(head) < 227 or head[:4] != b"LASF":
@@ -76,7 +81,9 @@ def layout(f):
         if user == b"laszip encoded" and record == 22204:
             return offset, count, body
     raise ValueError("no LASzip VLR")
+"""
 
+_HELPER_LOOP = r"""
 while True:
     try:
         req = sock.recv(1 << 16)
@@ -111,6 +118,62 @@ while True:
         if fd >= 0:
             os.close(fd)
 """
+
+_HELPER_CODE = _HELPER_HEAD + _LAYOUT_CODE + _HELPER_LOOP
+
+_layout_ns: dict = {"struct": struct}
+exec(_LAYOUT_CODE, _layout_ns)  # noqa: S102 - our own code, shared with the helper's
+laz_layout = _layout_ns["layout"]
+laz_layout.__doc__ = """``(offset to the points, point count, LASzip VLR)`` of an open LAZ file, from its header;
+raises ValueError for a file that is not LAS, not compressed or without a LASzip VLR."""
+
+
+class DecodedRecords:
+    """The decoded point records of one LAZ file in this process's memory (:func:`decode_laz_records`; on a
+    Dask worker, the result of an early task): what :class:`EarlyRecords` gives, in a NumPy buffer that
+    pickles (a task's result may move between workers)."""
+
+    def __init__(self, data, count: int, size: int, offset: int, vlr: bytes):
+        self.data, self.count, self.size, self.offset, self.vlr = data, count, size, offset, vlr
+
+    @property
+    def nbytes(self) -> int:
+        return self.count * self.size
+
+    def records(self, dtype):
+        return self.data.view(dtype)
+
+    def close(self) -> None:
+        self.data = None
+
+
+def decode_laz_records(path) -> DecodedRecords | None:
+    """Decode a local LAZ file's records (the layers of :data:`SELECTION`) here, as the helper does; None
+    when it cannot (the file is then read by its user, who reports its errors). The header is checked
+    first (:func:`~aerialmap.io.pointcloud.check_header`): lazrs aborts the process on some corrupt chunk
+    tables, and this runs in the process of a Dask worker."""
+    try:
+        import lazrs
+        import numpy as np
+
+        from .pointcloud import check_header
+
+        check_header(path)
+        sel = 0
+        for name in SELECTION:
+            sel |= getattr(lazrs, "SELECTIVE_DECOMPRESS_" + name)
+        with open(path, "rb") as f:
+            offset, count, vlr = laz_layout(f)
+            size = lazrs.LazVlr(vlr).item_size()
+            if count <= 0 or count * size > os.fstat(f.fileno()).st_size * 1024:
+                return None
+            data = np.empty(count * size, dtype=np.uint8)
+            f.seek(offset)
+            lazrs.LasZipDecompressor(f, vlr, lazrs.DecompressionSelection(sel)).decompress_many(data)
+        return DecodedRecords(data, count, size, offset, bytes(vlr))
+    except Exception as err:  # noqa: BLE001 - its user reads the file (and reports what is wrong)
+        log.debug("early decode of %s failed: %s", path, err)
+        return None
 
 
 class EarlyRecords:

@@ -1081,10 +1081,7 @@ class DecodePool:
             cloud = self._read_helped(_check_path(path), crs)
             if cloud is not None:
                 return cloud
-        parts = list(iter_points(path, crs=crs))
-        if not parts:
-            return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=None)
-        return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+        return _all_points(path, crs)
 
     @staticmethod
     def _header(p: Path, crs, max_points: int | None):
@@ -1114,13 +1111,23 @@ class DecodePool:
     def _read_early(self, p: Path, crs) -> PointCloud | None:
         """The cloud of the records the early helper decoded (:mod:`aerialmap.io.early`), when they are
         those of the file's header as laspy reads it; else None (the file is read otherwise)."""
-        from .early import SELECTION
-
         got = self._early.take(p)
         if got is None:
             return None
+        cloud = self.cloud_of_records(p, crs, got)
+        if cloud is not None:
+            self.helped += 1
+        return cloud
+
+    @classmethod
+    def cloud_of_records(cls, p: Path, crs, got) -> PointCloud | None:
+        """The cloud of records decoded ahead (an :class:`~aerialmap.io.early.EarlyRecords` or
+        :class:`~aerialmap.io.early.DecodedRecords`, closed here) when they are those of the file's header
+        as laspy reads it, with ``crs`` as :func:`iter_points` applies it; else None."""
+        from .early import SELECTION
+
         try:
-            found = self._header(p, crs, None)
+            found = cls._header(p, crs, None)
             if found is None:
                 return None
             h, file_crs = found
@@ -1136,9 +1143,8 @@ class DecodePool:
                 log.debug("early records of %s do not match its header: reading it here", p)
                 return None
             rec = got.records(h.point_format.dtype())
-            cloud = self._cloud(rec, h, file_crs)
+            cloud = cls._cloud(rec, h, file_crs)
             del rec
-            self.helped += 1
             return cloud
         finally:
             got.close()
@@ -1172,3 +1178,31 @@ class DecodePool:
         self._all = []
         if self._early is not None:
             self._early.close()
+
+
+def _all_points(path, crs) -> PointCloud:
+    """``PointCloud.concat(list(iter_points(path, crs=crs)))``; an empty file: a cloud of no points."""
+    parts = list(iter_points(path, crs=crs))
+    if not parts:
+        return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=None)
+    return parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+
+
+class RecordsReader:
+    """A store's reader of one file whose records were decoded ahead (a Dask worker's early task,
+    :class:`~aerialmap.io.early.DecodedRecords`): :meth:`read` is :meth:`DecodePool.read`, the cloud of
+    those records when they match the file's header, else the file read by :func:`iter_points`.
+    ``used`` says which it was."""
+
+    def __init__(self, records) -> None:
+        self._records = records
+        self.used = False
+
+    def read(self, path, *, crs=None) -> PointCloud:
+        got, self._records = self._records, None
+        if got is not None and not (isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))):
+            cloud = DecodePool.cloud_of_records(_check_path(path), crs, got)
+            if cloud is not None:
+                self.used = True
+                return cloud
+        return _all_points(path, crs)
