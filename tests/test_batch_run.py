@@ -498,14 +498,42 @@ def test_cluster_early_reads_feed_the_stores(data, reference_run, tmp_path):
 
 
 def test_cluster_early_reads_without_a_scheduler_do_nothing(data, monkeypatch):
+    import distributed
+
     from aerialmap.batch.early_dask import ClusterEarlyReads
 
     d, paths, *_ = data
     with ClusterEarlyReads("tcp://127.0.0.1:9", paths, timeout="1s") as early:  # nothing listens there
-        assert early.client is None and early.take(paths[0]) is None
+        assert early.client is None and early.take(paths[0]) is None and not early.connected()
+
+    def no_client(*_a, **_k):
+        raise AssertionError("a connection was tried")
+
+    monkeypatch.setattr(distributed, "Client", no_client)
     monkeypatch.setenv("AERIALMAP_READ_HELPER", "0")
     with ClusterEarlyReads("tcp://127.0.0.1:9", paths) as early:  # off: not even a connection tried
         assert early.client is None
+
+
+def test_run_command_on_a_cluster_of_the_job_file_decodes_early(data, reference_run, tmp_path):
+    """``aerialmap run JOB`` whose job names a Dask scheduler (``run.scheduler``, nothing on the command line)
+    starts the early reads on its workers: the scheduler (in this process) saw the decode tasks and the
+    stores; the outputs are the reference run's bytes."""
+    import logging
+
+    from distributed import LocalCluster
+
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, memory_limit="1.5GiB",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=out, model=model, vehicle=vehicle,
+                       extra={"output": {"dtm": True}, "run": {"scheduler": cluster.scheduler_address}})
+        assert main(["run", str(cfg), "-q"]) == 0
+        prefixes = set(cluster.scheduler.task_prefixes)
+    assert {"early", "store", "ground", "unit"} <= prefixes, prefixes
+    for name in ("classes.tif", "cost.tif", "dtm.tif"):
+        assert (out / name).read_bytes() == (d / "out" / name).read_bytes()
 
 
 def _route(name, *points, margin_m=10.0):

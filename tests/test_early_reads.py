@@ -227,10 +227,17 @@ def test_records_decoded_in_the_process_give_the_clouds_of_iter_points(tmp_path)
             reader = RecordsReader(decode_laz_records(p))
             assert_same_cloud(reader.read(p, crs=crs), iter_points_cloud(p, crs=crs))
             assert reader.used
-    # records of another file (a tile rewritten since): not taken, the file is read
-    reader = RecordsReader(decode_laz_records(files[1]))
-    assert_same_cloud(reader.read(files[2]), iter_points_cloud(files[2]))
-    assert not reader.used
+    # records of another file (a tile rewritten since), or records already let go: not taken, the file is read
+    gone = decode_laz_records(files[2])
+    gone.data = None
+    for reader in (RecordsReader(decode_laz_records(files[1])), RecordsReader(gone)):
+        assert_same_cloud(reader.read(files[2]), iter_points_cloud(files[2]))
+        assert not reader.used
+    # Dask counts the records in a worker's memory (and weighs them when it places the store)
+    from dask.sizeof import sizeof
+
+    got = decode_laz_records(files[1])
+    assert got.nbytes == 120_000 * 36 and sizeof(got) >= got.nbytes
     # broken files decode to nothing (the corrupt chunk table is refused before lazrs could abort this
     # process) and their store gives iter_points' errors
     bad = bad_laz_copies(files[1])

@@ -10,7 +10,8 @@ records are, and the store fills its cloud from them when they match the file's 
 (:class:`aerialmap.io.pointcloud.RecordsReader`; else it reads the file, with the file's errors). The
 records are freed once their store ran, or when the run does not need them (:meth:`prefer`) or ends.
 
-At most :data:`MAX_AHEAD_BYTES` per worker of records are asked for ahead (by the headers' point counts).
+At most :data:`MAX_AHEAD_BYTES` times the workers of records are asked for ahead (by the headers' point
+counts), no tile of more than that.
 Only for a first run (or ``--force``) of local tiles; ``AERIALMAP_READ_HELPER=0`` turns it off, as the
 other early reads. A scheduler that cannot be reached here is left to the run, which reports it.
 """
@@ -79,7 +80,7 @@ class ClusterEarlyReads:
         sizes = [(p, _record_bytes(p)) for p in paths]
         # the largest first, as the stores run (and their ground blocks want them)
         for p, n in sorted(sizes, key=lambda item: -item[1]):
-            if n <= 0 or n > budget:
+            if n <= 0 or n > budget or n > max_ahead:  # a tile of more records is read by its store
                 continue
             budget -= n
             self._futures[_key(p)] = self.client.submit(decode_laz_records, str(p), pure=False,
@@ -91,6 +92,10 @@ class ClusterEarlyReads:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def connected(self) -> bool:
+        """Still connected to the scheduler (the run may start minutes later, after training)."""
+        return self.client is not None and getattr(self.client, "status", None) == "running"
 
     def prefer(self, paths) -> None:
         """The run's stores need ``paths``: the records of other files are freed."""

@@ -25,6 +25,8 @@ from .report import TileRecord
 from .tiles import store_status
 from .tilework import GroundTask, StoreTask, TileTask, UnitTask, process_unit, run_ground, run_store, start_unit
 
+log = logging.getLogger(__name__)
+
 TileFunction = Callable[[TileTask], dict]
 
 
@@ -54,7 +56,9 @@ def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str
         n = workers or os.cpu_count() or 1
         # each worker's compiled kernels share the cores with the other workers: no oversubscription
         cores = max(1, (os.cpu_count() or 1) // n)
-        env = {"NUMBA_NUM_THREADS": str(cores), "OMP_NUM_THREADS": str(cores)}
+        # no warm-up job (batch.warmup): these workers start with the run, so loading the kernels in it would
+        # delay their first tasks as much as their first calls do (it pays where workers stand ready)
+        env = {"NUMBA_NUM_THREADS": str(cores), "OMP_NUM_THREADS": str(cores), "AERIALMAP_WORKER_WARMUP": "0"}
         extra = {"resources": {TILE_RESOURCE: 1}} if cores >= 2 else {}
         with _quiet_shutdown(), LocalCluster(n_workers=n, threads_per_worker=2 if cores >= 2 else 1,
                                              processes=True, dashboard_address=None,
@@ -117,8 +121,10 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
     (``block_of``: tile name -> ground block name). A unit whose worker died more often than the
     scheduler allows (``distributed.scheduler.allowed-failures``) is reported as failed with the reason;
     the others go on. ``tile_function`` (units of one tile only) runs each tile instead of
-    :func:`~aerialmap.batch.tilework.process_tile`. ``early``: an :class:`~aerialmap.io.early.EarlyReads`
-    started before the run (in-process only; closed here in any case).
+    :func:`~aerialmap.batch.tilework.process_tile`. ``early``: the files decoded since before the run: an
+    :class:`~aerialmap.io.early.EarlyReads` (in-process) or a :class:`~aerialmap.batch.early_dask.
+    ClusterEarlyReads` on the Dask scheduler ``scheduler`` (its client is used when still connected);
+    closed here in any case.
     """
     stores, grounds, block_of = stores or [], grounds or [], block_of or {}
     stores = sorted(stores, key=lambda st: -st.tile.count)
@@ -133,8 +139,8 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
         _execute_sync(units, tile_function, on_result, stores, grounds, block_of, on_ground, early)
         return 1
 
-    on_cluster = early if isinstance(early, ClusterEarlyReads) and early.client is not None \
-        and early.address == scheduler else None
+    on_cluster = early if (isinstance(early, ClusterEarlyReads) and early.address == scheduler
+                           and early.connected()) else None
     if early is not None and on_cluster is None:
         early.close()
     from distributed import as_completed
@@ -160,12 +166,17 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
         for i, g in enumerate(grounds):
             for n in g.stores:
                 rank.setdefault(n, i)
-        # a store whose file a worker decoded early takes those records (the task runs where they are)
-        sf = {st.tile.name: client.submit(
-            run_store, st, *([rec] if (rec := on_cluster and on_cluster.take(st.tile.path)) else []),
-            key=f"store-{st.tile.name}-{run_id}", pure=False,
-            priority=2 * 2**40 + (len(grounds) - rank.get(st.tile.name, len(grounds))) * 2**34 + st.tile.count)
-            for st in stores}
+        # a store whose file a worker decoded early takes those records as its argument (Dask weighs
+        # their bytes: it runs the store where they are, and frees them once the store ran). A decode that
+        # killed its workers fails its store as the store's own read of that file would.
+        sf = {}
+        for st in stores:
+            early_rec = on_cluster.take(st.tile.path) if on_cluster is not None else None
+            sf[st.tile.name] = client.submit(
+                run_store, st, *([] if early_rec is None else [early_rec]), key=f"store-{st.tile.name}-{run_id}",
+                pure=False,
+                priority=2 * 2**40 + (len(grounds) - rank.get(st.tile.name, len(grounds))) * 2**34 + st.tile.count)
+            early_rec = None  # held by the store's task only
         gf = {}
         for g in grounds:
             deps = [sf[n] for n in g.stores if n in sf and any(t.name == n for t in g.tiles)]
@@ -201,6 +212,7 @@ def execute(units: list[UnitTask], *, scheduler: str = "local", workers: int | N
         if on_cluster is not None:
             with contextlib.suppress(Exception):
                 on_cluster.used = sum(bool(d.get("early")) for d in client.gather(list(sf.values()), errors="skip"))
+            log.debug("%d of %d point stores took their records decoded early", on_cluster.used, len(sf))
         del sf, gf
     return n_workers
 

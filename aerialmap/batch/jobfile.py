@@ -72,8 +72,9 @@ def find_tiles(spec: str | list[str]) -> list[Path]:
 
 
 def is_address(scheduler: str) -> bool:
-    """A Dask scheduler's address (``tcp://host:8786``, ``tls://...``), not ``sync``, ``local`` or ``auto``."""
-    return "://" in scheduler
+    """A Dask scheduler's address (``tcp://host:8786``, ``host:8786``, ``tls://...``): not ``sync``, ``local``
+    or ``auto``, as the run takes it."""
+    return scheduler not in ("sync", "local", "auto")
 
 
 def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None,
@@ -88,7 +89,8 @@ def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: 
         local = [str(s) for s in items if not _is_url(s)]
         if not local or len(local) != len(items):
             return []
-        return [t for t in find_tiles(local) if t.suffix.lower() == ".laz"]
+        # COPC files are read by box through io.copc, never whole from decoded records
+        return [t for t in find_tiles(local) if t.suffix.lower() == ".laz" and not t.name.lower().endswith(".copc.laz")]
     except Exception:  # noqa: BLE001 - the batch reports its own errors
         return []
 

@@ -144,7 +144,10 @@ class DecodedRecords:
         return self.data.view(dtype)
 
     def close(self) -> None:
-        self.data = None
+        """Nothing: the worker holding this task result frees it (its user only drops its reference)."""
+
+    def __sizeof__(self) -> int:  # what Dask counts in a worker's memory and weighs when it places a store
+        return object.__sizeof__(self) + (0 if self.data is None else int(self.data.nbytes)) + len(self.vlr)
 
 
 def decode_laz_records(path) -> DecodedRecords | None:

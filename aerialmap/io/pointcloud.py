@@ -1200,8 +1200,13 @@ class RecordsReader:
 
     def read(self, path, *, crs=None) -> PointCloud:
         got, self._records = self._records, None
-        if got is not None and not (isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))):
-            cloud = DecodePool.cloud_of_records(_check_path(path), crs, got)
+        if (got is not None and getattr(got, "data", None) is not None
+                and not (isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")))):
+            try:
+                cloud = DecodePool.cloud_of_records(_check_path(path), crs, got)
+            except Exception as err:  # noqa: BLE001 - the file itself is read below (with its own errors)
+                log.debug("records decoded ahead of %s unusable (%s): reading it", path, err)
+                cloud = None
             if cloud is not None:
                 self.used = True
                 return cloud
