@@ -63,6 +63,30 @@ def test_store_reads_what_the_files_hold(survey):
             np.testing.assert_array_equal(a.z[inside][cells_a == c], b.z[cells_b == c])
 
 
+def test_a_store_wholly_inside_the_grid_is_read_whole(survey):
+    # the store's own bounds say every point is inside: the same points in the same order as the cell
+    # test gives them, and the halo read copies them (its arrays are the caller's to change)
+    import json
+
+    from aerialmap.batch.tiles import STORE_SIDECAR, _wholly_inside, read_store
+
+    d, paths, index, stores = survey
+    g = index.survey_grid(0.3)
+    for folder, _key in stores.values():
+        doc = json.loads((Path(folder) / STORE_SIDECAR).read_text())
+        for grid, whole in ((g, True), (Grid(g.col0 + 37, g.row0 - 11, 51, 90, 0.3, g.crs), False)):
+            assert _wholly_inside(doc, grid) == whole
+            fast = read_store(Path(folder), doc, grid, views=True)
+            slow = read_store(Path(folder), doc, grid)
+            for f in ("x", "y", "z", "intensity", "rgb", "return_number", "number_of_returns", "classification"):
+                u, v = getattr(fast, f), getattr(slow, f)
+                assert (u is None) == (v is None) and (u is None or (u.dtype == v.dtype and np.array_equal(u, v))), f
+    one = build_index([paths[0]])  # one store, read whole: still a copy
+    for ix in (index, one):
+        cloud, _used, _problems = read_halo_stores(ix, ix.survey_grid(0.3), stores)
+        assert len(cloud) == sum(t.count for t in ix.tiles) and cloud.x.flags.writeable and cloud.z.flags.writeable
+
+
 def test_resample_from_a_crop_of_the_ground_raster_is_bit_identical(survey):
     d, paths, index, stores = survey
     cloud = merged_cloud(paths)

@@ -359,7 +359,8 @@ def read_halo(index: TileIndex, bbox: Bounds, *, crs=None, chunk_size: int | Non
 # by bucket of BUCKET_CELLS x BUCKET_CELLS cells of the survey lattice (file order kept inside a bucket), so
 # that the halo of a neighbour is read as a few contiguous runs instead of decoding the neighbour's file.
 BUCKET_CELLS = 32
-STORE_FORMAT = 2  # 2: one file (points.bin) of every field and the bucket offsets, laid out in the sidecar
+STORE_FORMAT = 3  # 2: one file (points.bin) of every field and the bucket offsets, laid out in the sidecar;
+# 3: the sidecar gives the points' bounds (a halo read takes a store wholly inside its grid without a test)
 _STORE_FIELDS = ("x", "y", "z", "intensity", "rgb", "return_number", "number_of_returns", "classification")
 STORE_SIDECAR = "store.json"
 STORE_FILE = "points.bin"
@@ -423,6 +424,7 @@ def write_store(tile: Tile, folder: Path, *, crs: str | None, cell_size: float, 
         return doc
     cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
     del parts
+    bounds = [float(cloud.x.min()), float(cloud.y.min()), float(cloud.x.max()), float(cloud.y.max())]
     br, bc = _bucket_indices(cloud.x, cloud.y, cell_size)
     r_top, c0 = int(br.max()), int(bc.min())
     n_r, n_c = r_top - int(br.min()) + 1, int(bc.max()) - c0 + 1
@@ -448,7 +450,7 @@ def write_store(tile: Tile, folder: Path, *, crs: str | None, cell_size: float, 
             put(name, a[order])
             setattr(cloud, name, None)
     doc = {"key": key, "ok": True, "count": int(order.size), "fields": [n for n in layout if n != "start"],
-           "layout": layout, "crs": cloud.crs,
+           "layout": layout, "crs": cloud.crs, "bounds": bounds,
            "bucket_row_top": r_top, "bucket_col0": c0, "bucket_rows": n_r, "bucket_cols": n_c}
     write_json_atomic(folder / STORE_SIDECAR, doc)
     return doc
@@ -471,8 +473,22 @@ def _open_store(folder: str, key: str, layout: str) -> tuple[np.ndarray, dict[st
     return start, arrays
 
 
-def read_store(folder: Path, doc: dict, grid: Grid, *, fields: tuple[str, ...] | None = None) -> PointCloud:
-    """The points of a store inside ``grid`` (its cells, as ``grid.contains_point``), in store order."""
+def _wholly_inside(doc: dict, grid: Grid) -> bool:
+    """Every point of the store lies inside ``grid``: the corners of its bounds do. A point's cell is
+    ``floor(x / cell)``, ``floor(y / cell)`` (the same float64 division in ``Grid.contains_point`` and
+    its compiled pass), monotonic in x and in y, and the grid's cells are a box of those: two opposite
+    corners tell."""
+    b = doc.get("bounds")
+    if not b:
+        return False
+    return bool(grid.contains_point(np.array([b[0], b[2]]), np.array([b[1], b[3]])).all())
+
+
+def read_store(folder: Path, doc: dict, grid: Grid, *, fields: tuple[str, ...] | None = None,
+               views: bool = False) -> PointCloud:
+    """The points of a store inside ``grid`` (its cells, as ``grid.contains_point``), in store order.
+    ``views``: a store wholly inside ``grid`` may be returned as read-only views of its memory map (the
+    caller copies them)."""
     import json
 
     # lattice rows of the grid: row0 (north) down to row0 - rows + 1; columns col0 .. col0 + cols - 1
@@ -491,6 +507,9 @@ def read_store(folder: Path, doc: dict, grid: Grid, *, fields: tuple[str, ...] |
                 else:
                     runs.append((a, b))
     names = [f for f in doc["fields"] if fields is None or f in fields or f in ("x", "y", "z")]
+    if views and runs and _wholly_inside(doc, grid):  # every point: the store itself, no test, no copy
+        n = int(doc["count"])
+        return PointCloud(crs=doc.get("crs"), **{f: maps[f][:n] if f in names else None for f in _STORE_FIELDS})
     if runs:  # the points inside the grid, found on the coordinates before any other field is copied
         xs = [maps["x"][i:j] for i, j in runs]
         ys = [maps["y"][i:j] for i, j in runs]
@@ -527,12 +546,14 @@ def read_halo_stores(index: TileIndex, grid: Grid, stores: dict[str, tuple[str, 
         if not doc.get("ok"):
             problems[t.name] = doc.get("error") or "unreadable"
             continue
-        got = read_store(Path(folder), doc, grid, fields=fields)
+        got = read_store(Path(folder), doc, grid, fields=fields, views=True)
         if len(got):
             parts.append(got)
             used.append(t.name)
     crs = index.crs
     if not parts:
         return PointCloud(x=np.zeros(0), y=np.zeros(0), z=np.zeros(0), crs=crs), used, problems
-    cloud = parts[0] if len(parts) == 1 else PointCloud.concat(parts)
+    # one copy of every point (a store's views of its memory map included)
+    cloud = parts[0] if len(parts) == 1 and isinstance(parts[0].x, np.ndarray) and parts[0].x.flags.writeable \
+        else PointCloud.concat(parts)
     return cloud, used, problems
