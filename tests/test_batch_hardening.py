@@ -174,6 +174,23 @@ def test_index_of_a_crs_less_tile_given_a_crs_in_feet_is_in_metres(tmp_path):
     assert tile.bounds[2] - tile.bounds[0] == pytest.approx((x.max() - x.min()) * 0.3048, rel=1e-3)
 
 
+def test_run_refused_before_any_output_leaves_no_folder(data, tmp_path, capsys):
+    # a job whose tiles glob finds nothing fails inside the run (after its lock made the output folder):
+    # one line, exit 2, and no empty folder left; a folder that was there before the run stays
+    d, paths, model, vehicle = data
+    out = tmp_path / "out"
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=tmp_path / "nothing" / "*.laz", out=out, model=model, vehicle=vehicle)
+    assert main(["run", str(cfg), "-q"]) == 2
+    line = _one_error_line(capsys)
+    assert "no .las/.laz file found" in line
+    assert not out.exists()
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["run", str(cfg), "-q"]) == 2
+    _one_error_line(capsys)
+    assert (out / "keep.txt").read_text() == "mine"
+
+
 def test_classify_of_tiles_with_a_missing_one_makes_no_output_folder(data, tmp_path, capsys):
     d, paths, model, vehicle = data
     out = tmp_path / "out"
