@@ -81,9 +81,10 @@ def run_lock(out_dir: Path) -> Iterator[None]:
     """Refuse to start when another live run writes to the same folder (a stale lock is taken over).
 
     Also the one-line error of an output folder that cannot be one (an existing file, or not creatable),
-    before any work."""
-    check_output_dir(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    before any work. A folder made here is removed again when the run fails before writing any file in it
+    (no tile found, no scheduler reached): a refused run leaves nothing behind."""
+    made = not out_dir.exists()
+    check_output_dir(out_dir)  # (makes the folder)
     lock = out_dir / ".aerialmap-run.lock"
     if lock.exists():
         try:
@@ -94,11 +95,24 @@ def run_lock(out_dir: Path) -> Iterator[None]:
             raise ConfigError(f"another aerialmap run (pid {pid}) is writing to {out_dir}; wait for it or "
                               f"remove {lock} if it is gone")
     lock.write_text(f"{os.getpid()}\n")
+    done = False
     try:
         yield
+        done = True
     finally:
         with contextlib.suppress(FileNotFoundError):
             lock.unlink()
+        if made and not done:
+            _remove_if_empty(out_dir)
+
+
+def _remove_if_empty(folder: Path) -> None:
+    """Remove ``folder`` when it holds no file (empty folders in it are removed too)."""
+    if not folder.is_dir() or any(p.is_file() or p.is_symlink() for p in folder.rglob("*")):
+        return
+    for d in sorted((p for p in folder.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
+        d.rmdir()
+    folder.rmdir()
 
 
 def check_output_dir(out_dir: Path, what: str = "output.dir") -> None:

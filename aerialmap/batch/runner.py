@@ -164,26 +164,12 @@ def run_job(cfg: JobConfig, *, scheduler: str | None = None, workers: int | None
     RunReport
         Check ``report.ok``; failed tiles are in ``report.failed`` and the summary.
     """
-    made = not Path(cfg.output.dir).exists()
     try:
         return _run_job(cfg, scheduler=scheduler, workers=workers, force=force, write_las=write_las,
                         progress=progress, tile_function=tile_function, early=early)
-    except AerialmapError:
-        if made:  # a job refused before it wrote anything (no tile found, no scheduler): no empty folder left
-            _remove_if_empty(Path(cfg.output.dir))
-        raise
     finally:
         if early is not None:
             early.close()
-
-
-def _remove_if_empty(folder: Path) -> None:
-    """Remove ``folder`` when it holds no file (empty folders in it are removed too)."""
-    if not folder.is_dir() or any(p.is_file() or p.is_symlink() for p in folder.rglob("*")):
-        return
-    for d in sorted((p for p in folder.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
-        d.rmdir()
-    folder.rmdir()
 
 
 def _run_job(cfg: JobConfig, *, scheduler, workers, force, write_las, progress, tile_function, early
