@@ -19,11 +19,9 @@ other early reads. A scheduler that cannot be reached here is left to the run, w
 from __future__ import annotations
 
 import logging
-import os
-import struct
 import uuid
 
-from ..io.early import _key, decode_laz_records
+from ..io.early import _key, decode_laz_records, laz_layout, read_helpers_on
 
 log = logging.getLogger(__name__)
 
@@ -33,16 +31,14 @@ MAX_AHEAD_BYTES = 128 << 20
 
 
 def _record_bytes(path) -> int:
-    """Point count times record length, from a LAS/LAZ header (0 when unreadable)."""
+    """The bytes of a LAZ file's decoded records, as a worker allocates them (0 when unreadable)."""
     try:
+        import lazrs
+
         with open(path, "rb") as f:
-            head = f.read(255)
-        (rec_len,) = struct.unpack_from("<H", head, 105)
-        (count,) = struct.unpack_from("<I", head, 107)
-        if head[25] >= 4 and len(head) >= 255:
-            count = struct.unpack_from("<Q", head, 247)[0] or count
-        return int(count) * int(rec_len)
-    except (OSError, struct.error, IndexError):
+            _offset, count, vlr = laz_layout(f)
+        return int(count) * int(lazrs.LazVlr(vlr).item_size())
+    except Exception:  # noqa: BLE001 - not decoded early: its store reads (and reports) it
         return 0
 
 
@@ -64,7 +60,7 @@ class ClusterEarlyReads:
         self.client = None
         self.used = 0  # stores that took their records
         self._futures: dict = {}
-        if not paths or os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":
+        if not paths or not read_helpers_on():
             return
         try:
             from distributed import Client

@@ -24,6 +24,7 @@ from .jobfile import AUTO_IN_PROCESS_CORES, SCHEDULER_ENV, default_scheduler, re
 from .report import TileRecord
 from .tiles import store_status
 from .tilework import GroundTask, StoreTask, TileTask, UnitTask, process_unit, run_ground, run_store, start_unit
+from .warmup import WARMUP_ENV
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +59,7 @@ def dask_client(scheduler: str, *, workers: int | None = None, memory_limit: str
         cores = max(1, (os.cpu_count() or 1) // n)
         # no warm-up job (batch.warmup): these workers start with the run, so loading the kernels in it would
         # delay their first tasks as much as their first calls do (it pays where workers stand ready)
-        env = {"NUMBA_NUM_THREADS": str(cores), "OMP_NUM_THREADS": str(cores), "AERIALMAP_WORKER_WARMUP": "0"}
+        env = {"NUMBA_NUM_THREADS": str(cores), "OMP_NUM_THREADS": str(cores), WARMUP_ENV: "0"}
         extra = {"resources": {TILE_RESOURCE: 1}} if cores >= 2 else {}
         with _quiet_shutdown(), LocalCluster(n_workers=n, threads_per_worker=2 if cores >= 2 else 1,
                                              processes=True, dashboard_address=None,

@@ -5,11 +5,11 @@ kernel about 0.45 CPU s for numba's target registries, each further one tens of 
 1 CPU s for everything a tile job calls). A Dask worker would pay that inside its first store, ground block
 and unit, on the job's critical path and once per worker. :func:`warm_up_worker` instead runs a tiny batch
 job (two synthetic tiles of 30 m x 30 m, the built-in model) in this process, in a temporary folder removed
-afterwards, when the worker starts (``dask worker --preload aerialmap.batch.tilework``, and every local
-worker): the stores, the ground filter, the features, the chain and the writers then run on the job's data
-with their kernels loaded. Kernels of a dtype the warm-up did not meet (a point format without colour, say)
-still load at their first call, as before. Only a head start: a failure is logged at debug level and
-ignored. ``AERIALMAP_WORKER_WARMUP=0`` turns it off.
+afterwards, when the worker starts (``dask worker --preload aerialmap.batch.tilework``; the workers of a
+local cluster, which start with the run, skip it): the stores, the ground filter, the features, the chain
+and the writers then run on the job's data with their kernels loaded. Kernels of a dtype the warm-up did
+not meet (a point format without colour, say) still load at their first call, as before. Only a head
+start: a failure is logged at debug level and ignored. ``AERIALMAP_WORKER_WARMUP=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -21,6 +21,9 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
+
+from ..io.early import READ_HELPER_ENV
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +38,8 @@ def warm_up_worker() -> float | None:
     t0 = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix="aerialmap-warmup-"))
     try:
-        with _quiet(), _no_read_helpers():
+        # the stores decoded in this process, as a Dask worker's are (no helper processes)
+        with _quiet(), mock.patch.dict(os.environ, {READ_HELPER_ENV: "0"}):
             _tiny_job(tmp)
     except Exception:  # noqa: BLE001 - only a head start: the real tasks load what they need
         log.debug("the worker's warm-up failed", exc_info=True)
@@ -64,20 +68,6 @@ def _tiny_job(d: Path) -> None:
     report = run_job(cfg, scheduler="sync")
     if not report.ok:
         raise RuntimeError("the warm-up job failed")
-
-
-@contextlib.contextmanager
-def _no_read_helpers():
-    """The stores decoded in this process, as a Dask worker's are (no helper processes)."""
-    old = os.environ.get("AERIALMAP_READ_HELPER")
-    os.environ["AERIALMAP_READ_HELPER"] = "0"
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("AERIALMAP_READ_HELPER", None)
-        else:
-            os.environ["AERIALMAP_READ_HELPER"] = old
 
 
 @contextlib.contextmanager

@@ -30,6 +30,15 @@ import threading
 
 log = logging.getLogger(__name__)
 
+#: ``AERIALMAP_READ_HELPER=0`` turns every decode helper off (the early reads, classify's, the stores' pool)
+READ_HELPER_ENV = "AERIALMAP_READ_HELPER"
+
+
+def read_helpers_on() -> bool:
+    """The decode helpers are not switched off (:data:`READ_HELPER_ENV`)."""
+    return os.environ.get(READ_HELPER_ENV, "1") != "0"
+
+
 #: decoded records held at most (bytes) ahead of the stores that take them; the helper waits beyond, and a
 #: file whose records would pass it is read by the process (a 200 m tile of 500 k points holds 18 MB; the
 #: imports leave time for about four; a 1 km tile of 2.5 M points, 90 MB, is decoded alone)
@@ -242,7 +251,7 @@ class EarlyReads:
         self._helpers: list[tuple[socket.socket, subprocess.Popen]] = []
         self.decoded = 0  # files decoded by a helper
         self.taken = 0  # of those, files taken by the run
-        if not self._pending or os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":
+        if not self._pending or not read_helpers_on():
             return
         if not (hasattr(os, "memfd_create") and hasattr(socket, "send_fds") and hasattr(socket, "AF_UNIX")):
             return

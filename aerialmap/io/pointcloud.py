@@ -18,6 +18,7 @@ import numpy as np
 
 from ..crs import crs_equal, normalise_crs  # also re-exported: io.pointcloud.normalise_crs / crs_equal
 from ..errors import AerialmapError, CRSError, MissingPathError, PointCloudError
+from .early import read_helpers_on
 
 log = logging.getLogger(__name__)
 
@@ -753,13 +754,12 @@ class PendingRead:
     measured slower: the two threads contend for the GIL.)"""
 
     def __init__(self, path, crs, classification: bool, chunk_size: int):
-        import os
 
         self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
         self._helper: _DecodeHelper | None = None
         if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
             return
-        if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":  # off (e.g. to measure without it)
+        if not read_helpers_on():  # off (e.g. to measure without it)
             return
         try:
             p = _check_path(path)
@@ -1045,7 +1045,7 @@ class DecodePool:
         self._all: list[_PoolHelper] = []
         self._early = early  # an aerialmap.io.early.EarlyReads (closed with the pool)
         self.helped = 0  # files decoded by a helper (of the pool or the early one)
-        if os.environ.get("AERIALMAP_READ_HELPER", "1") == "0":
+        if not read_helpers_on():
             return
         if not hasattr(os, "memfd_create") or not laspy.LazBackend.LazrsParallel.is_available():
             return
