@@ -77,65 +77,78 @@ def is_address(scheduler: str) -> bool:
     return scheduler not in ("sync", "local", "auto")
 
 
+def _wanted(resolved: str, on: str) -> bool:
+    """Early reads are for this kind of run: ``on="sync"``, in this process; ``"cluster"``, on a scheduler's
+    workers."""
+    return resolved == "sync" if on == "sync" else is_address(resolved)
+
+
+def _local_laz(items) -> list[Path]:
+    """The local LAZ files among ``items`` (files, folders, globs), none when any is a URL. COPC files are
+    read by box through io.copc, never whole from decoded records."""
+    local = [str(s) for s in items if not _is_url(s)]
+    if not local or len(local) != len(items):
+        return []
+    return [t for t in find_tiles(local) if t.suffix.lower() == ".laz" and not t.name.lower().endswith(".copc.laz")]
+
+
 def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None,
               on: str = "sync") -> list[Path]:
     """The local LAZ files among ``items`` (files, folders, globs; URLs are left out) worth decoding before
     a batch over them starts (:func:`early_tiles`' rule): ``first_run`` and a run in this process (``on``
     ``"cluster"``: on the workers of a Dask scheduler given by its address)."""
     try:
-        resolved = resolve_scheduler(scheduler or default_scheduler(), workers)
-        if not first_run or (resolved != "sync" if on == "sync" else not is_address(resolved)):
+        if not first_run or not _wanted(resolve_scheduler(scheduler or default_scheduler(), workers), on):
             return []
-        local = [str(s) for s in items if not _is_url(s)]
-        if not local or len(local) != len(items):
-            return []
-        # COPC files are read by box through io.copc, never whole from decoded records
-        return [t for t in find_tiles(local) if t.suffix.lower() == ".laz" and not t.name.lower().endswith(".copc.laz")]
+        return _local_laz(items)
     except Exception:  # noqa: BLE001 - the batch reports its own errors
         return []
 
 
-def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
-                force: bool = False, on: str = "sync") -> list[Path]:
-    """The local LAZ tiles of the job file ``config`` worth decoding before the job starts: those of a run
-    in this process (the scheduler resolves to ``sync``; ``on="cluster"``: to a Dask scheduler's address),
-    when the output folder holds no run report yet or ``force`` (a rerun over finished outputs reads few
-    tiles, if any). Empty when that is not the case or the file cannot be read: the job itself then reads
-    (and reports) what it reads."""
+def early_job(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
+              force: bool = False) -> tuple[str | None, list[Path]]:
+    """``(the scheduler the job file runs on, its local LAZ tiles worth decoding before the job starts)``:
+    the scheduler resolved as the job resolves it (None when the file cannot be read); the tiles of a run in
+    this process (``sync``) or on a Dask scheduler's workers (an address), when the output folder holds no
+    run report yet or ``force`` (a rerun over finished outputs reads few tiles, if any), else none: the
+    job itself then reads (and reports) what it reads. The job file is read once."""
     try:
         from ..config import read_yaml
 
         p = Path(config)
         data = read_yaml(p)
         if not isinstance(data, dict):
-            return []
+            return None, []
         run = data.get("run") if isinstance(data.get("run"), dict) else {}
         want = scheduler or default_scheduler(run.get("scheduler"))
         resolved = resolve_scheduler(want, workers or run.get("workers"))
-        if resolved != "sync" if on == "sync" else not is_address(resolved):
-            return []
+    except Exception:  # noqa: BLE001 - the job reports its own errors
+        return None, []
+    try:
+        if not (resolved == "sync" or is_address(resolved)):  # a LocalCluster starts with the run
+            return resolved, []
         base = p.resolve().parent
         out = (data.get("output") or {}).get("dir") if isinstance(data.get("output"), dict) else None
         if not force and (out is None or (base / Path(out).expanduser() / "report.json").exists()):
-            return []
+            return resolved, []
         spec = data.get("tiles")
         items = [spec] if isinstance(spec, str) else spec if isinstance(spec, list) else []
         if not all(isinstance(s, str) for s in items):
-            return []
-        return early_laz([s if _is_url(s) else str(base / Path(s).expanduser()) for s in items],
-                         first_run=True, scheduler=want, workers=workers or run.get("workers"), on=on)
+            return resolved, []
+        return resolved, _local_laz([s if _is_url(s) else str(base / Path(s).expanduser()) for s in items])
     except Exception:  # noqa: BLE001 - the job reports its own errors
-        return []
+        return resolved, []
+
+
+def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
+                force: bool = False, on: str = "sync") -> list[Path]:
+    """:func:`early_job`'s tiles when the job runs in this process (``on="cluster"``: on a Dask scheduler's
+    workers), else none."""
+    resolved, tiles = early_job(config, scheduler=scheduler, workers=workers, force=force)
+    return tiles if resolved is not None and _wanted(resolved, on) else []
 
 
 def job_scheduler(config: str | Path, scheduler: str | None = None, workers: int | None = None) -> str | None:
     """The scheduler the job file ``config`` runs on (resolved, as the job resolves it), or None when the
     file cannot be read."""
-    try:
-        from ..config import read_yaml
-
-        data = read_yaml(Path(config))
-        run = data.get("run") if isinstance(data, dict) and isinstance(data.get("run"), dict) else {}
-        return resolve_scheduler(scheduler or default_scheduler(run.get("scheduler")), workers or run.get("workers"))
-    except Exception:  # noqa: BLE001 - the job reports its own errors
-        return None
+    return early_job(config, scheduler=scheduler, workers=workers)[0]

@@ -92,20 +92,19 @@ def run(
     When tiles (or routes) failed, the others are finished first, then the command fails with a one-line
     error naming them (exit status 2); the run report lists every tile with its error.
     """
-    from ..batch.jobfile import early_tiles, is_address, job_scheduler
+    from ..batch.jobfile import early_job, is_address
 
-    target = job_scheduler(config, scheduler, workers)
+    target, tiles = early_job(config, scheduler=scheduler, workers=workers, force=force)
     if target is not None and is_address(target):
         # on a Dask cluster: its workers decode the tiles while the job's modules load (batch.early_dask)
         from ..batch.early_dask import ClusterEarlyReads
 
-        reads = ClusterEarlyReads(target, early_tiles(config, scheduler=scheduler, workers=workers, force=force,
-                                                      on="cluster"))
+        reads = ClusterEarlyReads(target, tiles)
     else:
         # a run in this process: a helper decodes the first tiles while the job's modules load (io.early)
         from ..io.early import EarlyReads
 
-        reads = EarlyReads(early_tiles(config, scheduler=scheduler, workers=workers, force=force))
+        reads = EarlyReads(tiles if target == "sync" else [])
     with reads as early:
         from ..batch.config import load_job
         from ..batch.runner import run_job
