@@ -175,6 +175,10 @@ def test_urls_and_their_names():
     assert remote.is_url("HTTP://h/a.laz")
     assert not remote.is_url(Path("http:/h/a.laz")) and not remote.is_url("/data/a.laz")
     assert not remote.is_url("s3://bucket/a.laz")
+    # the point reader's own test (it does not import the remote readers) says the same of every source
+    for src in ("https://bucket.s3.amazonaws.com/t/a.copc.laz", "HTTP://h/a.laz", "HtTpS://h", "http:/h/a.laz",
+                Path("http:/h/a.laz"), "/data/a.laz", "s3://bucket/a.laz", "", "https:", b"http://h/a.laz"):
+        assert pointcloud._is_url(src) == remote.is_url(src), src
     u = "https://h.example/x/LHD_FXX_0770_6278%20v2.copc.laz?X-Amz-Signature=abc"
     assert remote.url_path(u).name == "LHD_FXX_0770_6278 v2.copc.laz"
     assert remote.url_path(u).stem == "LHD_FXX_0770_6278 v2.copc" and remote.url_path(u).parent.name == "x"

@@ -299,36 +299,37 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
                         on_ground(doc)
 
         writer = stack.enter_context(ThreadPoolExecutor(max_workers=1))
-        writing = None  # the unit being written (its tiles' rasters, in the writer thread) and its future
+        writing = None  # (unit, future) of the unit being written in the writer thread
 
-        def written() -> None:
-            u, f = writing
-            for t, r in zip(u.written, f.result(), strict=True):
-                on_result(t, r)
+        def flush() -> None:  # the unit being written, once written, reported
+            nonlocal writing
+            if writing is not None:
+                u, f = writing
+                writing = None
+                for t, r in zip(u.written, f.result(), strict=True):
+                    on_result(t, r)
 
         for u in run_order:
             wait_stores([n for t in u.tasks for n in (t.stores or {})])
             b = _block(u, block_of)
             ready = futures[b].result if b in futures else None
             behind = fn is None and u.points <= WRITE_BEHIND_POINTS
-            if not behind and writing is not None:  # a large unit computes with nothing else held
-                written()
-                writing = None
+            if not behind:  # a large unit computes with nothing else held
+                flush()
             if fn is None:  # computed here; a small one written in the writer thread while the next computes
                 finish = start_unit(u, ready)
             else:
                 done = _after(fn, u, ground_ready=ready)
                 finish = lambda done=done: done  # noqa: E731
-            if writing is not None:
-                written()
-            writing = (u, writer.submit(finish))
+            flush()
+            if behind:
+                writing = (u, writer.submit(finish))
+            else:
+                for t, r in zip(u.written, finish(), strict=True):
+                    on_result(t, r)
             finish = done = None  # the unit's outputs held by the writer's task only
-            if not behind:
-                written()
-                writing = None
             report_grounds(done_only=True)
-        if writing is not None:
-            written()
+        flush()
         report_grounds(done_only=False)
 
 

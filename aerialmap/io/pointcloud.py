@@ -610,6 +610,26 @@ except BaseException as err:
 """
 
 
+def _is_url(path) -> bool:
+    """:func:`aerialmap.io.remote.is_url`, without importing the remote readers (a local file's read never
+    needs them)."""
+    return isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))
+
+
+@functools.lru_cache(maxsize=1)
+def _early_selection_matches() -> bool:
+    """Whether the fields the early decoders select (:data:`~aerialmap.io.early.SELECTION`, named without
+    laspy) are those :func:`iter_points` decodes (a constant: checked once per process)."""
+    import lazrs
+
+    from .early import SELECTION
+
+    bits = 0
+    for name in SELECTION:
+        bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
+    return bits == _lazrs_bits(_selection(True))
+
+
 def _lazrs_bits(selection) -> int:
     """The lazrs selection bits of a laspy :class:`~laspy.DecompressionSelection` (as its ``to_lazrs``)."""
     import lazrs
@@ -757,7 +777,7 @@ class PendingRead:
 
         self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
         self._helper: _DecodeHelper | None = None
-        if isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")):
+        if _is_url(path):
             return
         if not read_helpers_on():  # off (e.g. to measure without it)
             return
@@ -1072,7 +1092,7 @@ class DecodePool:
     def read(self, path, *, crs=None) -> PointCloud:
         """All points of a LAS/LAZ file, as ``PointCloud.concat(list(iter_points(path, crs=crs)))``
         (an empty file: a cloud of no points); raises what :func:`iter_points` raises."""
-        remote = isinstance(path, str) and path[:8].lower().startswith(("http://", "https://"))
+        remote = _is_url(path)
         if self._early is not None and not remote:  # decoded before the run needed it
             cloud = self._read_early(_check_path(path), crs)
             if cloud is not None:
@@ -1124,22 +1144,15 @@ class DecodePool:
         """The cloud of records decoded ahead (an :class:`~aerialmap.io.early.EarlyRecords` or
         :class:`~aerialmap.io.early.DecodedRecords`, closed here) when they are those of the file's header
         as laspy reads it, with ``crs`` as :func:`iter_points` applies it; else None."""
-        from .early import SELECTION
-
         try:
             found = cls._header(p, crs, None)
             if found is None:
                 return None
             h, file_crs = found
             vlr = h.vlrs[h.vlrs.index("LasZipVlr")].record_data
-            import lazrs
-
-            bits = 0
-            for name in SELECTION:
-                bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
             if (got.count != int(h.point_count) or got.offset != int(h.offset_to_point_data)
                     or got.size != h.point_format.dtype().itemsize or got.vlr != bytes(vlr)
-                    or bits != _lazrs_bits(_selection(True))):
+                    or not _early_selection_matches()):
                 log.debug("early records of %s do not match its header: reading it here", p)
                 return None
             rec = got.records(h.point_format.dtype())
@@ -1201,7 +1214,7 @@ class RecordsReader:
     def read(self, path, *, crs=None) -> PointCloud:
         got, self._records = self._records, None
         if (got is not None and getattr(got, "data", None) is not None
-                and not (isinstance(path, str) and path[:8].lower().startswith(("http://", "https://")))):
+                and not _is_url(path)):
             try:
                 cloud = DecodePool.cloud_of_records(_check_path(path), crs, got)
             except Exception as err:  # noqa: BLE001 - the file itself is read below (with its own errors)
