@@ -33,7 +33,7 @@ def _sections() -> list[Section]:
     from .batch.config import JobConfig
     from .classes import ClassList
     from .cost import VehicleProfile
-    from .features.ground import GroundConfig
+    from .features.ground_config import GroundConfig
     from .pipeline import PipelineConfig
     from .rover.labels import LabelSet
     from .service.settings import ServiceSettings

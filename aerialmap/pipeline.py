@@ -191,7 +191,7 @@ def model_halo_m(model: CellModel, *, include_ground: bool = True) -> float:
     ctx_cells = (model.context_window // 2) * model.context_iterations
     base = fc.halo_m()
     if not include_ground:
-        from .features.ground import required_halo_m
+        from .features.ground_config import required_halo_m
 
         base -= float(required_halo_m(fc.ground)) - 2 * fc.cell_size
     # window features of the cells used by the context means must be exact too: add the feature halo once

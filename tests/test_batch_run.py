@@ -652,3 +652,52 @@ def test_tiles_computed_in_units_equal_tiles_computed_alone(data, reference_run,
     again = run_job(load_job(alone), scheduler="sync")
     assert [t.unit for t in again.tiles] == [""] * 4
     assert _rasters_and_las(tmp_path / "out1") == _rasters_and_las(d / "out")
+
+
+CLIENT_PLAN = """
+import json, sys
+from pathlib import Path
+from aerialmap.batch.config import load_job
+from aerialmap.batch import execute  # noqa: F401 - what the client submits
+from aerialmap.batch.runner import make_tasks
+from aerialmap.batch.tiles import build_index
+from aerialmap.batch.work import make_units, plan_ground_pass, unit_groups
+cfg = load_job(sys.argv[1])
+out = Path(cfg.output.dir)
+index = build_index(cfg.tile_paths())
+tasks = make_tasks(index, Path(cfg.train.model), out, tile_dir=lambda n: out / "tiles" / n, dtm=True)
+groups = unit_groups(tasks, unit_points=1000)
+planned, stores, grounds, _ = plan_ground_pass([t for g in groups for t in g], index, out / ".work",
+                                                parallel=2, groups=groups)
+by = {t.tile.name: t for t in planned}
+units = make_units([[by[t.tile.name] for t in g] for g in groups], {t.tile.name for t in tasks})
+print(json.dumps({"numba": "numba" in sys.modules, "keys": [t.key for t in planned],
+                  "units": [[t.tile.name for t in u.tasks] for u in units], "blocks": [g.name for g in grounds]}))
+"""
+
+
+def test_a_dask_client_plans_the_job_without_loading_numba(data, tmp_path):
+    """The client of a cluster (which computes nothing) plans the tiles, the ground blocks and the units
+    without importing numba or the kernels, as a process that has them loaded plans them."""
+    import subprocess
+    import sys
+
+    from aerialmap.batch.work import make_units, plan_ground_pass, unit_groups
+
+    d, paths, model, vehicle = data
+    cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=tmp_path / "out", model=model, vehicle=None)
+    run = subprocess.run([sys.executable, "-c", CLIENT_PLAN, str(cfg)], capture_output=True, text=True, check=True)
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    assert got["numba"] is False
+    out = tmp_path / "out"
+    index = build_index(paths)
+    tasks = make_tasks(index, model, out, tile_dir=lambda n: out / "tiles" / n, dtm=True)
+    groups = unit_groups(tasks, unit_points=1000)
+    planned, _, grounds, _ = plan_ground_pass([t for g in groups for t in g], index, out / ".work", parallel=2,
+                                              groups=groups)
+    by = {t.tile.name: t for t in planned}
+    units = make_units([[by[t.tile.name] for t in g] for g in groups], {t.tile.name for t in tasks})
+    assert got["keys"] == [t.key for t in planned]
+    assert got["units"] == [[t.tile.name for t in u.tasks] for u in units]
+    assert got["blocks"] == [g.name for g in grounds] and grounds
+    assert "numba" in sys.modules  # this process has computed tiles: the comparison is with loaded kernels

@@ -233,6 +233,8 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
     the command started) is told which files the stores need, and closed with the store threads' helpers."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from ..features import ground as _ground  # noqa: F401 - numba and the filter, here before the threads use them
+
     units = sorted(units, key=_spatial_order(units))
     # the blocks largest first, as given (the smallest first saved no measurable time on 200 m and 50 m
     # tiles and cost 50-115 MB of peak memory, the large block's ground then running beside whole units)

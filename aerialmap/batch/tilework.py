@@ -209,7 +209,7 @@ def _classes_from_file_on_grid(cloud: PointCloud, out_grid: Grid, work: Grid, sp
     """The file's own classes, the DTM and the geometry layer on ``work``, cropped to ``out_grid``;
     returns ``(classes, None, dtm, layer, class names, class colours)``."""
     from ..classes import load_class_list
-    from ..features.ground import GroundConfig
+    from ..features.ground_config import GroundConfig
     from ..pipeline import classes_from_file_grid
 
     if len(cloud) == 0 or not work.contains_point(cloud.x, cloud.y).any():

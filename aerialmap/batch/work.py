@@ -120,7 +120,7 @@ def make_tasks(index: TileIndex, model_path: Path | None, out_root: Path, *, til
     from the tiles' point stores under ``work_dir`` (default ``out_root/.work``).
     With ``classes_from_file`` (:func:`from_file_spec`) and no model, tiles take their points' own classes;
     the halo then covers the ground model and the 5 x 5 label window."""
-    from ..features.ground import GroundConfig, required_halo_m
+    from ..features.ground_config import GroundConfig, required_halo_m
     from ..pipeline import load_model, model_halo_m
 
     if classes_from_file is not None:
@@ -177,7 +177,7 @@ def plan_ground_pass(todo: list[TileTask], index: TileIndex, work_root: Path, *,
     block over all (their halos overlapping on a compact survey), one block is taken instead (it must fit
     ``block_points``).
     """
-    from ..features.ground import GroundConfig, required_halo_m
+    from ..features.ground_config import GroundConfig, required_halo_m
 
     cell = Grid.from_dict(todo[0].survey_grid).cell_size if todo else 0.3
     # every tile's store, also those no pending tile reads but a ground block's halo reaches (a rerun)

@@ -11,7 +11,7 @@ import typer
 
 from ..config import load_yaml
 from ..errors import InputError
-from ..features.ground import GroundConfig
+from ..features.ground_config import GroundConfig
 from ._common import progress_printer
 
 

@@ -15,7 +15,7 @@ from ..grid import Grid
 from ..io.pointcloud import PointCloud
 from .color import has_colour, rgb_scale
 from .geometry import PCA_NAMES, pca_moments, pca_open3d
-from .ground import GroundConfig, ground_surface, height_above_ground, required_halo_m
+from .ground_config import GroundConfig, required_halo_m  # the filter itself (numba) is imported when run
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +214,8 @@ def sort_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, groups: tu
 
     sp = SortedPoints(grid, start, take("x"), take("y"), take("z"), tuple(groups))
     if "height" in groups and dtm is not None:
+        from .ground import height_above_ground
+
         sp.hag = height_above_ground(sp.x, sp.y, sp.z, dtm, grid, dtype=np.float32)
     if "color" in groups:
         sp.rgb_scale = rgb_scale(cloud.rgb)
@@ -318,6 +320,8 @@ def prepare_points(cloud: PointCloud, grid: Grid, config: FeatureConfig, *, grou
         raise InputError("no feature group can be computed from this data; check the 'groups' setting")
     if len(cloud) == 0:
         raise InputError("no points inside the grid")
+    from .ground import ground_surface, height_above_ground
+
     sp = sort_points(cloud, grid, config, groups, None, release=release)
     if dtm is None:
         dtm = ground_surface(sp.x, sp.y, sp.z, grid, config.ground)

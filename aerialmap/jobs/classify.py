@@ -20,6 +20,7 @@ import numpy as np
 
 from ..classes import load_class_list
 from ..errors import ConfigError, CRSError
+from ..features import ground as _ground  # noqa: F401 - numba and the filter load with the job (while a helper decodes)
 from ..features.terrain import TerrainLayer
 from ..io.pointcloud import PendingRead, read_points
 from ..pipeline import Progress, Timings, classes_from_file_grid, classify_cloud_strips, load_model
@@ -260,7 +261,7 @@ def unit_work(model, cls_list=None, class_list: str = "", cell_size: float = 0.3
         return UnitWork(fc.cell_size, model_halo_m(model), model_halo_m(model, include_ground=False),
                          max(fc.window, fc.local_window) // 2, fc.ground, model.class_names, model.class_colors,
                          class_product_tags(las_path, model=model_path), run)
-    from ..features.ground import required_halo_m
+    from ..features.ground_config import required_halo_m
     from ..features.stack import FeatureConfig
 
     ground = FeatureConfig(cell_size=cell_size).ground  # as classes_from_file_grid
