@@ -34,6 +34,29 @@ log = logging.getLogger(__name__)
 READ_HELPER_ENV = "AERIALMAP_READ_HELPER"
 
 
+def lazrs_site() -> str:
+    """The folder this process imports lazrs from: a helper started with ``python -S`` (no site
+    initialisation, which costs more than its own start) puts it first on its path."""
+    import lazrs
+
+    return os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
+
+
+def release_mapping(owner, mem: str = "mem") -> None:
+    """Close the shared-memory mapping ``owner.<mem>`` (if any; one a record view still refers to goes with
+    the last view) and the file descriptor ``owner.fd`` (if open), and mark both closed."""
+    m = getattr(owner, mem, None)
+    if m is not None:
+        try:
+            m.close()
+        except BufferError:  # an array still views it: the mapping goes with the last one
+            pass
+        setattr(owner, mem, None)
+    if owner.fd >= 0:
+        os.close(owner.fd)
+        owner.fd = -1
+
+
 def read_helpers_on() -> bool:
     """The decode helpers are not switched off (:data:`READ_HELPER_ENV`)."""
     return os.environ.get(READ_HELPER_ENV, "1") != "0"
@@ -210,15 +233,7 @@ class EarlyRecords:
         return np.frombuffer(self._mem, dtype=np.uint8, count=self.nbytes).view(dtype)
 
     def close(self) -> None:
-        if self._mem is not None:
-            try:
-                self._mem.close()
-            except BufferError:  # an array still views it: the mapping goes with the last one
-                pass
-            self._mem = None
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
+        release_mapping(self, "_mem")
 
 
 def _key(path) -> str:
@@ -263,9 +278,7 @@ class EarlyReads:
                 break
 
     def _start(self, i: int) -> None:
-        import lazrs
-
-        site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
+        site = lazrs_site()
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             proc = subprocess.Popen([sys.executable, "-S", "-c", _HELPER_CODE, site, str(theirs.fileno()),

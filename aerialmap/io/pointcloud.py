@@ -18,7 +18,7 @@ import numpy as np
 
 from ..crs import crs_equal, normalise_crs  # also re-exported: io.pointcloud.normalise_crs / crs_equal
 from ..errors import AerialmapError, CRSError, MissingPathError, PointCloudError
-from .early import read_helpers_on
+from .early import read_helpers_on, release_mapping
 
 log = logging.getLogger(__name__)
 
@@ -650,14 +650,12 @@ def _spawn_lazrs_helper(code: str, fd: int, *args: str):
     """Start ``python -S -c code SITE *args`` with the file descriptor ``fd`` passed on and pipes for stdin
     and stdout (unbuffered). ``-S``: no site initialisation (the .pth files cost more than the helper's own
     start); ``SITE`` is where this process found lazrs, which the code puts first on its path."""
-    import os
     import subprocess
     import sys
 
-    import lazrs
+    from .early import lazrs_site
 
-    site = os.path.dirname(os.path.dirname(os.path.abspath(lazrs.__file__)))
-    return subprocess.Popen([sys.executable, "-S", "-c", code, site, *args], stdin=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-S", "-c", code, lazrs_site(), *args], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, pass_fds=(fd,), bufsize=0)
 
 
@@ -744,24 +742,7 @@ class _DecodeHelper:
                 self.proc.kill()
             self.proc.wait()
             self.proc = None
-        _release_mapping(self)
-
-
-def _release_mapping(owner) -> None:
-    """Close ``owner.mem`` (a shared-memory mapping, if any; one a record view still refers to is freed with
-    the last view) and the file descriptor ``owner.fd`` (if open), and mark both closed."""
-    import os
-
-    mem = getattr(owner, "mem", None)
-    if mem is not None:
-        try:
-            mem.close()
-        except BufferError:
-            pass
-        owner.mem = None
-    if owner.fd >= 0:
-        os.close(owner.fd)
-        owner.fd = -1
+        release_mapping(self)
 
 
 class PendingRead:
@@ -1042,7 +1023,7 @@ class _PoolHelper:
                 self.proc.kill()
                 self.proc.wait()
             self.proc = None
-        _release_mapping(self)
+        release_mapping(self)
 
 
 class DecodePool:
