@@ -170,3 +170,24 @@ def test_stores_from_early_reads_and_units_written_behind_write_the_same_bytes(d
     assert all(r["status"] == "ok" for r in results.values()) and len(results) == len(paths)
     assert all(results[r["name"]]["outputs"].keys() == r["outputs"].keys() for r in after[1])
     assert tree_bytes(d / "early" / "tiles") == after[0]
+
+
+def test_units_too_large_to_write_behind_are_written_in_turn_with_the_same_bytes(data, after, monkeypatch):
+    """Every unit above the write-behind size (here: all) is written in the main thread once computed,
+    nothing else held: the same records, in the same order, and the same bytes as written behind."""
+    from aerialmap.batch import execute
+
+    d, paths, model = data
+    monkeypatch.setattr(execute, "WRITE_BEHIND_POINTS", 0)
+    units, stores, grounds, block_of = plan(paths, model, d / "in_turn")
+    order: list[str] = []
+    results: dict = {}
+
+    def on_result(t, r):
+        order.append(t.tile.name)
+        results[t.tile.name] = r
+
+    _execute_sync(units, None, on_result, stores, grounds, block_of, None)
+    assert sorted(order) == sorted(t.tile.name for u in units for t in u.tasks) and len(set(order)) == len(order)
+    assert all(r["status"] == "ok" for r in results.values())
+    assert tree_bytes(d / "in_turn" / "tiles") == after[0]

@@ -686,7 +686,9 @@ def test_a_dask_client_plans_the_job_without_loading_numba(data, tmp_path):
 
     d, paths, model, vehicle = data
     cfg = job_yaml(tmp_path / "job.yaml", tiles=d / "tiles", out=tmp_path / "out", model=model, vehicle=None)
-    run = subprocess.run([sys.executable, "-c", CLIENT_PLAN, str(cfg)], capture_output=True, text=True, check=True)
+    run = subprocess.run([sys.executable, "-c", CLIENT_PLAN, str(cfg)], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
     got = json.loads(run.stdout.strip().splitlines()[-1])
     assert got["numba"] is False
     out = tmp_path / "out"
@@ -700,4 +702,4 @@ def test_a_dask_client_plans_the_job_without_loading_numba(data, tmp_path):
     assert got["keys"] == [t.key for t in planned]
     assert got["units"] == [[t.tile.name for t in u.tasks] for u in units]
     assert got["blocks"] == [g.name for g in grounds] and grounds
-    assert "numba" in sys.modules  # this process has computed tiles: the comparison is with loaded kernels
+    assert "numba" in sys.modules  # (loaded here by the fixture's training: the same plan either way)

@@ -329,7 +329,7 @@ def _execute_sync(units: list[UnitTask], fn: TileFunction | None, on_result, sto
             else:
                 for t, r in zip(u.written, finish(), strict=True):
                     on_result(t, r)
-            finish = done = None  # the unit's outputs held by the writer's task only
+            finish = done = None  # a unit written behind: its outputs held by the writer's task only
             report_grounds(done_only=True)
         flush()
         report_grounds(done_only=False)

@@ -19,7 +19,7 @@ GroundMethod = Literal["lowest", "smrf"]
 
 
 class GroundConfig(StrictModel):
-    """Options of the ground model (see the module docstring for the algorithm).
+    """Options of the ground model (the algorithm: the docstring of :mod:`aerialmap.features.ground`).
 
     Attributes
     ----------
