@@ -63,6 +63,35 @@ def test_store_reads_what_the_files_hold(survey):
             np.testing.assert_array_equal(a.z[inside][cells_a == c], b.z[cells_b == c])
 
 
+def test_a_store_holds_the_points_by_bucket_in_file_order(survey):
+    """A store's layout against numpy: its points are the file's reordered by a stable argsort of their
+    bucket (row from the north, then column), and ``start`` gives each bucket's first point."""
+    import json
+
+    from aerialmap.batch.tiles import STORE_FILE, STORE_SIDECAR, _bucket_indices
+    from aerialmap.io.pointcloud import read_points
+
+    d, paths, index, stores = survey
+    for t in index.tiles:
+        folder = Path(stores[t.name][0])
+        doc = json.loads((folder / STORE_SIDECAR).read_text())
+        raw = np.memmap(folder / STORE_FILE, dtype=np.uint8, mode="r")
+
+        def field(name, doc=doc, raw=raw):
+            dtype, shape, offset = doc["layout"][name]
+            n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+            return np.asarray(raw[offset:offset + n].view(dtype).reshape(shape))
+
+        c = read_points(t.path)
+        br, bc = _bucket_indices(c.x, c.y, 0.3)
+        flat = (doc["bucket_row_top"] - br) * doc["bucket_cols"] + (bc - doc["bucket_col0"])
+        order = np.argsort(flat, kind="stable")
+        n_buckets = doc["bucket_rows"] * doc["bucket_cols"]
+        np.testing.assert_array_equal(field("start"), np.searchsorted(flat[order], np.arange(n_buckets + 1)))
+        for f in ("x", "y", "z", "intensity", "classification"):
+            np.testing.assert_array_equal(field(f), getattr(c, f)[order])
+
+
 def test_a_store_wholly_inside_the_grid_is_read_whole(survey):
     # the store's own bounds say every point is inside: the same points in the same order as the cell
     # test gives them, and the halo read copies them (its arrays are the caller's to change)

@@ -430,8 +430,11 @@ def write_store(tile: Tile, folder: Path, *, crs: str | None, cell_size: float, 
     n_r, n_c = r_top - int(br.min()) + 1, int(bc.max()) - c0 + 1
     flat = (r_top - br) * n_c + (bc - c0)
     del br, bc
-    order = np.argsort(flat, kind="stable")
-    start = np.searchsorted(flat[order], np.arange(n_r * n_c + 1)).astype(np.int64)
+    # the points by bucket, in file order within each (a stable counting sort: the buckets are few), and
+    # each bucket's first point
+    from ..features._pca_kernels import counting_sort
+
+    order, start = counting_sort(flat, n_r * n_c)
     del flat
     layout: dict[str, list] = {}
     with atomic_path(folder / STORE_FILE) as tmp, open(tmp, "wb") as f:
