@@ -476,7 +476,7 @@ def test_cluster_early_reads_feed_the_stores(data, reference_run, tmp_path):
     from distributed import LocalCluster
 
     from aerialmap.batch.early_dask import ClusterEarlyReads
-    from aerialmap.batch.jobfile import early_tiles
+    from aerialmap.batch.jobfile import early_job
 
     d, paths, model, vehicle = data
     out = tmp_path / "out"
@@ -485,7 +485,8 @@ def test_cluster_early_reads_feed_the_stores(data, reference_run, tmp_path):
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, memory_limit="1.5GiB",
                       dashboard_address=None, silence_logs=logging.ERROR) as cluster:
         address = cluster.scheduler_address
-        tiles = early_tiles(cfg, scheduler=address, on="cluster")
+        target, tiles = early_job(cfg, scheduler=address)
+        assert target == address
         assert sorted(tiles) == sorted(p.resolve() for p in paths)
         with ClusterEarlyReads(address, tiles) as early:
             assert early.client is not None and len(early._futures) == len(paths)

@@ -16,9 +16,21 @@ from conftest import (
     random_las,
 )
 
-from aerialmap.batch.jobfile import early_laz, early_tiles, job_scheduler
+from aerialmap.batch.jobfile import early_job, early_laz, is_address
 from aerialmap.io.early import SELECTION, EarlyReads, decode_laz_records
 from aerialmap.io.pointcloud import DecodePool, RecordsReader, _lazrs_bits, _selection
+
+
+def early_tiles(job, *, on: str = "sync", **kw) -> list:
+    """The tiles ``aerialmap run JOB`` decodes before it loads the job (commands/run.py, from
+    :func:`early_job`): ``on="sync"``, in this process; ``"cluster"``, on the workers of the scheduler at an
+    address."""
+    target, tiles = early_job(job, **kw)
+    return tiles if target is not None and is_address(target) == (on == "cluster") else []
+
+
+def job_scheduler(job, scheduler=None):
+    return early_job(job, scheduler=scheduler)[0]
 
 
 def _write(path, fmt=7, n=30_000, seed=0):

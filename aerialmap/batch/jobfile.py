@@ -1,6 +1,6 @@
 """What is known of a batch job before its heavy modules load: the scheduler it runs on, its tile files.
 
-Only the standard library (and the job's YAML) here: ``aerialmap run`` asks :func:`early_tiles` which LAZ
+Only the standard library (and the job's YAML) here: ``aerialmap run`` asks :func:`early_job` which LAZ
 files to start decoding in a helper process (:class:`aerialmap.io.early.EarlyReads`) while the command
 imports the classification's modules (numba, scipy, the kernels), about a second on one core.
 """
@@ -77,12 +77,6 @@ def is_address(scheduler: str) -> bool:
     return scheduler not in ("sync", "local", "auto")
 
 
-def _wanted(resolved: str, on: str) -> bool:
-    """Early reads are for this kind of run: ``on="sync"``, in this process; ``"cluster"``, on a scheduler's
-    workers."""
-    return resolved == "sync" if on == "sync" else is_address(resolved)
-
-
 def _local_laz(items) -> list[Path]:
     """The local LAZ files among ``items`` (files, folders, globs), none when any is a URL. COPC files are
     read by box through io.copc, never whole from decoded records."""
@@ -92,13 +86,12 @@ def _local_laz(items) -> list[Path]:
     return [t for t in find_tiles(local) if t.suffix.lower() == ".laz" and not t.name.lower().endswith(".copc.laz")]
 
 
-def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None,
-              on: str = "sync") -> list[Path]:
+def early_laz(items, *, first_run: bool, scheduler: str | None = None, workers: int | None = None) -> list[Path]:
     """The local LAZ files among ``items`` (files, folders, globs; URLs are left out) worth decoding before
-    a batch over them starts (:func:`early_tiles`' rule): ``first_run`` and a run in this process (``on``
-    ``"cluster"``: on the workers of a Dask scheduler given by its address)."""
+    a batch over them starts in this process (:func:`early_job`'s rule): ``first_run`` and the scheduler
+    resolves to ``sync``."""
     try:
-        if not first_run or not _wanted(resolve_scheduler(scheduler or default_scheduler(), workers), on):
+        if not first_run or resolve_scheduler(scheduler or default_scheduler(), workers) != "sync":
             return []
         return _local_laz(items)
     except Exception:  # noqa: BLE001 - the batch reports its own errors
@@ -138,17 +131,3 @@ def early_job(config: str | Path, *, scheduler: str | None = None, workers: int 
         return resolved, _local_laz([s if _is_url(s) else str(base / Path(s).expanduser()) for s in items])
     except Exception:  # noqa: BLE001 - the job reports its own errors
         return resolved, []
-
-
-def early_tiles(config: str | Path, *, scheduler: str | None = None, workers: int | None = None,
-                force: bool = False, on: str = "sync") -> list[Path]:
-    """:func:`early_job`'s tiles when the job runs in this process (``on="cluster"``: on a Dask scheduler's
-    workers), else none."""
-    resolved, tiles = early_job(config, scheduler=scheduler, workers=workers, force=force)
-    return tiles if resolved is not None and _wanted(resolved, on) else []
-
-
-def job_scheduler(config: str | Path, scheduler: str | None = None, workers: int | None = None) -> str | None:
-    """The scheduler the job file ``config`` runs on (resolved, as the job resolves it), or None when the
-    file cannot be read."""
-    return early_job(config, scheduler=scheduler, workers=workers)[0]

@@ -104,7 +104,7 @@ def run(
         # a run in this process: a helper decodes the first tiles while the job's modules load (io.early)
         from ..io.early import EarlyReads
 
-        reads = EarlyReads(tiles if target == "sync" else [])
+        reads = EarlyReads(tiles)  # (none unless the job runs in this process)
     with reads as early:
         from ..batch.config import load_job
         from ..batch.runner import run_job

@@ -57,6 +57,16 @@ def release_mapping(owner, mem: str = "mem") -> None:
         owner.fd = -1
 
 
+def selection_bits() -> int:
+    """lazrs's selection bits of :data:`SELECTION` (the layers the early decoders decode)."""
+    import lazrs
+
+    bits = 0
+    for name in SELECTION:
+        bits |= getattr(lazrs, "SELECTIVE_DECOMPRESS_" + name)
+    return bits
+
+
 def read_helpers_on() -> bool:
     """The decode helpers are not switched off (:data:`READ_HELPER_ENV`)."""
     return os.environ.get(READ_HELPER_ENV, "1") != "0"
@@ -194,9 +204,7 @@ def decode_laz_records(path) -> DecodedRecords | None:
         from .pointcloud import check_header
 
         check_header(path)
-        sel = 0
-        for name in SELECTION:
-            sel |= getattr(lazrs, "SELECTIVE_DECOMPRESS_" + name)
+        sel = selection_bits()
         with open(path, "rb") as f:
             offset, count, vlr = laz_layout(f)
             size = lazrs.LazVlr(vlr).item_size()

@@ -620,14 +620,9 @@ def _is_url(path) -> bool:
 def _early_selection_matches() -> bool:
     """Whether the fields the early decoders select (:data:`~aerialmap.io.early.SELECTION`, named without
     laspy) are those :func:`iter_points` decodes (a constant: checked once per process)."""
-    import lazrs
+    from .early import selection_bits
 
-    from .early import SELECTION
-
-    bits = 0
-    for name in SELECTION:
-        bits |= getattr(lazrs, f"SELECTIVE_DECOMPRESS_{name}")
-    return bits == _lazrs_bits(_selection(True))
+    return selection_bits() == _lazrs_bits(_selection(True))
 
 
 def _lazrs_bits(selection) -> int:
@@ -755,7 +750,6 @@ class PendingRead:
     measured slower: the two threads contend for the GIL.)"""
 
     def __init__(self, path, crs, classification: bool, chunk_size: int):
-
         self.path, self.crs, self.classification, self.chunk_size = path, crs, classification, chunk_size
         self._helper: _DecodeHelper | None = None
         if _is_url(path):
